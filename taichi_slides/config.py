@@ -1,0 +1,135 @@
+"""Validated, frozen model configuration (MODEL.md, "State and parameters").
+
+Every value is checked here, before any Taichi field is allocated, and a bad
+value raises :class:`ConfigError` with a one-line message that names the
+parameter and its valid range.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+BOUNDARIES = ("open", "periodic")
+DISORDERS = ("site", "global")
+INF = "inf"
+
+# Heights are stored as i32.  A stable pile has h(i, j) < sigma_c * (L - i), so
+# bounding sigma_c * (L + 2) keeps every height (transients included) far from
+# overflow.
+HEIGHT_LIMIT = 2**30
+MAX_SITES = 2**26  # site indices are packed into 32 bits of the RNG counter
+
+
+class ConfigError(ValueError):
+    """A parameter is out of range; the message is one line and names it."""
+
+
+def _integer(name: str, value: Any) -> int:
+    if isinstance(value, bool):
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, str):
+        try:
+            value = int(value)
+        except ValueError:
+            raise ConfigError(f"{name} must be an integer, got {value!r}") from None
+    if not isinstance(value, int):
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
+    return value
+
+
+def _in_range(name: str, value: int, low: int, high: int | None = None) -> int:
+    if value < low or (high is not None and value > high):
+        valid = f">= {low}" if high is None else f"in {low} .. {high}"
+        raise ConfigError(f"{name} must be {valid}, got {value}")
+    return value
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def parse_memory(value: Any) -> int | str:
+    """`inf` (the default) or an integer correlation time >= 1."""
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("inf", "infinity")):
+        return INF
+    if isinstance(value, float) and math.isinf(value) and value > 0:
+        return INF
+    return _in_range("memory", _integer("memory", value), 1)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The parameters of MODEL.md.  `W = None` means `W = L`."""
+
+    L: int
+    mu0: float
+    W: int | None = None
+    hc: int = 2
+    sigma_c: int = 8
+    boundary: str = "open"
+    memory: int | str = INF
+    disorder: str = "site"
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        set_("L", _in_range("L", _integer("L", self.L), 1, 65536))
+        width = self.L if self.W is None else self.W
+        set_("W", _in_range("W", _integer("W", width), 1, 65536))
+        if self.L * self.W > MAX_SITES:
+            raise ConfigError(f"L*W must be <= {MAX_SITES}, got {self.L * self.W}")
+        try:
+            mu0 = float(self.mu0)
+        except (TypeError, ValueError):
+            raise ConfigError(f"mu0 must be a number in [0, 1], got {self.mu0!r}") from None
+        if not (0.0 <= mu0 <= 1.0):  # also refuses NaN
+            raise ConfigError(f"mu0 must be in [0, 1], got {self.mu0!r}")
+        set_("mu0", mu0)
+        set_("hc", _in_range("hc", _integer("hc", self.hc), 2, HEIGHT_LIMIT))
+        sigma_c = _in_range("sigma_c", _integer("sigma_c", self.sigma_c), 1)
+        if sigma_c * (self.L + 2) >= HEIGHT_LIMIT:
+            raise ConfigError(
+                f"sigma_c must be < {HEIGHT_LIMIT // (self.L + 2)} for L={self.L} "
+                f"(heights are 32-bit), got {sigma_c}")
+        set_("sigma_c", sigma_c)
+        set_("boundary", _choice("boundary", self.boundary, BOUNDARIES))
+        set_("memory", parse_memory(self.memory))
+        set_("disorder", _choice("disorder", self.disorder, DISORDERS))
+
+    # --- derived values used by the kernels --------------------------------
+    @property
+    def sites(self) -> int:
+        return self.L * self.W
+
+    @property
+    def memory_steps(self) -> int:
+        """The correlation time as an integer; `inf` becomes a value no avalanche reaches."""
+        return 2**62 if self.memory == INF else int(self.memory)
+
+    @property
+    def mu0_threshold(self) -> int:
+        """Rule (i) fires iff a 32-bit uniform integer k satisfies k < threshold.
+
+        With u = k / 2**32 this is `u < mu0`, which has probability exactly
+        `threshold / 2**32`, so `mu0 = 0` never fires and `mu0 = 1` always fires.
+        """
+        return min(2**32, int(math.floor(self.mu0 * 2**32)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"unknown model parameter {unknown[0]!r}; known: {', '.join(sorted(known))}")
+        return cls(**dict(data))
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,179 @@
+"""The dense reference stepper: deliberately plain, for tests and movies.
+
+One kernel call is one synchronous step over the whole lattice:
+`decide` tests every site (non-candidates excluded), `apply` computes each
+new height by *gathering* what its upward neighbours sent (the fast engine
+scatters), and `affect` marks a site affected when its own height or a
+downward neighbour's height changed -- MODEL.md's wording, read literally.
+Python loops over steps.  Its records must equal the fast engine's bit for bit.
+"""
+
+import numpy as np
+import taichi as ti
+
+from . import rng
+from .engine import Engine, SharedFields
+from .lattice import BOTTOM_SINK, SIDE_SINK
+
+# Per-avalanche accumulators in `acc`.
+A_MASS, A_MOVED, A_OUT_BOTTOM, A_OUT_SIDE, A_DIFFUSION, A_SLOPE, A_SIZE, A_LENGTH, A_WIDTH = range(9)
+
+
+@ti.data_oriented
+class DenseWorkspace(SharedFields):
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
+        self.allocate_shared(replicas, L, W, batch, capture, check)
+        n = self.N
+        self.to_left = ti.field(ti.i32, shape=(replicas, n))   # grains each site sends left this step
+        self.to_right = ti.field(ti.i32, shape=(replicas, n))  # ... and right
+        self.changed = ti.field(ti.i32, shape=(replicas, n))   # 1 if the height changed this step
+        self.running = ti.field(ti.i32, shape=replicas)        # 1 while the replica's avalanche goes on
+        self.toppled_any = ti.field(ti.i32, shape=replicas)    # topplers in this step
+        self.start = ti.field(ti.i64, shape=replicas)          # clock stamp T0 of the avalanche
+        self.steps = ti.field(ti.i64, shape=replicas)          # steps with topplings so far
+        self.grain_k = ti.field(ti.u64, shape=replicas)        # RNG key of the current grain
+        self.acc = ti.field(ti.i64, shape=(replicas, 9))       # per-avalanche sums (A_* above)
+        self.row_count = ti.field(ti.i32, shape=(replicas, L))  # toppled sites per row
+
+    def reset(self) -> None:
+        self.reset_stamps()
+        self.running.fill(0)
+
+    @ti.kernel
+    def drive(self, seed: ti.u64, column: ti.i32):
+        for r in range(self.R):
+            self.grain_k[r] = rng.grain_key(seed, r, self.grain_index[r])
+            landing = column
+            if landing < 0:
+                landing = rng.drive_column(self.grain_k[r], self.W)
+            self.h[r, landing] += 1
+            self.start[r] = self.clock[r] + 1
+            self.last_affected[r, landing] = self.start[r]
+            self.steps[r] = 0
+            self.running[r] = 1
+            for a in range(9):
+                self.acc[r, a] = 0
+        for r, s in self.count:
+            self.count[r, s] = 0
+
+    @ti.kernel
+    def decide_all(self, thr: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64, disorder: ti.i32):
+        for r in range(self.R):
+            self.toppled_any[r] = 0
+        for r, s in self.h:
+            self.to_left[r, s] = 0
+            self.to_right[r, s] = 0
+            if self.running[r]:
+                now = self.start[r] + self.steps[r]
+                a = self.last_affected[r, s]
+                if a >= self.start[r] and now - a < memory:  # a candidate
+                    step_k = rng.step_key(self.grain_k[r], self.steps[r])
+                    to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
+                    self.to_left[r, s] = to_left
+                    self.to_right[r, s] = to_right
+                    if to_left + to_right > 0:
+                        ti.atomic_add(self.toppled_any[r], 1)
+                        ti.atomic_add(self.acc[r, A_DIFFUSION], d)
+                        ti.atomic_add(self.acc[r, A_SLOPE], to_left + to_right - 2 * d)
+
+    @ti.func
+    def received_from(self, r, u, s):
+        """Grains site u sends to site s this step (0 if u does not feed s)."""
+        got = 0
+        if u >= 0:
+            if self.down_left[u] == s:
+                got += self.to_left[r, u]
+            if self.down_right[u] == s:
+                got += self.to_right[r, u]
+        return got
+
+    @ti.kernel
+    def apply_all(self):
+        for r, s in self.h:
+            self.changed[r, s] = 0
+            if self.running[r] and self.toppled_any[r] > 0:
+                sent = self.to_left[r, s] + self.to_right[r, s]
+                got = self.received_from(r, self.up_a[s], s)
+                if self.up_b[s] != self.up_a[s]:
+                    got += self.received_from(r, self.up_b[s], s)
+                self.h[r, s] += got - sent
+                self.changed[r, s] = ti.i32(got != sent)
+                if sent > 0:
+                    self.count[r, s] += 1
+                    ti.atomic_add(self.acc[r, A_MASS], 1)
+                    ti.atomic_add(self.acc[r, A_MOVED], sent)
+                for side in ti.static(range(2)):
+                    x = self.down_left[s] if side == 0 else self.down_right[s]
+                    out = self.to_left[r, s] if side == 0 else self.to_right[r, s]
+                    if x == BOTTOM_SINK:
+                        ti.atomic_add(self.acc[r, A_OUT_BOTTOM], out)
+                    elif x == SIDE_SINK:
+                        ti.atomic_add(self.acc[r, A_OUT_SIDE], out)
+
+    @ti.func
+    def changed_at(self, r, x):
+        c = 0
+        if x >= 0:
+            c = self.changed[r, x]
+        return c
+
+    @ti.kernel
+    def affect_all(self):
+        for r, s in self.h:
+            if self.running[r] and self.toppled_any[r] > 0:
+                if self.changed[r, s] or self.changed_at(r, self.down_left[s]) or \
+                        self.changed_at(r, self.down_right[s]):
+                    self.last_affected[r, s] = self.start[r] + self.steps[r] + 1
+        for r in range(self.R):
+            if self.running[r]:
+                if self.toppled_any[r] > 0:
+                    self.steps[r] += 1
+                else:  # the first step in which no candidate topples ends the avalanche
+                    self.running[r] = 0
+                    self.clock[r] = self.start[r] + self.steps[r] + 1
+
+    @ti.kernel
+    def finish(self, g: ti.i32):
+        for r, i in self.row_count:
+            self.row_count[r, i] = 0
+        for r, s in self.count:
+            if self.count[r, s] > 0:
+                ti.atomic_add(self.acc[r, A_SIZE], 1)
+                ti.atomic_max(self.acc[r, A_LENGTH], self.row[s] + 1)
+                ti.atomic_add(self.row_count[r, self.row[s]], 1)
+        for r, i in self.row_count:
+            ti.atomic_max(self.acc[r, A_WIDTH], self.row_count[r, i])
+        for r in range(self.R):
+            size = self.acc[r, A_SIZE]
+            self.capture_if_largest(r, size)
+            self.finish_record(r, g, self.steps[r], size, self.acc[r, A_MASS], self.acc[r, A_MOVED],
+                               self.acc[r, A_OUT_BOTTOM], self.acc[r, A_OUT_SIDE],
+                               self.acc[r, A_LENGTH], self.acc[r, A_WIDTH],
+                               self.acc[r, A_DIFFUSION], self.acc[r, A_SLOPE])
+
+
+class DenseEngine(Engine):
+    """Same interface as `FastEngine`; one Python-level loop iteration per step."""
+
+    name = "dense"
+    workspace_class = DenseWorkspace
+
+    def _run_chunk(self, n: int, column: int) -> None:
+        for g in range(n):
+            self.begin_grain(column)
+            while self.step():
+                pass
+            self._ws.finish(g)
+
+    def begin_grain(self, column: int = -1) -> None:
+        """Drop the next grain (for step-by-step use, e.g. movies)."""
+        self._ws.drive(self.seed, column)
+
+    def step(self) -> bool:
+        """One synchronous step of every running replica; False once all have stopped."""
+        seed, thr, hc, sigma_c, memory, disorder, _ = self._kernel_args(-1)
+        ws = self._ws
+        ws.decide_all(thr, hc, sigma_c, memory, disorder)
+        ws.apply_all()
+        ws.affect_all()
+        return bool(np.any(ws.running.to_numpy()))

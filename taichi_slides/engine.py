@@ -1,0 +1,430 @@
+"""The fast engine: candidate lists, one kernel call per batch of grains.
+
+Each replica's avalanches run serially inside the kernel (the outermost,
+parallel loop runs over replicas).  A step visits only the candidate sites
+that could topple ("active" sites), which MODEL.md allows because it equals
+the dense sweep; `taichi_slides.dense` is that sweep, and the tests compare
+the two bit for bit.
+
+Why the active list is exact: a candidate that cannot topple (h < hc and both
+slopes < sigma_c) keeps that property until its own height or a downward
+neighbour's height changes, and such a change makes it affected, which puts
+it back on the list.  So active(t+1) = {s in active(t) or affected at t+1 :
+still a candidate and could topple}.
+"""
+
+import time
+
+import numpy as np
+import taichi as ti
+
+from . import rng, runtime
+from .config import ConfigError, ModelConfig
+from .lattice import BOTTOM_SINK, build_neighbours
+from .rules import DISORDER_GLOBAL, DISORDER_SITE, decide, is_unstable
+from .state import (INIT_KINDS, POOL, RECORD_FIELDS, T_AVALANCHES, T_DIFFUSION, T_GRAINS, T_MOVED,
+                    T_OUT_BOTTOM, T_OUT_SIDE, T_SLOPE, T_STEPS, T_TOPPLINGS, TOTAL_FIELDS,
+                    check_grains, check_heights, concat_records, random_heights, records_from_raw)
+
+# The CPU backend hands a range-for to its threads in chunks of about 512
+# iterations, so a loop over R replicas alone runs on one thread.  Padding the
+# replica loop to (R, 512), with only k == 0 working, spreads replicas over the
+# threads (checked by scripts/bench.py).  GPU threads need no padding.
+CPU_REPLICA_PAD = 512
+NO_STAMP = -1
+
+
+class SharedFields:
+    """Fields both engines own, with the same names and meanings."""
+
+    def allocate_shared(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
+        n = L * W
+        self.R, self.L, self.W, self.N, self.G = replicas, L, W, n, batch
+        self.capture, self.check = capture, check
+        self.pad = 1 if runtime.is_gpu() else CPU_REPLICA_PAD
+        self.down_left = ti.field(ti.i32, shape=n)    # site index, or a sink code (< 0)
+        self.down_right = ti.field(ti.i32, shape=n)
+        self.up_a = ti.field(ti.i32, shape=n)         # feeding site, or -1
+        self.up_b = ti.field(ti.i32, shape=n)
+        self.row = ti.field(ti.i32, shape=n)          # row index i of each site
+        self.h = ti.field(ti.i32, shape=(replicas, n))          # height h(i, j)
+        self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
+        self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected
+        self.clock = ti.field(ti.i64, shape=replicas)           # internal-time stamp, grows across avalanches
+        self.grain_index = ti.field(ti.i64, shape=replicas)     # grains driven so far: the RNG counter
+        self.totals = ti.field(ti.i64, shape=(replicas, len(TOTAL_FIELDS)))  # 64-bit running totals
+        self.rec = ti.field(ti.i64, shape=(replicas, batch, len(RECORD_FIELDS)))  # records of the batch
+        self.content = ti.field(ti.i64, shape=(replicas, batch if check else 1))  # grains on the lattice after each record
+        self.best_map = ti.field(ti.i32, shape=(replicas, n if capture else 1))  # counts of the largest avalanche
+        self.best_size = ti.field(ti.i64, shape=replicas)
+        self.best_grain = ti.field(ti.i64, shape=replicas)
+
+    def load_neighbours(self, config: ModelConfig) -> None:
+        nb = build_neighbours(config)
+        for name in ("down_left", "down_right", "up_a", "up_b", "row"):
+            getattr(self, name).from_numpy(getattr(nb, name))
+
+    @ti.func
+    def height(self, r, x):
+        """Height of site x, or 0 for a sink (x < 0)."""
+        v = 0
+        if x >= 0:
+            v = self.h[r, x]
+        return v
+
+    @ti.func
+    def site_unstable(self, r, s, hc, sigma_c):
+        return is_unstable(self.h[r, s], self.height(r, self.down_left[s]),
+                           self.height(r, self.down_right[s]), hc, sigma_c)
+
+    @ti.func
+    def decide_site(self, r, s, step_k, hc, sigma_c, thr, disorder):
+        dl = self.down_left[s]
+        dr = self.down_right[s]
+        return decide(self.h[r, s], self.height(r, dl), self.height(r, dr),
+                      ti.i32(dl < 0), ti.i32(dr < 0), ti.i32(dl == dr and dl >= 0),
+                      hc, sigma_c, thr, disorder, step_k, s)
+
+    @ti.func
+    def finish_record(self, r, g, duration, size, mass, moved, out_bottom, out_side, length, width,
+                      diffusion, slope):
+        self.rec[r, g, 0] = duration
+        self.rec[r, g, 1] = size
+        self.rec[r, g, 2] = mass
+        self.rec[r, g, 3] = moved
+        self.rec[r, g, 4] = out_bottom
+        self.rec[r, g, 5] = out_side
+        self.rec[r, g, 6] = length
+        self.rec[r, g, 7] = width
+        self.totals[r, T_GRAINS] += 1
+        self.totals[r, T_AVALANCHES] += ti.i64(size > 0)
+        self.totals[r, T_TOPPLINGS] += mass
+        self.totals[r, T_DIFFUSION] += diffusion
+        self.totals[r, T_SLOPE] += slope
+        self.totals[r, T_MOVED] += moved
+        self.totals[r, T_OUT_BOTTOM] += out_bottom
+        self.totals[r, T_OUT_SIDE] += out_side
+        self.totals[r, T_STEPS] += duration
+        if ti.static(self.check):
+            total = ti.i64(0)
+            for s in range(self.N):
+                total += self.h[r, s]
+            self.content[r, g] = total
+        self.grain_index[r] += 1
+
+    @ti.func
+    def capture_if_largest(self, r, size):
+        """Keep the toppling-count map of the largest avalanche since the last reset."""
+        if ti.static(self.capture):
+            if size > self.best_size[r]:
+                for s in range(self.N):
+                    self.best_map[r, s] = self.count[r, s]
+                self.best_size[r] = size
+                self.best_grain[r] = self.grain_index[r]
+
+    @ti.kernel
+    def reset_stamps(self):
+        for r, s in self.h:
+            self.count[r, s] = 0
+            self.last_affected[r, s] = NO_STAMP
+        for r in self.clock:
+            self.clock[r] = 0
+            self.best_size[r] = 0
+            self.best_grain[r] = -1
+        for r, s in self.best_map:
+            self.best_map[r, s] = 0
+
+
+@ti.data_oriented
+class FastWorkspace(SharedFields):
+    """Fields and kernels of the candidate-list engine (one compile per shape)."""
+
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
+        self.allocate_shared(replicas, L, W, batch, capture, check)
+        n = self.N
+        self.listed = ti.field(ti.i64, shape=(replicas, n))      # stamp: on the active list of that step
+        self.touch_mark = ti.field(ti.i64, shape=(replicas, n))  # stamp: in the touched list of that step
+        self.active = ti.field(ti.i32, shape=(replicas, 2, n))   # active sites, two buffers (now, next)
+        self.top_site = ti.field(ti.i32, shape=(replicas, n))    # topplers of this step ...
+        self.top_left = ti.field(ti.i32, shape=(replicas, n))    # ... grains each sends left
+        self.top_right = ti.field(ti.i32, shape=(replicas, n))   # ... and right
+        self.touched = ti.field(ti.i32, shape=(replicas, n))     # sites whose height may change this step
+        self.touched_old = ti.field(ti.i32, shape=(replicas, n))  # their heights at time t
+        self.toppled = ti.field(ti.i32, shape=(replicas, n))     # distinct sites toppled in this avalanche
+        self.n_toppled = ti.field(ti.i32, shape=replicas)
+        self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`
+
+    def reset(self) -> None:
+        self.reset_stamps()
+        self.listed.fill(NO_STAMP)
+        self.touch_mark.fill(NO_STAMP)
+        self.n_toppled.fill(0)
+        self.row_count.fill(0)
+
+    @ti.func
+    def touch(self, r, x, T, n):
+        if x >= 0 and self.touch_mark[r, x] != T:
+            self.touch_mark[r, x] = T
+            self.touched[r, n] = x
+            self.touched_old[r, n] = self.h[r, x]
+            n += 1
+        return n
+
+    @ti.func
+    def enlist(self, r, y, T1, nxt, n, hc, sigma_c):
+        """Put candidate y on the next active list if it could topple."""
+        if self.listed[r, y] != T1 and self.site_unstable(r, y, hc, sigma_c):
+            self.listed[r, y] = T1
+            self.active[r, nxt, n] = y
+            n += 1
+        return n
+
+    @ti.func
+    def affect(self, r, y, T1, nxt, n, hc, sigma_c):
+        if y >= 0:
+            self.last_affected[r, y] = T1
+            n = self.enlist(r, y, T1, nxt, n, hc, sigma_c)
+        return n
+
+    @ti.func
+    def avalanche(self, r, g, seed, thr, hc, sigma_c, memory, disorder, column):
+        for k in range(self.n_toppled[r]):  # clear the previous avalanche's map
+            self.count[r, self.toppled[r, k]] = 0
+        grain_k = rng.grain_key(seed, r, self.grain_index[r])
+        landing = column
+        if landing < 0:
+            landing = rng.drive_column(grain_k, self.W)
+        self.h[r, landing] += 1
+        T0 = self.clock[r] + 1
+        self.last_affected[r, landing] = T0
+        n_act = 0
+        n_act = self.enlist(r, landing, T0, 0, n_act, hc, sigma_c)
+        cur = 0
+        t = 0
+        size = 0
+        mass = ti.i64(0)
+        moved = ti.i64(0)
+        out_bottom = ti.i64(0)
+        out_side = ti.i64(0)
+        diffusion = ti.i64(0)
+        slope = ti.i64(0)
+        length = 0
+        while n_act > 0:
+            T = T0 + t
+            step_k = rng.step_key(grain_k, t)
+            # 1. every active candidate decides from the heights at time t
+            n_top = 0
+            n_touch = 0
+            for k in range(n_act):
+                s = self.active[r, cur, k]
+                to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
+                if to_left + to_right > 0:
+                    self.top_site[r, n_top] = s
+                    self.top_left[r, n_top] = to_left
+                    self.top_right[r, n_top] = to_right
+                    n_top += 1
+                    n_touch = self.touch(r, s, T, n_touch)
+                    n_touch = self.touch(r, self.down_left[s], T, n_touch)
+                    n_touch = self.touch(r, self.down_right[s], T, n_touch)
+                    diffusion += d
+                    slope += to_left + to_right - 2 * d
+            if n_top == 0:
+                break
+            # 2. all moves are applied at once
+            for k in range(n_top):
+                s = self.top_site[r, k]
+                to_left = self.top_left[r, k]
+                to_right = self.top_right[r, k]
+                self.h[r, s] -= to_left + to_right
+                for side in ti.static(range(2)):
+                    x = self.down_left[s] if side == 0 else self.down_right[s]
+                    sent = to_left if side == 0 else to_right
+                    if x >= 0:
+                        self.h[r, x] += sent
+                    elif x == BOTTOM_SINK:
+                        out_bottom += sent
+                    else:
+                        out_side += sent
+                c = self.count[r, s] + 1
+                self.count[r, s] = c
+                if c == 1:
+                    self.toppled[r, size] = s
+                    size += 1
+                    length = ti.max(length, self.row[s] + 1)
+                mass += 1
+                moved += to_left + to_right
+            # 3. sites whose height changed, and the sites they feed from, are affected
+            T1 = T + 1
+            nxt = 1 - cur
+            n_next = 0
+            for k in range(n_touch):
+                x = self.touched[r, k]
+                if self.h[r, x] != self.touched_old[r, k]:
+                    n_next = self.affect(r, x, T1, nxt, n_next, hc, sigma_c)
+                    n_next = self.affect(r, self.up_a[x], T1, nxt, n_next, hc, sigma_c)
+                    n_next = self.affect(r, self.up_b[x], T1, nxt, n_next, hc, sigma_c)
+            # 4. unaffected candidates stay active while their memory lasts
+            for k in range(n_act):
+                s = self.active[r, cur, k]
+                if T1 - self.last_affected[r, s] < memory:
+                    n_next = self.enlist(r, s, T1, nxt, n_next, hc, sigma_c)
+            cur = nxt
+            n_act = n_next
+            t += 1
+        self.clock[r] = T0 + t + 1
+        self.n_toppled[r] = size
+        width = 0
+        for k in range(size):
+            i = self.row[self.toppled[r, k]]
+            self.row_count[r, i] += 1
+            width = ti.max(width, self.row_count[r, i])
+        for k in range(size):
+            self.row_count[r, self.row[self.toppled[r, k]]] = 0
+        self.capture_if_largest(r, size)
+        self.finish_record(r, g, t, size, mass, moved, out_bottom, out_side, length, width,
+                           diffusion, slope)
+
+    @ti.kernel
+    def run_batch(self, n: ti.i32, seed: ti.u64, thr: ti.i64, hc: ti.i32, sigma_c: ti.i32,
+                  memory: ti.i64, disorder: ti.i32, column: ti.i32):
+        for r, pad in ti.ndrange(self.R, self.pad):
+            if pad == 0:
+                for g in range(n):
+                    self.avalanche(r, g, seed, thr, hc, sigma_c, memory, disorder, column)
+
+
+class Engine:
+    """Drive and relax grains on `replicas` independent lattices.
+
+    >>> eng = FastEngine(ModelConfig(L=64, mu0=0.7), replicas=2, seed=1)
+    >>> eng.initialize("random"); records = eng.run(10_000)
+    """
+
+    name = "fast"
+    workspace_class = FastWorkspace
+
+    def __init__(self, config: ModelConfig, replicas: int = 1, seed: int = 0, batch: int = 4096,
+                 capture_largest: bool = False, check_conservation: bool = False):
+        runtime.ensure_initialized()
+        if not isinstance(config, ModelConfig):
+            raise TypeError("config must be a ModelConfig")
+        if not (isinstance(replicas, int) and 1 <= replicas <= 1 << 20):
+            raise ConfigError(f"replicas must be in 1 .. {1 << 20}, got {replicas!r}")
+        if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2**64):
+            raise ConfigError(f"seed must be an integer in 0 .. 2**64-1, got {seed!r}")
+        if not (isinstance(batch, int) and 1 <= batch <= 1 << 20):
+            raise ConfigError(f"batch must be in 1 .. {1 << 20}, got {batch!r}")
+        self.config, self.replicas, self.seed, self.batch = config, replicas, int(seed), batch
+        self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
+                     bool(capture_largest), bool(check_conservation))
+        start = time.perf_counter()
+        self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
+            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation)))
+        self._ws.load_neighbours(config)
+        self._ws.reset()
+        self.setup_seconds = time.perf_counter() - start
+        start = time.perf_counter()
+        self._run_chunk(0, -1)  # compiles the kernels (once per workspace) and does nothing else
+        self.compile_seconds = time.perf_counter() - start
+        self._content_parts: list[np.ndarray] = []
+        self.set_state()
+
+    # --- lifetime -----------------------------------------------------------
+    def close(self) -> None:
+        if self._ws is not None:
+            POOL.release(self._key, self._ws)
+            self._ws = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- state --------------------------------------------------------------
+    def set_state(self, heights=None, grains=None, totals=None) -> None:
+        """Load heights (replicas, L, W) or (L, W); None means an empty lattice."""
+        cfg = self.config
+        h = np.zeros((self.replicas, cfg.L, cfg.W), np.int32) if heights is None \
+            else check_heights(heights, cfg, self.replicas)
+        self._ws.h.from_numpy(h.reshape(self.replicas, cfg.sites))
+        self._ws.grain_index.from_numpy(check_grains(grains, self.replicas))
+        t = np.zeros((self.replicas, len(TOTAL_FIELDS)), np.int64)
+        if totals is not None:
+            t = np.stack([np.asarray(totals[n], np.int64).reshape(self.replicas) for n in TOTAL_FIELDS], 1)
+        self._ws.totals.from_numpy(t)
+        self._ws.reset()
+
+    def initialize(self, kind: str = "empty") -> None:
+        if kind not in INIT_KINDS:
+            raise ConfigError(f"init must be one of {', '.join(INIT_KINDS)}, got {kind!r}")
+        self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
+
+    def heights(self) -> np.ndarray:
+        return self._ws.h.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+
+    def grains(self) -> np.ndarray:
+        return self._ws.grain_index.to_numpy()
+
+    def totals(self) -> dict[str, np.ndarray]:
+        t = self._ws.totals.to_numpy()
+        return {n: t[:, k].copy() for k, n in enumerate(TOTAL_FIELDS)}
+
+    def state(self) -> dict:
+        return {"heights": self.heights(), "grains": self.grains(), "totals": self.totals()}
+
+    def toppling_map(self) -> np.ndarray:
+        """Per-site topplings of each replica's most recent grain, (replicas, L, W)."""
+        return self._ws.count.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+
+    def largest_map(self):
+        """(maps, sizes, grain indices) of the largest avalanche since the last `reset_largest`."""
+        if not self._ws.capture:
+            raise RuntimeError("create the engine with capture_largest=True")
+        maps = self._ws.best_map.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+        return maps, self._ws.best_size.to_numpy(), self._ws.best_grain.to_numpy()
+
+    def reset_largest(self) -> None:
+        self._ws.best_size.fill(0)
+        self._ws.best_grain.fill(-1)
+
+    def take_content(self) -> np.ndarray:
+        """Grains on each lattice after every record since the last call (check_conservation)."""
+        parts, self._content_parts = self._content_parts, []
+        return np.concatenate(parts, axis=1) if parts else np.zeros((self.replicas, 0), np.int64)
+
+    # --- running ------------------------------------------------------------
+    def run(self, grains: int, column: int | None = None, progress=None) -> dict[str, np.ndarray]:
+        """Drive `grains` grains per replica; returns their records, (replicas, grains) each.
+
+        column: drop every grain on this column of row 0 (hand-worked tests)
+        instead of a random one.  progress: callable(n_done) after each batch.
+        """
+        if not (isinstance(grains, (int, np.integer)) and grains >= 0):
+            raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
+        if column is not None and not (0 <= column < self.config.W):
+            raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
+        parts = []
+        done = 0
+        while done < grains:
+            n = int(min(self.batch, grains - done))
+            self._run_chunk(n, -1 if column is None else int(column))
+            raw = self._ws.rec.to_numpy()[:, :n]
+            if self._ws.check:
+                self._content_parts.append(self._ws.content.to_numpy()[:, :n])
+            parts.append(records_from_raw(raw))
+            done += n
+            if progress is not None:
+                progress(n)
+        return concat_records(parts, self.replicas)
+
+    def _kernel_args(self, column: int):
+        c = self.config
+        disorder = DISORDER_GLOBAL if c.disorder == "global" else DISORDER_SITE
+        return (self.seed, c.mu0_threshold, c.hc, c.sigma_c, c.memory_steps, disorder, column)
+
+    def _run_chunk(self, n: int, column: int) -> None:
+        self._ws.run_batch(n, *self._kernel_args(column))
+
+
+FastEngine = Engine

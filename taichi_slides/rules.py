@@ -1,0 +1,67 @@
+"""The toppling rule of one site for one synchronous step (MODEL.md, "One step").
+
+Both engines call `decide`; it reads heights at time t only and returns how
+many grains the site sends to its left and right downward neighbours.  This
+is the only place where the physics of a toppling lives.
+"""
+import taichi as ti
+
+from . import rng
+
+DISORDER_SITE = 0
+DISORDER_GLOBAL = 1
+
+
+@ti.func
+def is_unstable(h: ti.i32, h_left: ti.i32, h_right: ti.i32, hc: ti.i32, sigma_c: ti.i32) -> ti.i32:
+    """Could the site topple this step?  (h >= hc, or a slope >= sigma_c.)"""
+    return ti.i32((h >= hc) or (h - h_left >= sigma_c) or (h - h_right >= sigma_c))
+
+
+@ti.func
+def decide(h: ti.i32, h_left: ti.i32, h_right: ti.i32,
+           left_is_sink: ti.i32, right_is_sink: ti.i32, same_site: ti.i32,
+           hc: ti.i32, sigma_c: ti.i32, mu0_threshold: ti.i64, disorder: ti.i32,
+           step_k: ti.u64, site: ti.i32):
+    """Grains (to_left, to_right, d) sent by a candidate site.
+
+    Sink neighbours are passed as height 0 with `*_is_sink = 1`; `same_site`
+    is 1 when both downward neighbours are one site (periodic W = 1).
+    """
+    # Rule (i), stochastic diffusion: one grain to each downward neighbour.
+    d = 0
+    if h >= hc:
+        draw_site = ti.u64(site)
+        if disorder == DISORDER_GLOBAL:
+            draw_site = ti.u64(rng.GLOBAL_SITE)
+        u_bits = ti.i64(rng.site_draw(step_k, draw_site, 0) >> ti.u64(32))
+        if u_bits < mu0_threshold:  # u < mu0 with u = u_bits / 2**32
+            d = 1
+    # Rule (ii), deterministic slope, on the local view after rule (i).
+    own = h - 2 * d
+    left = 0 if left_is_sink else h_left + d
+    right = 0 if right_is_sink else h_right + d
+    if same_site:  # one physical neighbour receives both shares
+        left = h_left + 2 * d
+        right = left
+    to_left = d
+    to_right = d
+    draw = 0
+    while (own - left >= sigma_c) or (own - right >= sigma_c):
+        go_left = own - left > own - right
+        if own - left == own - right:  # tie: a fair coin from the site's own stream
+            draw += 1
+            go_left = (rng.site_draw(step_k, ti.u64(site), draw) >> ti.u64(63)) == ti.u64(0)
+        own -= 1
+        if go_left:
+            to_left += 1
+            if not left_is_sink:
+                left += 1
+        else:
+            to_right += 1
+            if not right_is_sink:
+                right += 1
+        if same_site:
+            left = h_left + to_left + to_right
+            right = left
+    return to_left, to_right, d

@@ -1,0 +1,68 @@
+"""The one place that calls `ti.init`.
+
+`ti.init` resets every field, so it is called from the command line entry
+point, from scripts and from one pytest fixture, never at import time.  The
+requested arch is passed explicitly; if Taichi starts on another arch (it
+falls back to the CPU when no GPU is found) we refuse instead of running
+silently on the wrong device.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import taichi as ti
+
+ARCHES = {"cpu": ti.cpu, "gpu": ti.cuda, "cuda": ti.cuda, "vulkan": ti.vulkan}
+
+
+class RuntimeSetupError(RuntimeError):
+    """Taichi could not start as asked."""
+
+
+_state = {"arch": None, "threads": None, "generation": 0, "init_seconds": 0.0}
+
+
+def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> None:
+    """Start (or restart) Taichi on `arch` with at most `threads` CPU threads."""
+    if arch not in ARCHES:
+        raise RuntimeSetupError(f"arch must be one of {', '.join(ARCHES)}, got {arch!r}")
+    if threads is not None and threads < 1:
+        raise RuntimeSetupError(f"threads must be >= 1, got {threads}")
+    if "TI_ARCH" in os.environ:
+        # TI_ARCH silently overrides the arch argument; refuse the ambiguity.
+        raise RuntimeSetupError("unset TI_ARCH: taichi_slides chooses the arch with --arch")
+    kwargs = {"arch": ARCHES[arch], "debug": debug, "log_level": ti.WARN,
+              "default_ip": ti.i32, "default_fp": ti.f64, "random_seed": 0}
+    if threads is not None:
+        kwargs["cpu_max_num_threads"] = int(threads)
+    start = time.perf_counter()
+    ti.init(**kwargs)
+    got = ti.lang.impl.current_cfg().arch
+    if got != ARCHES[arch]:
+        ti.reset()
+        raise RuntimeSetupError(f"arch {arch!r} is not available on this machine (Taichi offered {got.name})")
+    _state.update(arch=arch, threads=threads, init_seconds=time.perf_counter() - start)
+    _state["generation"] += 1
+
+
+def ensure_initialized() -> None:
+    if _state["arch"] is None:
+        raise RuntimeSetupError("call taichi_slides.runtime.init(arch=...) before creating an engine")
+
+
+def generation() -> int:
+    """Bumped by every `init`; caches of compiled workspaces key on it."""
+    return _state["generation"]
+
+
+def current_arch() -> str | None:
+    return _state["arch"]
+
+
+def current_threads() -> int | None:
+    return _state["threads"]
+
+
+def is_gpu() -> bool:
+    return _state["arch"] not in (None, "cpu")

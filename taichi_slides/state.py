@@ -1,0 +1,108 @@
+"""What both engines share: record layout, totals, initial states, the workspace pool.
+
+Shapes and dtypes
+-----------------
+records : dict name -> ndarray (replicas, grains); dtypes in RECORD_DTYPES
+heights : ndarray (replicas, L, W) int32
+grains  : ndarray (replicas,) int64, grains driven so far (the RNG counter)
+totals  : dict name -> ndarray (replicas,) int64, cumulative since the start
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import rng, runtime
+from .config import ConfigError, ModelConfig
+from .lattice import slopes_stable
+
+RECORD_FIELDS = ("duration", "size", "mass", "grains_moved",
+                 "outflow_bottom", "outflow_side", "length", "width")
+RECORD_DTYPES = {"duration": np.int32, "size": np.int32, "mass": np.int64,
+                 "grains_moved": np.int64, "outflow_bottom": np.int64,
+                 "outflow_side": np.int64, "length": np.int32, "width": np.int32}
+TOTAL_FIELDS = ("grains", "avalanches", "topplings", "diffusion_topplings", "slope_grains",
+                "grains_moved", "outflow_bottom", "outflow_side", "steps")
+T_GRAINS, T_AVALANCHES, T_TOPPLINGS, T_DIFFUSION, T_SLOPE, T_MOVED, T_OUT_BOTTOM, T_OUT_SIDE, T_STEPS = range(9)
+INIT_KINDS = ("empty", "random")
+_RANDOM_INIT_TAG = 0x5EED1A7714A1
+
+
+def records_from_raw(raw: np.ndarray) -> dict[str, np.ndarray]:
+    """Split the kernels' (replicas, grains, 8) int64 buffer into named arrays."""
+    return {name: raw[:, :, k].astype(RECORD_DTYPES[name]) for k, name in enumerate(RECORD_FIELDS)}
+
+
+def concat_records(parts: list[dict[str, np.ndarray]], replicas: int) -> dict[str, np.ndarray]:
+    if not parts:
+        return {n: np.zeros((replicas, 0), RECORD_DTYPES[n]) for n in RECORD_FIELDS}
+    return {n: np.concatenate([p[n] for p in parts], axis=1) for n in RECORD_FIELDS}
+
+
+def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
+    """Heights i.i.d. uniform in {0 .. m-1}, m = min(hc, sigma_c), from the counter-based hash.
+
+    m = hc is MODEL.md's random start.  When hc > sigma_c that start would hold
+    slopes >= sigma_c that no rule relaxes until something lands nearby, so the
+    range is capped at sigma_c (documented in README, "Initial states").
+    """
+    m = min(config.hc, config.sigma_c)
+    key = rng.finalize_py(seed ^ _RANDOM_INIT_TAG)
+    idx = np.arange(replicas * config.sites, dtype=np.uint64)
+    bits = rng.finalize_np(rng.finalize_np(idx + np.uint64(key)) ^ np.uint64(key))
+    draws = ((bits >> np.uint64(32)) * np.uint64(m)) >> np.uint64(32)
+    return draws.astype(np.int32).reshape(replicas, config.L, config.W)
+
+
+def check_heights(heights: np.ndarray, config: ModelConfig, replicas: int) -> np.ndarray:
+    """Validate a given initial state; returns it shaped (replicas, L, W) int32."""
+    h = np.asarray(heights)
+    if h.shape == (config.L, config.W):
+        h = np.broadcast_to(h, (replicas, config.L, config.W))
+    if h.shape != (replicas, config.L, config.W):
+        raise ConfigError(f"heights must be shaped ({replicas}, {config.L}, {config.W}) or "
+                          f"({config.L}, {config.W}), got {h.shape}")
+    if not np.issubdtype(h.dtype, np.integer):
+        raise ConfigError(f"heights must be integers, got dtype {h.dtype}")
+    if h.size and h.min() < 0:
+        raise ConfigError("heights must be >= 0")
+    if h.size and h.max() >= 2**30:
+        raise ConfigError("heights must be < 2**30")
+    if not slopes_stable(h, config):
+        raise ConfigError(f"heights must have every slope < sigma_c = {config.sigma_c} "
+                          "(MODEL.md: each avalanche starts from a slope-stable pile)")
+    return np.ascontiguousarray(h, dtype=np.int32)
+
+
+def check_grains(grains, replicas: int) -> np.ndarray:
+    g = np.zeros(replicas, np.int64) if grains is None else np.asarray(grains, dtype=np.int64).reshape(-1)
+    if g.shape != (replicas,) or (g.size and g.min() < 0):
+        raise ConfigError(f"grains must be {replicas} counts >= 0")
+    return g
+
+
+class WorkspacePool:
+    """Reuses compiled workspaces of the same shape, one engine at a time.
+
+    Kernels of a `@ti.data_oriented` object compile once per object; handing a
+    released workspace to the next engine of the same shape skips that compile
+    (tests and sweeps create many engines).  A workspace is never shared by
+    two live engines.
+    """
+
+    def __init__(self):
+        self._free: dict[tuple, list] = {}
+        self._generation = -1
+
+    def acquire(self, key: tuple, factory):
+        if self._generation != runtime.generation():  # ti.init dropped every field
+            self._free.clear()
+            self._generation = runtime.generation()
+        free = self._free.get(key)
+        return free.pop() if free else factory()
+
+    def release(self, key: tuple, workspace) -> None:
+        if self._generation == runtime.generation():
+            self._free.setdefault(key, []).append(workspace)
+
+
+POOL = WorkspacePool()
