@@ -142,7 +142,6 @@ class FastWorkspace(SharedFields):
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
         self.allocate_shared(replicas, L, W, batch, capture, check)
         n = self.N
-        self.listed = ti.field(ti.i64, shape=(replicas, n))      # stamp: on the active list of that step
         self.touch_mark = ti.field(ti.i64, shape=(replicas, n))  # stamp: in the touched list of that step
         self.active = ti.field(ti.i32, shape=(replicas, 2, n))   # active sites, two buffers (now, next)
         self.top_site = ti.field(ti.i32, shape=(replicas, n))    # topplers of this step ...
@@ -156,34 +155,32 @@ class FastWorkspace(SharedFields):
 
     def reset(self) -> None:
         self.reset_stamps()
-        self.listed.fill(NO_STAMP)
         self.touch_mark.fill(NO_STAMP)
         self.n_toppled.fill(0)
         self.row_count.fill(0)
 
     @ti.func
     def touch(self, r, x, T, n):
-        if x >= 0 and self.touch_mark[r, x] != T:
-            self.touch_mark[r, x] = T
+        """Remember x's height at time t, once per step (branch-free append)."""
+        if x >= 0:
             self.touched[r, n] = x
             self.touched_old[r, n] = self.h[r, x]
-            n += 1
+            n += ti.i32(self.touch_mark[r, x] != T)
+            self.touch_mark[r, x] = T
         return n
 
     @ti.func
-    def enlist(self, r, y, T1, nxt, n, hc, sigma_c):
-        """Put candidate y on the next active list if it could topple."""
-        if self.listed[r, y] != T1 and self.site_unstable(r, y, hc, sigma_c):
-            self.listed[r, y] = T1
-            self.active[r, nxt, n] = y
-            n += 1
-        return n
+    def push_if_unstable(self, r, y, nxt, n, hc, sigma_c):
+        self.active[r, nxt, n] = y
+        return n + self.site_unstable(r, y, hc, sigma_c)
 
     @ti.func
     def affect(self, r, y, T1, nxt, n, hc, sigma_c):
+        """Mark y affected at T1 and list it if it could topple (once per site and step)."""
         if y >= 0:
-            self.last_affected[r, y] = T1
-            n = self.enlist(r, y, T1, nxt, n, hc, sigma_c)
+            if self.last_affected[r, y] != T1:
+                self.last_affected[r, y] = T1
+                n = self.push_if_unstable(r, y, nxt, n, hc, sigma_c)
         return n
 
     @ti.func
@@ -198,7 +195,7 @@ class FastWorkspace(SharedFields):
         T0 = self.clock[r] + 1
         self.last_affected[r, landing] = T0
         n_act = 0
-        n_act = self.enlist(r, landing, T0, 0, n_act, hc, sigma_c)
+        n_act = self.push_if_unstable(r, landing, 0, n_act, hc, sigma_c)
         cur = 0
         t = 0
         size = 0
@@ -213,23 +210,25 @@ class FastWorkspace(SharedFields):
             T = T0 + t
             step_k = rng.step_key(grain_k, t)
             # 1. every active candidate decides from the heights at time t
+            #    (appends are branch-free: the outcome of a draw is unpredictable)
             n_top = 0
-            n_touch = 0
             for k in range(n_act):
                 s = self.active[r, cur, k]
                 to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
-                if to_left + to_right > 0:
-                    self.top_site[r, n_top] = s
-                    self.top_left[r, n_top] = to_left
-                    self.top_right[r, n_top] = to_right
-                    n_top += 1
-                    n_touch = self.touch(r, s, T, n_touch)
-                    n_touch = self.touch(r, self.down_left[s], T, n_touch)
-                    n_touch = self.touch(r, self.down_right[s], T, n_touch)
-                    diffusion += d
-                    slope += to_left + to_right - 2 * d
+                self.top_site[r, n_top] = s
+                self.top_left[r, n_top] = to_left
+                self.top_right[r, n_top] = to_right
+                n_top += ti.i32(to_left + to_right > 0)
+                diffusion += d
+                slope += to_left + to_right - 2 * d
             if n_top == 0:
                 break
+            n_touch = 0
+            for k in range(n_top):
+                s = self.top_site[r, k]
+                n_touch = self.touch(r, s, T, n_touch)
+                n_touch = self.touch(r, self.down_left[s], T, n_touch)
+                n_touch = self.touch(r, self.down_right[s], T, n_touch)
             # 2. all moves are applied at once
             for k in range(n_top):
                 s = self.top_site[r, k]
@@ -263,11 +262,14 @@ class FastWorkspace(SharedFields):
                     n_next = self.affect(r, x, T1, nxt, n_next, hc, sigma_c)
                     n_next = self.affect(r, self.up_a[x], T1, nxt, n_next, hc, sigma_c)
                     n_next = self.affect(r, self.up_b[x], T1, nxt, n_next, hc, sigma_c)
-            # 4. unaffected candidates stay active while their memory lasts
+            # 4. unaffected active sites stay active while their memory lasts; their
+            #    heights and downward neighbours did not change, so they still could topple
             for k in range(n_act):
                 s = self.active[r, cur, k]
-                if T1 - self.last_affected[r, s] < memory:
-                    n_next = self.enlist(r, s, T1, nxt, n_next, hc, sigma_c)
+                a = self.last_affected[r, s]
+                if a != T1 and T1 - a < memory:
+                    self.active[r, nxt, n_next] = s
+                    n_next += 1
             cur = nxt
             n_act = n_next
             t += 1

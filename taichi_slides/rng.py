@@ -18,6 +18,7 @@ _M2 = 0x94D049BB133111EB
 _GOLDEN = 0x9E3779B97F4A7C15
 DRIVE_TAG = 0xD1B54A32D192ED03     # key of the driving column draw of a grain
 GLOBAL_SITE = 0xFFFFFFFF           # site key of the shared draw of `disorder = global`
+_DRAW_MUL = 0xD6E8FEB86659FD93     # odd constant separating the draw index from the site
 _MASK = (1 << 64) - 1
 
 
@@ -46,8 +47,12 @@ def step_key(grain_k: ti.u64, step: ti.i64) -> ti.u64:
 
 @ti.func
 def site_draw(step_k: ti.u64, site: ti.u64, draw: ti.i32) -> ti.u64:
-    """64 random bits for draw number `draw` of `site` in one step."""
-    return combine(step_k, (site << ti.u64(32)) | ti.u64(draw))
+    """64 random bits for draw number `draw` of `site` in one step.
+
+    One finaliser round (the hot path): step_k is already a full hash, and
+    distinct (site, draw) give distinct finaliser inputs.
+    """
+    return finalize(step_k + site * ti.u64(_GOLDEN) + ti.u64(draw) * ti.u64(_DRAW_MUL))
 
 
 @ti.func
@@ -79,7 +84,7 @@ def step_key_py(grain_k: int, step: int) -> int:
 
 
 def site_draw_py(step_k: int, site: int, draw: int) -> int:
-    return combine_py(step_k, ((site << 32) | draw) & _MASK)
+    return finalize_py(step_k + site * _GOLDEN + draw * _DRAW_MUL)
 
 
 def drive_column_py(grain_k: int, width: int) -> int:

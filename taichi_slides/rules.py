@@ -29,14 +29,12 @@ def decide(h: ti.i32, h_left: ti.i32, h_right: ti.i32,
     is 1 when both downward neighbours are one site (periodic W = 1).
     """
     # Rule (i), stochastic diffusion: one grain to each downward neighbour.
-    d = 0
-    if h >= hc:
-        draw_site = ti.u64(site)
-        if disorder == DISORDER_GLOBAL:
-            draw_site = ti.u64(rng.GLOBAL_SITE)
-        u_bits = ti.i64(rng.site_draw(step_k, draw_site, 0) >> ti.u64(32))
-        if u_bits < mu0_threshold:  # u < mu0 with u = u_bits / 2**32
-            d = 1
+    draw_site = ti.u64(site)
+    if disorder == DISORDER_GLOBAL:
+        draw_site = ti.u64(rng.GLOBAL_SITE)
+    u_bits = ti.i64(rng.site_draw(step_k, draw_site, 0) >> ti.u64(32))
+    # u < mu0 with u = u_bits / 2**32; sites with h < hc draw nothing (the value is unused)
+    d = ti.i32(h >= hc) * ti.i32(u_bits < mu0_threshold)
     # Rule (ii), deterministic slope, on the local view after rule (i).
     own = h - 2 * d
     left = 0 if left_is_sink else h_left + d
