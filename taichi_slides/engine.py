@@ -143,12 +143,13 @@ class FastWorkspace(SharedFields):
         self.allocate_shared(replicas, L, W, batch, capture, check)
         n = self.N
         self.touch_mark = ti.field(ti.i64, shape=(replicas, n))  # stamp: in the touched list of that step
-        self.active = ti.field(ti.i32, shape=(replicas, 2, n))   # active sites, two buffers (now, next)
-        self.top_site = ti.field(ti.i32, shape=(replicas, n))    # topplers of this step ...
-        self.top_left = ti.field(ti.i32, shape=(replicas, n))    # ... grains each sends left
-        self.top_right = ti.field(ti.i32, shape=(replicas, n))   # ... and right
-        self.touched = ti.field(ti.i32, shape=(replicas, n))     # sites whose height may change this step
-        self.touched_old = ti.field(ti.i32, shape=(replicas, n))  # their heights at time t
+        # Lists get one slack slot: branch-free appends write one past the last entry.
+        self.active = ti.field(ti.i32, shape=(replicas, 2, n + 1))   # active sites, two buffers (now, next)
+        self.top_site = ti.field(ti.i32, shape=(replicas, n + 1))    # topplers of this step ...
+        self.top_left = ti.field(ti.i32, shape=(replicas, n + 1))    # ... grains each sends left
+        self.top_right = ti.field(ti.i32, shape=(replicas, n + 1))   # ... and right
+        self.touched = ti.field(ti.i32, shape=(replicas, n + 1))     # sites whose height may change this step
+        self.touched_old = ti.field(ti.i32, shape=(replicas, n + 1))  # their heights at time t
         self.toppled = ti.field(ti.i32, shape=(replicas, n))     # distinct sites toppled in this avalanche
         self.n_toppled = ti.field(ti.i32, shape=replicas)
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`

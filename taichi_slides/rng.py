@@ -57,9 +57,13 @@ def site_draw(step_k: ti.u64, site: ti.u64, draw: ti.i32) -> ti.u64:
 
 @ti.func
 def drive_column(grain_k: ti.u64, width: ti.i32) -> ti.i32:
-    """Uniform column in 0 .. width-1 (multiply-shift; bias below width / 2**32)."""
-    top = combine(grain_k, ti.u64(DRIVE_TAG)) >> ti.u64(32)
-    return ti.i32((top * ti.u64(width)) >> ti.u64(32))
+    """Uniform column in 0 .. width-1 (multiply-shift; bias below width / 2**32).
+
+    Uses the low 32 bits: with the high bits, a compile-time width of 1 let
+    Taichi 1.7.4 fold `(h >> 32) * 1 >> 32` into an invalid 64-bit shift.
+    """
+    low = combine(grain_k, ti.u64(DRIVE_TAG)) & ti.u64(0xFFFFFFFF)
+    return ti.i32((low * ti.u64(width)) >> ti.u64(32))
 
 
 # --- NumPy twins (tests, and documentation of the exact stream) -------------
@@ -88,8 +92,8 @@ def site_draw_py(step_k: int, site: int, draw: int) -> int:
 
 
 def drive_column_py(grain_k: int, width: int) -> int:
-    top = combine_py(grain_k, DRIVE_TAG) >> 32
-    return (top * width) >> 32
+    low = combine_py(grain_k, DRIVE_TAG) & 0xFFFFFFFF
+    return (low * width) >> 32
 
 
 def uniform_bits_py(draw: int) -> int:

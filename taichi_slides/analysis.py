@@ -1,0 +1,86 @@
+"""Statistics of records: distributions, exponent fits with error bars.
+
+Pure functions of NumPy arrays; nothing here plots or writes files.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize
+
+
+@dataclass(frozen=True)
+class PowerLawFit:
+    """tau of P(x) ~ x^-tau on xmin <= x <= xmax (so P(X >= x) ~ x^(1 - tau) there)."""
+
+    tau: float
+    error: float      # one standard error, from the Fisher information of the likelihood
+    xmin: int
+    xmax: int
+    n: int            # events inside the window
+
+    def __str__(self) -> str:
+        return f"tau = {self.tau:.4f} +- {self.error:.4f} on [{self.xmin}, {self.xmax}] (n = {self.n})"
+
+
+def cumulative(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct values x and P(X >= x) (the paper's 'integrated' distributions)."""
+    v = np.sort(np.asarray(values).ravel())
+    x, first = np.unique(v, return_index=True)
+    return x, 1.0 - first / v.size
+
+
+def fit_power_law(values: np.ndarray, xmin: int, xmax: int) -> PowerLawFit:
+    """Maximum-likelihood tau of a discrete power law truncated to [xmin, xmax].
+
+    Truncation at xmax keeps the finite-size cutoff out of the fit; the error is
+    1 / sqrt(n * Var_tau[log x]), the inverse Fisher information.
+    """
+    v = np.asarray(values).ravel()
+    v = v[(v >= xmin) & (v <= xmax)].astype(np.float64)
+    if xmin < 1 or xmax <= xmin:
+        raise ValueError(f"need 1 <= xmin < xmax, got xmin={xmin}, xmax={xmax}")
+    if v.size < 10:
+        raise ValueError(f"only {v.size} events in [{xmin}, {xmax}]; need at least 10")
+    support = np.arange(xmin, xmax + 1, dtype=np.float64)
+    log_support = np.log(support)
+    mean_log = np.log(v).mean()
+
+    def negative_log_likelihood(tau: float) -> float:
+        log_z = np.logaddexp.reduce(-tau * log_support)
+        return tau * mean_log + log_z
+
+    best = optimize.minimize_scalar(negative_log_likelihood, bounds=(0.0, 6.0), method="bounded",
+                                    options={"xatol": 1e-7})
+    tau = float(best.x)
+    w = np.exp(-tau * log_support - np.logaddexp.reduce(-tau * log_support))
+    var_log = float((w * log_support**2).sum() - (w * log_support).sum() ** 2)
+    return PowerLawFit(tau, 1.0 / np.sqrt(v.size * var_log), int(xmin), int(xmax), int(v.size))
+
+
+def conditional_mean(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distinct x, <y | x> and the count of each x (e.g. <size | length>)."""
+    x = np.asarray(x).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    keys, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return keys, np.bincount(inverse, weights=y) / counts, counts
+
+
+def fit_scaling(x: np.ndarray, y: np.ndarray, xmin: float, xmax: float,
+                weights: np.ndarray | None = None) -> tuple[float, float]:
+    """Slope (and its standard error) of log y against log x on [xmin, xmax]."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    keep = (x >= xmin) & (x <= xmax) & (y > 0)
+    if keep.sum() < 3:
+        raise ValueError("need at least 3 points to fit a scaling law")
+    lx, ly = np.log(x[keep]), np.log(y[keep])
+    w = None if weights is None else np.sqrt(np.asarray(weights, np.float64)[keep])
+    coef, cov = np.polyfit(lx, ly, 1, w=w, cov="unscaled" if w is not None else True)
+    return float(coef[0]), float(np.sqrt(cov[0, 0]))
+
+
+def avalanches(records: dict[str, np.ndarray]) -> np.ndarray:
+    """Mask of the records that are avalanches (size > 0)."""
+    return np.asarray(records["size"]) > 0

@@ -1,0 +1,135 @@
+"""A third, pure-Python implementation of MODEL.md for tiny lattices.
+
+Written from MODEL.md alone, with dictionaries and no shared code besides the
+RNG twins (so that the random numbers agree): it checks the Taichi rule and
+both Taichi engines, not just one against the other.
+"""
+from taichi_slides import rng
+
+BOTTOM, SIDE = "bottom", "side"
+
+
+class Oracle:
+    def __init__(self, config, seed, heights, replica=0, grains=0):
+        self.c, self.seed, self.replica, self.grains = config, seed, replica, grains
+        self.h = {(i, j): int(heights[i][j]) for i in range(config.L) for j in range(config.W)}
+        self.thr = config.mu0_threshold
+
+    def down(self, i, j):
+        """Left and right downward neighbours: a site (i, j) or a sink name."""
+        cols = (j - 1, j) if i % 2 == 0 else (j, j + 1)
+        out = []
+        for jj in cols:
+            if i == self.c.L - 1:
+                out.append(BOTTOM)
+            elif self.c.boundary == "periodic":
+                out.append((i + 1, jj % self.c.W))
+            elif 0 <= jj < self.c.W:
+                out.append((i + 1, jj))
+            else:
+                out.append(SIDE)
+        return out
+
+    def height(self, x):
+        return 0 if x in (BOTTOM, SIDE) else self.h[x]
+
+    def site_index(self, x):
+        return x[0] * self.c.W + x[1]
+
+    def decide(self, x, step_k):
+        """(to_left, to_right, d) from the heights at time t."""
+        c = self.c
+        left, right = self.down(*x)
+        h = self.h[x]
+        d = 0
+        if h >= c.hc:
+            site = rng.GLOBAL_SITE if c.disorder == "global" else self.site_index(x)
+            u = rng.site_draw_py(step_k, site, 0) >> 32
+            d = 1 if u < self.thr else 0
+        own = h - 2 * d
+        local = {}
+        for nb in (left, right):
+            if nb not in (BOTTOM, SIDE):
+                local[nb] = self.h[nb]
+        for nb in local:  # the same site twice (periodic W = 1) gets both shares
+            local[nb] += d * [left, right].count(nb)
+        sent = {"left": d, "right": d}
+        draw = 0
+
+        def view(nb):
+            return 0 if nb in (BOTTOM, SIDE) else local[nb]
+        while own - view(left) >= c.sigma_c or own - view(right) >= c.sigma_c:
+            sl, sr = own - view(left), own - view(right)
+            if sl == sr:
+                draw += 1
+                go = "left" if (rng.site_draw_py(step_k, self.site_index(x), draw) >> 63) == 0 else "right"
+            else:
+                go = "left" if sl > sr else "right"
+            own -= 1
+            sent[go] += 1
+            nb = left if go == "left" else right
+            if nb not in (BOTTOM, SIDE):
+                local[nb] += 1
+        return sent["left"], sent["right"], d
+
+    def drop(self, column=None):
+        """Drive one grain and relax it; returns the record dict."""
+        c = self.c
+        gk = rng.grain_key_py(self.seed, self.replica, self.grains)
+        j = rng.drive_column_py(gk, c.W) if column is None else column
+        self.h[(0, j)] += 1
+        last_affected = {(0, j): 0}
+        counts = {}
+        rec = dict(duration=0, size=0, mass=0, grains_moved=0, outflow_bottom=0, outflow_side=0,
+                   length=0, width=0)
+        memory = c.memory_steps
+        t = 0
+        self.trace = []     # per step: {site: (to_left, to_right, d)}
+        self.affected = [{(0, j)}]  # per step t: the sites affected at t
+        self.supercritical = []     # per step: candidates with h >= hc
+        while True:
+            step_k = rng.step_key_py(gk, t)
+            candidates = [x for x, a in last_affected.items() if t - a < memory]
+            moves = {}
+            self.supercritical.append({x for x in candidates if self.h[x] >= c.hc})
+            for x in candidates:
+                m = self.decide(x, step_k)
+                if m[0] + m[1] > 0:
+                    moves[x] = m
+            self.trace.append(moves)
+            if not moves:
+                break
+            before = dict(self.h)
+            for x, (tl, tr, _) in moves.items():
+                self.h[x] -= tl + tr
+                for nb, n in zip(self.down(*x), (tl, tr)):
+                    if nb == BOTTOM:
+                        rec["outflow_bottom"] += n
+                    elif nb == SIDE:
+                        rec["outflow_side"] += n
+                    else:
+                        self.h[nb] += n
+                counts[x] = counts.get(x, 0) + 1
+                rec["mass"] += 1
+                rec["grains_moved"] += tl + tr
+            changed = {x for x in self.h if self.h[x] != before[x]}
+            self.affected.append(set())
+            for x in self.h:
+                if x in changed or any(nb in changed for nb in self.down(*x)):
+                    last_affected[x] = t + 1
+                    self.affected[-1].add(x)
+            t += 1
+        rec["duration"] = t
+        rec["size"] = len(counts)
+        if counts:
+            rec["length"] = 1 + max(i for i, _ in counts)
+            rows = {}
+            for i, _ in counts:
+                rows[i] = rows.get(i, 0) + 1
+            rec["width"] = max(rows.values())
+        self.counts = counts
+        self.grains += 1
+        return rec
+
+    def heights(self):
+        return [[self.h[(i, j)] for j in range(self.c.W)] for i in range(self.c.L)]

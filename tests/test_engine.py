@@ -1,0 +1,296 @@
+"""The engines against hand-worked avalanches, the pure-Python oracle and each other."""
+import itertools
+
+import numpy as np
+import pytest
+
+from taichi_slides import ModelConfig, runtime
+from taichi_slides.dense import DenseEngine
+from taichi_slides.engine import FastEngine
+from taichi_slides.state import RECORD_FIELDS, random_heights
+
+from .conftest import THREADS
+from .oracle import Oracle
+
+ENGINES = [FastEngine, DenseEngine]
+
+
+def as_lists(records, replica=0):
+    return [{k: int(records[k][replica, g]) for k in RECORD_FIELDS} for g in range(records["size"].shape[1])]
+
+
+def run_oracle(cfg, seed, heights, grains, column=None):
+    o = Oracle(cfg, seed, heights)
+    recs = [o.drop(column) for _ in range(grains)]
+    return recs, np.array(o.heights())
+
+
+# --- hand-worked avalanches ---------------------------------------------------
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_single_diffusion_toppling(engine):
+    # L = 3, W = 3, open, mu0 = 1.  (0,1) holds 1; a grain lands there: h = 2 topples once,
+    # one grain each to (1,0) and (1,1) (row 0 is even: columns j-1 and j), which stay at 1.
+    cfg = ModelConfig(L=3, W=3, mu0=1.0)
+    h = np.zeros((3, 3), int)
+    h[0, 1] = 1
+    with engine(cfg, seed=1) as eng:
+        eng.set_state(h)
+        rec = as_lists(eng.run(1, column=1))[0]
+        assert rec == dict(duration=1, size=1, mass=1, grains_moved=2, outflow_bottom=0,
+                           outflow_side=0, length=1, width=1)
+        assert eng.heights()[0].tolist() == [[0, 0, 0], [1, 1, 0], [0, 0, 0]]
+        assert eng.toppling_map()[0].tolist() == [[0, 1, 0], [0, 0, 0], [0, 0, 0]]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_dhar_ramaswamy_cascade_to_the_bottom(engine):
+    # L = 3, W = 2, periodic, mu0 = 1, every site at 1.  The grain at (0,0) makes it 2:
+    # step 1: (0,0) -> (1,1), (1,0) [even row: j-1 = -1 wraps to 1, and j = 0]; both reach 2.
+    # step 2: (1,0) -> (2,0),(2,1); (1,1) -> (2,1),(2,0) [odd row: j, j+1 wraps]; row 2 gets 3, 3.
+    # step 3: (2,0), (2,1) topple into the bottom sink: 4 grains out; they keep 1 each.
+    cfg = ModelConfig(L=3, W=2, mu0=1.0, boundary="periodic")
+    with engine(cfg, seed=2) as eng:
+        eng.set_state(np.ones((3, 2), int))
+        rec = as_lists(eng.run(1, column=0))[0]
+        assert rec == dict(duration=3, size=5, mass=5, grains_moved=10, outflow_bottom=4,
+                           outflow_side=0, length=3, width=2)
+        assert eng.heights()[0].tolist() == [[0, 1], [0, 0], [1, 1]]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_slope_rule_alone_spills_into_the_side_sink(engine):
+    # L = 2, W = 2, open, mu0 = 0 (rule (i) never fires), sigma_c = 2.
+    # (0,0) holds 1, (1,0) holds 1.  The grain makes (0,0) = 2; its left neighbour is the side
+    # sink (slope 2), its right (1,0) (slope 1): one grain to the side sink.  (0,0) = 1 then has
+    # slopes 1 and 0: stable.
+    cfg = ModelConfig(L=2, W=2, mu0=0.0, sigma_c=2)
+    h = np.array([[1, 0], [1, 0]])
+    with engine(cfg, seed=3) as eng:
+        eng.set_state(h)
+        rec = as_lists(eng.run(1, column=0))[0]
+        assert rec == dict(duration=1, size=1, mass=1, grains_moved=1, outflow_bottom=0,
+                           outflow_side=1, length=1, width=1)
+        assert eng.heights()[0].tolist() == [[1, 0], [1, 0]]
+        assert eng.totals()["diffusion_topplings"][0] == 0
+
+
+def _seed_where(condition, limit=5000):
+    for seed in range(limit):
+        if condition(seed):
+            return seed
+    raise AssertionError("no seed found")
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_supercritical_candidate_that_fails_its_draw_ends_the_avalanche(engine):
+    # L = 2, W = 2, open, mu0 = 1/2.  (0,0) = 1, (1,0) = 1.  The grain makes (0,0) = 2 and, with a
+    # seed whose step-0 draw succeeds, it sends one grain to the side sink and one to (1,0) = 2.
+    # (1,0) is now a candidate with h >= hc; with a step-1 draw that fails, nothing topples at
+    # step 1: the avalanche stops and (1,0) stays at 2 ("temporarily stable").
+    from taichi_slides import rng
+    cfg = ModelConfig(L=2, W=2, mu0=0.5)
+
+    def wanted(seed):
+        gk = rng.grain_key_py(seed, 0, 0)
+        ok0 = rng.site_draw_py(rng.step_key_py(gk, 0), 0, 0) >> 32 < cfg.mu0_threshold
+        ok1 = rng.site_draw_py(rng.step_key_py(gk, 1), 2, 0) >> 32 < cfg.mu0_threshold
+        return ok0 and not ok1
+    seed = _seed_where(wanted)
+    with engine(cfg, seed=seed) as eng:
+        eng.set_state(np.array([[1, 0], [1, 0]]))
+        rec = as_lists(eng.run(1, column=0))[0]
+        assert rec == dict(duration=1, size=1, mass=1, grains_moved=2, outflow_bottom=0,
+                           outflow_side=1, length=1, width=1)
+        assert eng.heights()[0].tolist() == [[0, 0], [2, 0]]
+
+
+def test_memory_one_against_memory_inf():
+    # memory = 1: a site may topple at step t only if it was affected at step t (MODEL.md's
+    # Ref. LTU limit); memory = inf lets a candidate that failed its draw retry later.  Same
+    # lattice and seeds: the memory = 1 rule holds in every step, and the dynamics do differ.
+    base = ModelConfig(L=4, W=3, mu0=0.5, boundary="periodic")
+    heights = random_heights(base, 1, 7)[0]
+    differ = retried = 0
+    for seed in range(30):
+        one = Oracle(base.replace(memory=1), seed, heights)
+        inf = Oracle(base, seed, heights)
+        for _ in range(20):
+            r1, ri = one.drop(), inf.drop()
+            for t, moves in enumerate(one.trace):
+                assert moves.keys() <= one.affected[t]
+            for t, moves in enumerate(inf.trace):
+                retried += len(moves.keys() - inf.affected[t])
+            differ += r1 != ri
+    assert differ > 0 and retried > 0
+    # and the engines agree with the oracle in that limit (also covered by the table below)
+    seed = 3
+    expect, expect_h = run_oracle(base.replace(memory=1), seed, heights, 50)
+    for engine in ENGINES:
+        with engine(base.replace(memory=1), seed=seed) as eng:
+            eng.set_state(heights)
+            assert as_lists(eng.run(50)) == expect
+            assert np.array_equal(eng.heights()[0], expect_h)
+
+
+def test_global_disorder_diffuses_all_or_none():
+    # disorder = global: in each step the candidates with h >= hc share one draw, so either all of
+    # them diffuse (d = 1) or none does.
+    cfg = ModelConfig(L=6, W=5, mu0=0.5, disorder="global", boundary="periodic", sigma_c=3)
+    o = Oracle(cfg, 1, random_heights(cfg, 1, 1)[0])
+    all_steps = none_steps = 0
+    for _ in range(300):
+        o.drop()
+        for moves, supercritical in zip(o.trace, o.supercritical):
+            diffused = {x for x, (_, _, d) in moves.items() if d}
+            assert diffused in (set(), supercritical)
+            all_steps += bool(diffused)
+            none_steps += bool(supercritical) and not diffused
+    assert all_steps > 20 and none_steps > 20
+
+
+# --- the oracle, the dense stepper and the fast engine agree bit for bit ----------
+
+SHAPES = [(1, 1), (1, 4), (3, 1), (2, 2), (4, 3), (5, 6)]
+PARAMS = [  # (mu0, hc, sigma_c, boundary, memory, disorder)
+    (1.0, 2, 8, "open", "inf", "site"),
+    (0.7, 2, 3, "periodic", "inf", "site"),
+    (0.4, 3, 2, "open", 1, "site"),
+    (0.2, 2, 1, "periodic", 2, "site"),
+    (0.0, 2, 2, "open", "inf", "site"),
+    (0.6, 5, 4, "periodic", "inf", "global"),
+    (0.5, 2, 8, "open", 3, "global"),
+]
+# every parameter set on the two larger shapes, and a rotating third of them on the tiny ones
+CASES = [(shape, p) for k, (shape, p) in enumerate(itertools.product(SHAPES, PARAMS))
+         if k % 3 == 0 or shape in [(4, 3), (5, 6)]]
+
+
+@pytest.mark.parametrize("shape,params", CASES, ids=lambda v: str(v))
+def test_oracle_dense_and_fast_agree(shape, params):
+    L, W = shape
+    mu0, hc, sigma_c, boundary, memory, disorder = params
+    cfg = ModelConfig(L=L, W=W, mu0=mu0, hc=hc, sigma_c=sigma_c, boundary=boundary,
+                      memory=memory, disorder=disorder)
+    seed, grains = 11, 120
+    start = random_heights(cfg, 1, seed)[0]
+    expect, expect_h = run_oracle(cfg, seed, start, grains)
+    for engine in ENGINES:
+        with engine(cfg, seed=seed, batch=64) as eng:
+            eng.set_state(start)
+            got = as_lists(eng.run(grains))
+            assert got == expect, f"{engine.name} differs from the oracle"
+            assert np.array_equal(eng.heights()[0], expect_h)
+
+
+@pytest.mark.parametrize("params", PARAMS, ids=str)
+def test_fast_equals_dense_on_bigger_lattices_and_many_replicas(params):
+    mu0, hc, sigma_c, boundary, memory, disorder = params
+    cfg = ModelConfig(L=12, W=9, mu0=mu0, hc=hc, sigma_c=sigma_c, boundary=boundary,
+                      memory=memory, disorder=disorder)
+    out = []
+    for engine in ENGINES:
+        with engine(cfg, replicas=3, seed=5, batch=100) as eng:
+            eng.initialize("random")
+            recs = eng.run(250)
+            out.append((recs, eng.heights(), eng.totals()))
+    (ra, ha, ta), (rb, hb, tb) = out
+    for k in RECORD_FIELDS:
+        assert np.array_equal(ra[k], rb[k]), k
+    assert np.array_equal(ha, hb)
+    for k in ta:
+        assert np.array_equal(ta[k], tb[k]), k
+    if sigma_c > 1:  # (with sigma_c = 1 every grain slides straight out: mass = L, always)
+        assert not np.array_equal(ra["mass"][0], ra["mass"][1])  # replicas are independent streams
+
+
+# --- conservation for every record --------------------------------------------------
+
+@pytest.mark.parametrize("params", PARAMS + [(0.3, 4, 1, "open", 1, "site")], ids=str)
+@pytest.mark.parametrize("shape", [(1, 1), (2, 5), (7, 4), (16, 16)])
+def test_grains_are_conserved_in_every_record(shape, params):
+    L, W = shape
+    mu0, hc, sigma_c, boundary, memory, disorder = params
+    cfg = ModelConfig(L=L, W=W, mu0=mu0, hc=hc, sigma_c=sigma_c, boundary=boundary,
+                      memory=memory, disorder=disorder)
+    with FastEngine(cfg, replicas=2, seed=9, batch=256, check_conservation=True) as eng:
+        eng.initialize("random")
+        before = eng.heights().reshape(2, -1).sum(1)
+        recs = eng.run(600)
+        content = eng.take_content()
+        previous = np.concatenate([before[:, None], content[:, :-1]], axis=1)
+        out = recs["outflow_bottom"] + recs["outflow_side"]
+        assert np.array_equal(previous + 1, content + out)
+        assert np.array_equal(content[:, -1], eng.heights().reshape(2, -1).sum(1))
+        t = eng.totals()
+        assert np.array_equal(t["grains_moved"], t["slope_grains"] + 2 * t["diffusion_topplings"])
+        assert np.array_equal(t["outflow_bottom"] + t["outflow_side"], out.sum(1))
+
+
+# --- reproducibility: threads, batches, resumes ------------------------------------
+
+def _reference_run(batch=50, grains=300, replicas=3):
+    cfg = ModelConfig(L=10, W=7, mu0=0.45, sigma_c=3)
+    with FastEngine(cfg, replicas=replicas, seed=123, batch=batch) as eng:
+        eng.initialize("random")
+        return eng.run(grains), eng.heights()
+
+
+def test_identical_across_thread_counts():
+    r2, h2 = _reference_run()
+    try:
+        runtime.init("cpu", threads=1)
+        r1, h1 = _reference_run()
+    finally:
+        runtime.init("cpu", threads=THREADS)
+    for k in RECORD_FIELDS:
+        assert np.array_equal(r1[k], r2[k])
+    assert np.array_equal(h1, h2)
+
+
+def test_identical_across_batch_sizes():
+    ra, ha = _reference_run(batch=300)
+    rb, hb = _reference_run(batch=7)
+    for k in RECORD_FIELDS:
+        assert np.array_equal(ra[k], rb[k])
+    assert np.array_equal(ha, hb)
+
+
+def test_identical_across_a_cut_and_resume():
+    cfg = ModelConfig(L=10, W=7, mu0=0.45, sigma_c=3)
+    full, h_full = _reference_run()
+    with FastEngine(cfg, replicas=3, seed=123, batch=50) as eng:
+        eng.initialize("random")
+        first = eng.run(130)
+        saved = eng.state()
+    with DenseEngine(cfg, replicas=3, seed=123, batch=50) as eng:  # resumed in the other engine
+        eng.set_state(**saved)
+        second = eng.run(170)
+        h = eng.heights()
+    for k in RECORD_FIELDS:
+        assert np.array_equal(np.concatenate([first[k], second[k]], axis=1), full[k])
+    assert np.array_equal(h, h_full)
+
+
+def test_the_seed_matters():
+    cfg = ModelConfig(L=10, W=7, mu0=0.45, sigma_c=3)
+    runs = []
+    for seed in (1, 2):
+        with FastEngine(cfg, seed=seed) as eng:
+            eng.initialize("random")
+            runs.append(eng.run(200)["mass"])
+    assert not np.array_equal(*runs)
+
+
+def test_largest_avalanche_map_matches_its_record():
+    cfg = ModelConfig(L=16, W=16, mu0=0.6)
+    with FastEngine(cfg, replicas=2, seed=4, batch=128, capture_largest=True) as eng:
+        eng.initialize("random")
+        recs = eng.run(500)
+        maps, sizes, grains = eng.largest_map()
+        for r in range(2):
+            g = int(np.argmax(recs["size"][r]))
+            assert sizes[r] == recs["size"][r, g]
+            assert grains[r] == g  # grain index since the start of the run
+            assert (maps[r] > 0).sum() == recs["size"][r, g]
+            assert maps[r].sum() == recs["mass"][r, g]
