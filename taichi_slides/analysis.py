@@ -34,6 +34,9 @@ def cumulative(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def fit_power_law(values: np.ndarray, xmin: int, xmax: int) -> PowerLawFit:
     """Maximum-likelihood tau of a discrete power law truncated to [xmin, xmax].
 
+    Fits the density, so corrections to scaling at small x weigh in; prefer
+    `fit_cumulative` for the paper's integrated distributions.
+
     Truncation at xmax keeps the finite-size cutoff out of the fit; the error is
     1 / sqrt(n * Var_tau[log x]), the inverse Fisher information.
     """
@@ -57,6 +60,38 @@ def fit_power_law(values: np.ndarray, xmin: int, xmax: int) -> PowerLawFit:
     w = np.exp(-tau * log_support - np.logaddexp.reduce(-tau * log_support))
     var_log = float((w * log_support**2).sum() - (w * log_support).sum() ** 2)
     return PowerLawFit(tau, 1.0 / np.sqrt(v.size * var_log), int(xmin), int(xmax), int(v.size))
+
+
+def _cumulative_slope(values: np.ndarray, points: np.ndarray) -> float:
+    v = np.sort(values)
+    tail = 1.0 - np.searchsorted(v, points, side="left") / v.size  # P(X >= x)
+    keep = tail > 0
+    return float(np.polyfit(np.log(points[keep]), np.log(tail[keep]), 1)[0])
+
+
+def fit_cumulative(values: np.ndarray, xmin: float, xmax: float, blocks: int = 20,
+                   points: int = 16, seed: int = 0) -> PowerLawFit:
+    """tau from the slope of log P(X >= x) on [xmin, xmax] (MODEL.md's form, x^(1 - tau)).
+
+    The cumulative is exact up to the cutoff (capping large events does not change
+    {X >= x} below it), so it has fewer small-x corrections than the density.
+    Its points are correlated, so the error is a bootstrap over `blocks`
+    consecutive blocks of the event sequence (which also covers the correlation of
+    successive avalanches).
+    """
+    v = np.asarray(values).ravel()
+    if xmin <= 0 or xmax <= xmin:
+        raise ValueError(f"need 0 < xmin < xmax, got xmin={xmin}, xmax={xmax}")
+    if v.size < 10 * blocks:
+        raise ValueError(f"only {v.size} events; need at least {10 * blocks}")
+    grid = np.unique(np.round(np.geomspace(xmin, xmax, points)))
+    slope = _cumulative_slope(v, grid)
+    chunks = np.array_split(v, blocks)
+    rng = np.random.default_rng(seed)
+    boot = [_cumulative_slope(np.concatenate([chunks[k] for k in rng.integers(0, blocks, blocks)]), grid)
+            for _ in range(100)]
+    n = int(((v >= xmin) & (v <= xmax)).sum())
+    return PowerLawFit(1.0 - slope, float(np.std(boot, ddof=1)), int(xmin), int(xmax), n)
 
 
 def conditional_mean(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

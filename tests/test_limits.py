@@ -1,0 +1,172 @@
+"""MODEL.md's exact limits and extreme parameters."""
+import numpy as np
+import pytest
+
+from taichi_slides import ModelConfig
+from taichi_slides.analysis import conditional_mean, fit_cumulative, fit_scaling
+from taichi_slides.engine import FastEngine
+from taichi_slides.lattice import slopes_stable
+
+
+def run(cfg, grains, replicas=2, seed=1, init="random", check=False, batch=4096):
+    eng = FastEngine(cfg, replicas=replicas, seed=seed, batch=batch, check_conservation=check)
+    eng.initialize(init)
+    recs = eng.run(grains)
+    return eng, recs
+
+
+def assert_conserved(eng, recs, before):
+    content = eng.take_content()
+    previous = np.concatenate([before[:, None], content[:, :-1]], axis=1)
+    assert np.array_equal(previous + 1, content + recs["outflow_bottom"] + recs["outflow_side"])
+
+
+# --- mu0 = 1: the deterministic Dhar-Ramaswamy model ----------------------------------
+
+@pytest.mark.parametrize("boundary", ["open", "periodic"])
+def test_dhar_ramaswamy_exact_properties(boundary):
+    cfg = ModelConfig(L=32, W=24, mu0=1.0, sigma_c=4, boundary=boundary)
+    eng, recs = run(cfg, 20_000)
+    assert np.array_equal(recs["size"], recs["mass"])       # each site topples at most once
+    assert (eng.totals()["slope_grains"] == 0).all()         # rule (ii) never fires
+    assert np.array_equal(recs["grains_moved"], 2 * recs["mass"])
+    assert set(np.unique(eng.heights())) <= {0, 1}           # stable heights are 0 or 1
+    eng.close()
+
+
+def test_dhar_ramaswamy_mean_height_and_mass_per_grain():
+    # From the uniform random start (which *is* the steady state) the mean height stays 1/2:
+    # over 4 replicas x 128 x 64 sites and 50 snapshots the standard error is ~0.0005 (sites are
+    # uncorrelated); we allow 0.005.  With periodic sides every grain leaves at the bottom
+    # after L rows, two grains per toppling: <mass> = L/2 exactly in the mean.
+    L = 128
+    cfg = ModelConfig(L=L, W=64, mu0=1.0, boundary="periodic")
+    eng = FastEngine(cfg, replicas=4, seed=2, batch=4096)
+    eng.initialize("random")
+    means, masses = [], []
+    for _ in range(50):
+        recs = eng.run(2000)
+        means.append(eng.heights().mean())
+        masses.append(recs["mass"])
+    eng.close()
+    assert abs(np.mean(means) - 0.5) < 0.005
+    mass = np.concatenate(masses, axis=1)
+    err = mass.std() / np.sqrt(mass.size) * 10  # generous: successive grains are correlated
+    assert abs(mass.mean() - L / 2) < max(err, 0.02 * L)
+    assert recs["outflow_side"].sum() == 0
+
+
+def test_dhar_ramaswamy_heights_are_uncorrelated():
+    cfg = ModelConfig(L=64, W=64, mu0=1.0, boundary="periodic")
+    eng, _ = run(cfg, 50_000, replicas=2)
+    h = eng.heights().astype(float) - 0.5
+    eng.close()
+    # nearest neighbours along a row and along the two downward links: |corr| < 4 / sqrt(n)
+    n = h.size
+    for a, b in [(h[:, :, :-1], h[:, :, 1:]), (h[:, :-1, :], h[:, 1:, :])]:
+        corr = (a * b).mean() / 0.25
+        assert abs(corr) < 4 / np.sqrt(n)
+
+
+def test_dhar_ramaswamy_exponents():
+    # MODEL.md: P(t >= x) ~ x^(-1/2), P(s >= x) ~ x^(-1/3), P(length >= x) ~ x^(-1/2),
+    # <size | length> ~ length^(3/2), <width | length> ~ length^(1/2).
+    # L = 128, periodic sides (no side sinks to cut avalanches), 2 x 400k grains (~5 s).  The
+    # cumulative fits stay below the cutoffs (t ~ L, s ~ L^1.5) and above the lattice scale.
+    # Tolerance 0.05 on tau, as the issue asks; the bootstrap errors are ~0.005.
+    cfg = ModelConfig(L=128, mu0=1.0, boundary="periodic")
+    eng, recs = run(cfg, 400_000, replicas=2, batch=50_000)
+    eng.close()
+    aval = recs["size"] > 0
+    t = recs["duration"][aval]
+    s = recs["size"][aval]
+    length = recs["length"][aval]
+    fit_t = fit_cumulative(t, 4, 64)
+    fit_s = fit_cumulative(s, 8, 400)
+    fit_l = fit_cumulative(length, 4, 64)
+    assert abs(fit_t.tau - 1.5) < 0.05, fit_t
+    assert abs(fit_s.tau - 4 / 3) < 0.05, fit_s
+    assert abs(fit_l.tau - 1.5) < 0.05, fit_l
+    x, mean_s, _ = conditional_mean(length, s)
+    slope_s, _ = fit_scaling(x, mean_s, 8, 64)
+    x, mean_w, _ = conditional_mean(length, recs["width"][aval])
+    slope_w, _ = fit_scaling(x, mean_w, 8, 64)
+    assert abs(slope_s - 1.5) < 0.05
+    assert abs(slope_w - 0.5) < 0.05
+
+
+# --- mu0 = 0: only the slope rule ------------------------------------------------
+
+def test_mu0_zero_only_the_slope_rule_moves_grains():
+    cfg = ModelConfig(L=16, W=16, mu0=0.0, sigma_c=3)
+    eng, recs = run(cfg, 20_000, check=True)
+    t = eng.totals()
+    assert (t["diffusion_topplings"] == 0).all()
+    assert (t["slope_grains"] > 0).all()
+    assert np.array_equal(t["grains_moved"], t["slope_grains"])
+    # the pile builds to the critical slope: mean slope approaches sigma_c (MODEL.md, mu0 -> 0)
+    h = eng.heights().mean(axis=(0, 2))
+    assert h[0] > h[-1] and h[0] > 0.25 * 3 * 16
+    eng.close()
+
+
+# --- extreme parameters: they finish and conserve grains -------------------------
+
+@pytest.mark.parametrize("L,W,boundary", [(1, 1, "open"), (1, 1, "periodic"), (1, 7, "open"),
+                                          (9, 1, "open"), (9, 1, "periodic"), (2, 2, "periodic"),
+                                          (2, 9, "open")])
+def test_tiny_lattices(L, W, boundary):
+    cfg = ModelConfig(L=L, W=W, mu0=0.5, sigma_c=2, boundary=boundary)
+    eng = FastEngine(cfg, replicas=2, seed=3, batch=500, check_conservation=True)
+    eng.initialize("random")
+    before = eng.heights().reshape(2, -1).sum(1)
+    recs = eng.run(2000)
+    assert_conserved(eng, recs, before)
+    assert slopes_stable(eng.heights(), cfg)
+    eng.close()
+
+
+@pytest.mark.parametrize("cfg", [
+    ModelConfig(L=24, W=24, mu0=0.5, sigma_c=1),
+    ModelConfig(L=24, W=24, mu0=0.5, hc=1000, sigma_c=8),
+    ModelConfig(L=24, W=24, mu0=0.5, hc=7, sigma_c=2, memory=1),
+], ids=["sigma_c=1", "hc=1000", "hc>sigma_c,memory=1"])
+def test_stiff_parameters_finish_and_conserve(cfg):
+    eng = FastEngine(cfg, replicas=2, seed=4, batch=2000, check_conservation=True)
+    eng.initialize("random")
+    before = eng.heights().reshape(2, -1).sum(1)
+    recs = eng.run(6000)
+    assert_conserved(eng, recs, before)
+    assert slopes_stable(eng.heights(), cfg)   # after every avalanche all slopes < sigma_c
+    if cfg.hc == 1000:
+        assert (eng.totals()["diffusion_topplings"] == 0).all()  # heights never reach hc
+    eng.close()
+
+
+def test_tiny_mu0_builds_up_a_slope_limited_pile():
+    # mu0 = 1e-6: diffusion is almost never accepted; from empty the pile builds up (about 10^4
+    # grains on 16 x 16) until the slope rule alone carries the grains out.  Measured: mean
+    # height ~41 (sigma_c = 8), top row ~60, the bottom row ~7 < sigma_c.
+    cfg = ModelConfig(L=16, W=16, mu0=1e-6, sigma_c=8)
+    eng = FastEngine(cfg, replicas=2, seed=5, batch=5000, check_conservation=True)
+    eng.initialize("empty")
+    recs = eng.run(80_000)
+    assert_conserved(eng, recs, np.zeros(2, np.int64))
+    J = recs["outflow_bottom"] + recs["outflow_side"]
+    assert J[:, :5000].mean() < 0.7                # build-up: grains stay in the pile
+    assert abs(J[:, 60_000:].mean() - 1) < 0.02      # then the outflow balances the input
+    rows = eng.heights().mean(axis=(0, 2))
+    assert rows.mean() > 0.25 * 8 * 16 and rows[0] > rows[-1]
+    assert rows[-1] < 8                               # bottom slope to the sink < sigma_c
+    eng.close()
+
+
+def test_large_lattice_512():
+    cfg = ModelConfig(L=512, W=512, mu0=0.7)
+    eng = FastEngine(cfg, replicas=1, seed=6, batch=2000, check_conservation=True)
+    eng.initialize("random")
+    before = eng.heights().reshape(1, -1).sum(1)
+    recs = eng.run(4000)
+    assert_conserved(eng, recs, before)
+    assert recs["length"].max() <= 512
+    eng.close()
