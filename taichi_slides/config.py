@@ -133,3 +133,76 @@ class ModelConfig:
 
     def replace(self, **changes: Any) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
+
+
+# --- run parameters -----------------------------------------------------------
+
+ARCH_CHOICES = ("cpu", "gpu")
+ENGINE_CHOICES = ("fast", "dense")
+INIT_CHOICES = ("empty", "random")
+
+
+def parse_transient(value: Any) -> int | str:
+    """`auto` or a number of grains >= 0 driven before recording starts."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    try:
+        return _in_range("transient", _integer("transient", value), 0)
+    except ConfigError:
+        raise ConfigError(f"transient must be 'auto' or an integer >= 0, got {value!r}") from None
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a run is carried out.  Results depend only on (model, replicas, seed, init,
+    transient, grains): threads, arch, engine and batch never change a record."""
+
+    grains: int = 200_000
+    transient: int | str = "auto"
+    init: str = "random"          # empty | random | PATH.h5 (final state of an earlier run)
+    replicas: int = 2
+    seed: int = 0
+    threads: int | None = None    # None: all cores
+    arch: str = "cpu"
+    engine: str = "fast"
+    batch: int = 8192             # grains per replica per kernel call, at most
+    record: tuple[str, ...] = ()  # observables to store; () = all of them
+    maps: bool = False            # keep the toppling map of each replica's largest avalanche
+
+    def __post_init__(self) -> None:
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        set_("grains", _in_range("grains", _integer("grains", self.grains), 0))
+        set_("transient", parse_transient(self.transient))
+        if not isinstance(self.init, str) or not self.init:
+            raise ConfigError(f"init must be empty, random or a path to an .h5 file, got {self.init!r}")
+        set_("replicas", _in_range("replicas", _integer("replicas", self.replicas), 1, 1 << 16))
+        set_("seed", _in_range("seed", _integer("seed", self.seed), 0, 2**64 - 1))
+        if self.threads is not None:
+            set_("threads", _in_range("threads", _integer("threads", self.threads), 1, 1024))
+        set_("arch", _choice("arch", self.arch, ARCH_CHOICES))
+        set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
+        set_("batch", _in_range("batch", _integer("batch", self.batch), 1, 1 << 20))
+        from .state import RECORD_FIELDS  # local: state imports this module
+        record = tuple(self.record) if not isinstance(self.record, str) else tuple(
+            r.strip() for r in self.record.split(",") if r.strip())
+        for name in record:
+            _choice("record", name, RECORD_FIELDS)
+        set_("record", record)
+        set_("maps", bool(self.maps))
+
+    @property
+    def recorded_fields(self) -> tuple[str, ...]:
+        from .state import RECORD_FIELDS
+        return self.record or RECORD_FIELDS
+
+    @property
+    def init_is_file(self) -> bool:
+        return self.init not in INIT_CHOICES
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["record"] = list(self.record)
+        return d
+
+    def replace(self, **changes: Any) -> "RunConfig":
+        return dataclasses.replace(self, **changes)

@@ -8,6 +8,9 @@ silently on the wrong device.
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes.util
+import io
 import os
 import time
 
@@ -32,12 +35,18 @@ def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> 
     if "TI_ARCH" in os.environ:
         # TI_ARCH silently overrides the arch argument; refuse the ambiguity.
         raise RuntimeSetupError("unset TI_ARCH: taichi_slides chooses the arch with --arch")
-    kwargs = {"arch": ARCHES[arch], "debug": debug, "log_level": ti.WARN,
+    kwargs = {"arch": ARCHES[arch], "enable_fallback": False, "debug": debug, "log_level": ti.WARN,
               "default_ip": ti.i32, "default_fp": ti.f64, "random_seed": 0}
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
+    if arch in ("gpu", "cuda") and ctypes.util.find_library("cuda") is None:
+        raise RuntimeSetupError(f"arch {arch!r} needs an NVIDIA driver (libcuda), and none is installed here")
     start = time.perf_counter()
-    ti.init(**kwargs)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints "[Taichi] Starting on ..."
+            ti.init(**kwargs)
+    except RuntimeError as exc:  # raised by enable_fallback=False when the arch is missing
+        raise RuntimeSetupError(f"arch {arch!r} is not available on this machine ({exc})") from None
     got = ti.lang.impl.current_cfg().arch
     if got != ARCHES[arch]:
         ti.reset()

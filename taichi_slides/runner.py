@@ -1,0 +1,237 @@
+"""Carries out a validated run: engine, transient, recording, progress, interruption.
+
+Compute happens in the engine and all file I/O in `recorder`; this module only
+sequences them.  Everything it needs was validated before (see `simulate.plan`).
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from . import runtime
+from .config import ModelConfig, RunConfig
+from .dense import DenseEngine
+from .engine import FastEngine
+from .recorder import RunWriter, read_run
+from .state import TOTAL_FIELDS
+
+# Automatic transient (documented in README, "Transient"): blocks of
+# max(1000, L*W/4) grains per replica; settled once the mean outflow per grain
+# over the last SETTLE_BLOCKS blocks is within OUTFLOW_TOL of the input (1) and
+# the mean height moved by less than HEIGHT_TOL (relative) over those blocks.
+SETTLE_BLOCKS = 4
+OUTFLOW_TOL = 0.05
+HEIGHT_TOL = 0.02
+MAX_TRANSIENT_BLOCKS = 400
+TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
+
+
+@dataclass(frozen=True)
+class Plan:
+    model: ModelConfig
+    run: RunConfig
+    out: str
+    scene: str = "default"
+    resume: bool = False
+    quiet: bool = False
+    stop_after_batches: int | None = None  # tests: behave as if interrupted after K batches
+
+
+class _StopFlag:
+    def __init__(self):
+        self.signal = None
+
+    def __call__(self, signum, frame):
+        self.signal = signum
+
+
+@contextmanager
+def _interruptible(flag: _StopFlag):
+    """Ctrl-C and SIGTERM end the run after the current batch, with a valid file."""
+    old = {s: signal.signal(s, flag) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def auto_block(model: ModelConfig) -> int:
+    return max(1000, model.sites // 4)
+
+
+def transient_settled(mean_height: list[float], mean_outflow: list[float]) -> bool:
+    if len(mean_height) <= SETTLE_BLOCKS:
+        return False
+    j = float(np.mean(mean_outflow[-SETTLE_BLOCKS:]))
+    h_now, h_then = mean_height[-1], mean_height[-1 - SETTLE_BLOCKS]
+    return abs(j - 1.0) < OUTFLOW_TOL and abs(h_now - h_then) / max(h_now, 0.05) < HEIGHT_TOL
+
+
+def _engine_for(plan: Plan):
+    cls = FastEngine if plan.run.engine == "fast" else DenseEngine
+    return cls(plan.model, replicas=plan.run.replicas, seed=plan.run.seed, batch=plan.run.batch,
+               capture_largest=plan.run.maps)
+
+
+def _bar(plan: Plan, total, desc: str, initial: int = 0):
+    return tqdm(total=total, initial=initial, desc=desc, unit=" grains", unit_scale=True,
+                disable=plan.quiet, file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+
+
+def execute(plan: Plan) -> dict[str, Any]:
+    """Run `plan`; returns the summary.  The output file is complete or cleanly interrupted."""
+    runtime.init(plan.run.arch, plan.run.threads)
+    wall0 = time.perf_counter()
+    eng = _engine_for(plan)
+    R = plan.run.replicas
+    if plan.resume:
+        old = read_run(plan.out, records=False)
+        st = old.state
+        eng.set_state(st["heights"], st["grains"], st["totals"])
+        recorded = int(st["recorded"])
+        transient_done = bool(st["transient_done"])
+        transient = dict(old.transient)
+        start_totals = ({n: np.asarray(old.summary[f"start_{n}"], np.int64) for n in TOTAL_FIELDS}
+                        if "start_grains" in old.summary else None)
+        wall_before = float(old.summary.get("wall_seconds", 0.0))
+        record_seconds_before = float(old.summary.get("record_seconds", 0.0))
+        writer = RunWriter.reopen(plan.out)
+    else:
+        if plan.run.init_is_file:
+            src = read_run(plan.run.init, records=False).state
+            heights = src["heights"]
+            if heights.shape[0] == 1 and R > 1:
+                heights = np.repeat(heights, R, axis=0)
+            eng.set_state(heights, grains=np.resize(src["grains"], R))  # continue its RNG counter
+        else:
+            eng.initialize(plan.run.init)
+        recorded, transient_done, wall_before, record_seconds_before = 0, False, 0.0, 0.0
+        transient = {"policy": str(plan.run.transient), "grains": 0, "settled": False,
+                     "mean_height": [], "mean_outflow": []}
+        start_totals = None
+        writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
+                                  plan.run.recorded_fields, plan.run.maps)
+    flag = _StopFlag()
+    batches = 0
+
+    def stop_now() -> bool:
+        return flag.signal is not None or (
+            plan.stop_after_batches is not None and batches >= plan.stop_after_batches)
+
+    try:
+        with _interruptible(flag):
+            # --- transient: driven, not recorded --------------------------------
+            if not transient_done:
+                transient_done = _run_transient(plan, eng, transient, stop_now)
+                writer.write_transient(transient)
+                writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, transient_done)
+                writer.flush()
+            if transient_done and start_totals is None:
+                start_totals = eng.totals()
+            # --- recording ---------------------------------------------------------
+            target = recorded + (plan.run.grains if transient_done else 0)
+            record_start = time.perf_counter()
+            chunk = min(plan.run.batch, 1024)
+            with _bar(plan, target * R, "recording", recorded * R) as bar:
+                while transient_done and recorded < target and not stop_now():
+                    n = int(min(chunk, target - recorded))
+                    t0 = time.perf_counter()
+                    recs = eng.run(n)
+                    dt = max(time.perf_counter() - t0, 1e-6)
+                    chunk = int(np.clip(n / dt * TARGET_CALL_SECONDS, 64, plan.run.batch))
+                    writer.append_records(recs)
+                    recorded += n
+                    if plan.run.maps:
+                        writer.update_maps(*eng.largest_map())
+                        eng.reset_largest()
+                    writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
+                    writer.flush()
+                    batches += 1
+                    bar.update(n * R)
+            record_seconds = record_seconds_before + time.perf_counter() - record_start
+            finished = transient_done and recorded >= target
+            summary = _summary(eng, recorded, start_totals, wall_before + time.perf_counter() - wall0,
+                               record_seconds, eng.compile_seconds, transient)
+            writer.write_summary(summary)
+            writer.commit("complete" if finished else "interrupted")
+    except BaseException:
+        writer.abandon()
+        raise
+    finally:
+        eng.close()
+    summary.update(status="complete" if finished else "interrupted", out=plan.out,
+                   signal=flag.signal)
+    return summary
+
+
+def _run_transient(plan: Plan, eng, transient: dict, stop_now) -> bool:
+    """Drive the transient (continuing `transient`); True once it is over, False if interrupted."""
+    policy = plan.run.transient
+    R = plan.run.replicas
+    heights = [float(v) for v in transient["mean_height"]]
+    outflow = [float(v) for v in transient["mean_outflow"]]
+    done = int(transient["grains"])
+    if policy == "auto":
+        block, total = auto_block(plan.model), None
+    else:
+        block, total = max(1, min(int(policy), plan.run.batch)), int(policy)
+    transient["block"] = block
+    over = False
+    with _bar(plan, None if total is None else total * R, "transient", done * R) as bar:
+        while not over:
+            if policy == "auto" and transient_settled(heights, outflow):
+                transient["settled"] = over = True
+            elif policy == "auto" and len(heights) >= MAX_TRANSIENT_BLOCKS:
+                over = True
+                tqdm.write(f"warning: the automatic transient did not settle within "
+                           f"{MAX_TRANSIENT_BLOCKS} blocks ({done} grains); recording anyway",
+                           file=sys.stderr)
+            elif policy != "auto" and done >= total:
+                transient["settled"] = over = True
+            elif stop_now():
+                break
+            else:
+                n = block if total is None else min(block, total - done)
+                recs = eng.run(n)
+                done += n
+                heights.append(float(eng.heights().mean()))
+                outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
+                bar.update(n * R)
+    transient.update(grains=done, mean_height=heights, mean_outflow=outflow)
+    return over
+
+
+def _summary(eng, recorded: int, start_totals, wall: float, record_seconds: float,
+             compile_seconds: float, transient: dict) -> dict[str, Any]:
+    now = eng.totals()
+    R = eng.replicas
+    start = start_totals if start_totals is not None else now
+    d = {n: int((now[n] - start[n]).sum()) for n in TOTAL_FIELDS}
+    grains = max(d["grains"], 1)
+    out = {
+        "grains_recorded": int(recorded * R),
+        "grains_per_replica": int(recorded),
+        "replicas": int(R),
+        "avalanches": d["avalanches"],
+        "mean_outflow": (d["outflow_bottom"] + d["outflow_side"]) / grains,
+        "mean_mass": d["topplings"] / grains,
+        "mean_height": float(eng.heights().mean()),
+        "transient_grains": int(transient.get("grains", 0)),
+        "transient_settled": bool(transient.get("settled", False)),
+        "wall_seconds": float(wall),
+        "record_seconds": float(record_seconds),
+        "compile_seconds": float(compile_seconds),
+        "grains_per_second": d["grains"] / max(record_seconds, 1e-9),
+        "topplings_per_second": d["topplings"] / max(record_seconds, 1e-9),
+    }
+    for n in TOTAL_FIELDS:
+        out[f"start_{n}"] = np.asarray(start[n], np.int64)
+    return out

@@ -1,0 +1,57 @@
+"""Named presets (`--scene NAME`), one per case of the paper, plus a default.
+
+A scene is a set of settings in the same keys as a config file.  Layering, as
+in pyro2: built-in defaults < scene < `--config FILE.toml` < command-line flags.
+Each scene records only what it needs: the statistics scenes store no maps, the
+map scenes store no long tables, the outflow scenes only the outflow.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .config import ConfigError
+
+OUTFLOW = ["outflow_bottom", "outflow_side"]
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    description: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+_SCENES = [
+    Scene("default", "L=64, mu0=0.7, open sides, random start, auto transient: a first distribution",
+          dict(L=64, mu0=0.7, boundary="open", init="random", transient="auto",
+               grains=250_000, replicas=2, out="slides.h5")),
+    Scene("dhar-ramaswamy", "mu0=1 check: the exact directed model (tau_t=3/2, tau_s=4/3), L=128 periodic",
+          dict(L=128, mu0=1.0, boundary="periodic", init="random", transient=0, grains=500_000,
+               replicas=2, out="dhar_ramaswamy.h5")),
+    Scene("fig1", "Fig. 1 top: toppling maps of the largest avalanches in the scaling region, L=128, mu0=0.7",
+          dict(L=128, mu0=0.7, init="random", transient="auto", grains=100_000, replicas=2,
+               record=["size", "mass", "duration"], maps=True, out="fig1_scaling.h5")),
+    Scene("fig1-erosion", "Fig. 1 bottom: a large erosional slide, L=128, mu0=0.3",
+          dict(L=128, mu0=0.3, init="random", transient="auto", grains=100_000, replicas=2,
+               record=["size", "mass", "duration"], maps=True, out="fig1_erosion.h5")),
+    Scene("fig2", "Figs. 2-3: duration, size and mass distributions, L=128, open (set --mu0, default 0.4)",
+          dict(L=128, mu0=0.4, init="random", transient="auto", grains=1_000_000, replicas=2,
+               record=["duration", "size", "mass", "length", "width"], out="fig2_mu0.h5")),
+    Scene("fig4", "Figs. 4, 5, 7: multifractal scaling at mu0=0.7, open (set --L: 12, 24, 48, 96, 192)",
+          dict(L=48, mu0=0.7, init="random", transient="auto", grains=1_000_000, replicas=2,
+               record=["duration", "size"] + OUTFLOW, out="fig4_L.h5")),
+    Scene("fig6", "Fig. 6: outflow distribution, L=48, periodic (set --mu0: 1, 0.8, 0.6, 0.4, 0.2)",
+          dict(L=48, mu0=0.6, boundary="periodic", init="random", transient="auto",
+               grains=1_000_000, replicas=2, record=OUTFLOW, out="fig6_outflow.h5")),
+    Scene("fig8", "Fig. 8: outflow time series J(t), L=54, periodic (set --mu0: 1, 0.7, 0.4, 0.3)",
+          dict(L=54, mu0=0.7, boundary="periodic", init="random", transient="auto",
+               grains=1_000_000, replicas=1, record=OUTFLOW, out="fig8_current.h5")),
+]
+SCENES = {s.name: s for s in _SCENES}
+
+
+def get_scene(name: str) -> Scene:
+    if name not in SCENES:
+        raise ConfigError(f"scene must be one of {', '.join(SCENES)}, got {name!r}")
+    return SCENES[name]

@@ -1,0 +1,218 @@
+"""Command line: `python -m taichi_slides.simulate [--scene NAME] [flags]`.
+
+Settings are layered: built-in defaults < scene < --config FILE.toml < flags.
+Every check happens before any work starts; bad input prints one line and
+exits with status 2.  See `--help` and README.md.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+from typing import Any
+
+import numpy as np
+
+from .config import ConfigError, ModelConfig, RunConfig
+from .recorder import RunFileError, read_run
+from .runtime import RuntimeSetupError
+from .scenes import SCENES, get_scene
+from .state import check_heights
+
+MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder")
+RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
+            "batch", "record", "maps")
+OTHER_KEYS = ("out",)
+# What --resume may change: how the run is carried out, never what it computes.
+RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch")
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m taichi_slides.simulate",
+                description="Simulate Tadic's temporally disordered sandpile (landslide) model.",
+                argument_default=argparse.SUPPRESS)
+    m = p.add_argument_group("model (MODEL.md)")
+    m.add_argument("--L", type=int, help="rows (default 64)")
+    m.add_argument("--width", type=int, help="columns W (default L)")
+    m.add_argument("--mu0", type=float, help="toppling threshold, 0 <= mu0 <= 1")
+    m.add_argument("--hc", type=int, help="critical height of rule (i), >= 2 (default 2)")
+    m.add_argument("--sigma-c", dest="sigma_c", type=int, help="critical slope of rule (ii), >= 1 (default 8)")
+    m.add_argument("--boundary", choices=["open", "periodic"], help="transverse boundary (default open)")
+    m.add_argument("--memory", help="correlation time t_c: an integer >= 1 or inf (default inf)")
+    m.add_argument("--disorder", choices=["site", "global"], help="random numbers per site or per step")
+    r = p.add_argument_group("run")
+    r.add_argument("--scene", help=f"named preset: {', '.join(SCENES)} (default: default)")
+    r.add_argument("--config", help="TOML file of the same keys (flags override it)")
+    r.add_argument("--grains", type=int, help="recorded grains per replica")
+    r.add_argument("--transient", help="grains driven before recording, or auto")
+    r.add_argument("--init", help="empty, random, or PATH.h5 (the final state of an earlier run)")
+    r.add_argument("--replicas", type=int, help="independent lattices run side by side")
+    r.add_argument("--seed", type=int, help="seed of the counter-based random numbers")
+    r.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
+    r.add_argument("--arch", choices=["cpu", "gpu"], help="Taichi backend (default cpu; gpu = CUDA)")
+    r.add_argument("--engine", choices=["fast", "dense"], help="candidate-list engine or the dense reference")
+    r.add_argument("--batch", type=int, help="grains per replica per kernel call, at most (default 8192)")
+    r.add_argument("--record", help="comma-separated observables to store (default: all)")
+    r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
+    r.add_argument("--out", help="output HDF5 file (default slides.h5)")
+    r.add_argument("--resume", action="store_true", help="continue the run in --out for --grains more grains")
+    r.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--list-scenes", action="store_true", help="list the scenes and exit")
+    r.add_argument("--stop-after-batches", type=int, help=argparse.SUPPRESS)  # tests: simulated Ctrl-C
+    return p
+
+
+def _read_toml(path: str) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise UsageError(f"--config: file {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, OSError) as exc:
+        raise UsageError(f"--config: {path} is not valid TOML ({exc})") from None
+    data = {k.replace("-", "_"): v for k, v in data.items()}
+    known = set(MODEL_KEYS + RUN_KEYS + OTHER_KEYS)
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise UsageError(f"--config: unknown key {unknown[0]!r} in {path}; known keys: {', '.join(sorted(known))}")
+    return data
+
+
+def _model_from(settings: dict[str, Any]) -> ModelConfig:
+    kw = {k: settings[k] for k in MODEL_KEYS if k in settings}
+    if "width" in kw:
+        kw["W"] = kw.pop("width")
+    kw.setdefault("L", 64)
+    kw.setdefault("mu0", 0.7)
+    return ModelConfig(**kw)
+
+
+def _run_from(settings: dict[str, Any]) -> RunConfig:
+    return RunConfig(**{k: settings[k] for k in RUN_KEYS if k in settings})
+
+
+def plan_from_args(argv: list[str] | None = None):
+    """Parse, layer and validate everything; returns a runner.Plan.  Raises UsageError."""
+    from .runner import Plan
+    args = vars(build_parser().parse_args(argv))
+    if args.pop("list_scenes", False):
+        return None
+    scene = get_scene(args.pop("scene", "default"))
+    resume = args.pop("resume", False)
+    force = args.pop("force", False)
+    quiet = args.pop("quiet", False)
+    stop_after = args.pop("stop_after_batches", None)
+    explicit = _read_toml(args.pop("config")) if "config" in args else {}
+    explicit.update(args)  # flags override the config file
+    if resume:
+        return _resume_plan(explicit, quiet, stop_after)
+    settings = {**scene.settings, **explicit}
+    model, run = _model_from(settings), _run_from(settings)
+    out = settings.get("out", "slides.h5")
+    _check_output(out, force)
+    if run.init_is_file:
+        _check_init_file(run.init, model, run.replicas)
+    return Plan(model=model, run=run, out=out, scene=scene.name, quiet=quiet,
+                stop_after_batches=stop_after)
+
+
+def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
+    from .runner import Plan
+    out = explicit.get("out", "slides.h5")
+    old = read_run(out, records=False)
+    if old.status == "running":
+        raise UsageError(f"--resume: {out} is marked running (another run, or one that crashed)")
+    file_settings = {**{("width" if k == "W" else k): v for k, v in old.model.to_dict().items()},
+                     **old.run}
+    for key, value in explicit.items():
+        if key in RESUME_FREE_KEYS or key == "out":
+            continue
+        merged = {**file_settings, key: value}
+        same = (_model_from(merged) == old.model) if key in MODEL_KEYS else (
+            _run_from(merged) == _run_from(file_settings))
+        if not same:
+            raise UsageError(f"--resume: {out} was made with {key}={file_settings.get(key)!r}, "
+                             f"not {value!r}; only {', '.join(RESUME_FREE_KEYS)} may change")
+    run = _run_from({**file_settings, **{k: explicit[k] for k in RESUME_FREE_KEYS if k in explicit}})
+    if "grains" not in explicit:
+        raise UsageError("--resume needs --grains: how many more grains per replica to record")
+    return Plan(model=old.model, run=run, out=out, scene=old.scene, resume=True, quiet=quiet,
+                stop_after_batches=stop_after)
+
+
+def _check_output(out: str, force: bool) -> None:
+    parent = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(parent):
+        raise UsageError(f"--out: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"--out: directory {parent} is not writable")
+    if os.path.exists(out) and not force:
+        raise UsageError(f"--out: {out} exists; use --force to overwrite it or --resume to continue it")
+
+
+def _check_init_file(path: str, model: ModelConfig, replicas: int) -> None:
+    state = read_run(path, records=False).state
+    h = state["heights"]
+    if h.shape[1:] != (model.L, model.W):
+        raise UsageError(f"--init: {path} holds a {h.shape[1]}x{h.shape[2]} lattice, "
+                         f"not {model.L}x{model.W}")
+    if h.shape[0] not in (1, replicas):
+        raise UsageError(f"--init: {path} holds {h.shape[0]} replicas; use --replicas {h.shape[0]} or 1")
+    try:
+        check_heights(np.repeat(h, replicas // h.shape[0], axis=0), model, replicas)
+    except ConfigError as exc:
+        raise UsageError(f"--init: {path}: {exc}") from None
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    lines = [
+        f"status        {s['status']}" + (f" (signal {s['signal']})" if s.get("signal") else ""),
+        f"grains        {s['grains_recorded']:,} recorded ({s['replicas']} x {s['grains_per_replica']:,}),"
+        f" after a transient of {s['transient_grains']:,} per replica"
+        + ("" if s["transient_settled"] else " (not settled)"),
+        f"avalanches    {s['avalanches']:,}",
+        f"mean outflow  {s['mean_outflow']:.4f} per grain",
+        f"mean height   {s['mean_height']:.4f}",
+        f"mean mass     {s['mean_mass']:.2f} topplings per grain",
+        f"throughput    {s['grains_per_second']:,.0f} grains/s, {s['topplings_per_second']:,.3g} topplings/s"
+        f" (compile {s['compile_seconds']:.1f} s, wall {s['wall_seconds']:.1f} s)",
+        f"file          {os.path.abspath(s['out'])}",
+    ]
+    print("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        plan = plan_from_args(argv)
+        if plan is None:
+            for s in SCENES.values():
+                print(f"{s.name:16s} {s.description}")
+            return 0
+        from .runner import execute
+        summary = execute(plan)
+    except (UsageError, ConfigError, RunFileError, RuntimeSetupError) as exc:
+        print(f"simulate: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    _print_summary(summary)
+    if summary["status"] != "complete":
+        return 128 + int(summary["signal"] or 2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
