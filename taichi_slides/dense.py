@@ -14,6 +14,7 @@ import taichi as ti
 from . import rng
 from .engine import Engine, SharedFields
 from .lattice import BOTTOM_SINK, SIDE_SINK
+from .state import records_from_raw
 
 # Per-avalanche accumulators in `acc`.
 A_MASS, A_MOVED, A_OUT_BOTTOM, A_OUT_SIDE, A_DIFFUSION, A_SLOPE, A_SIZE, A_LENGTH, A_WIDTH = range(9)
@@ -177,3 +178,24 @@ class DenseEngine(Engine):
         ws.apply_all()
         ws.affect_all()
         return bool(np.any(ws.running.to_numpy()))
+
+    def avalanche_frames(self, column: int = -1, replica: int = 0):
+        """Drop the next grain and step through its avalanche.
+
+        Returns (frames, record): frames[t] = (counts after step t, sites that
+        toppled in step t), both (L, W) int arrays of `replica`; record is that
+        grain's record (a dict of ints), the same the batch interface gives.
+        """
+        shape = (self.config.L, self.config.W)
+        ws = self._ws
+        self.begin_grain(column)
+        frames = []
+        while self.step():
+            if ws.toppled_any.to_numpy()[replica] == 0:
+                continue  # this replica stopped; others still run
+            sent = ws.to_left.to_numpy()[replica] + ws.to_right.to_numpy()[replica]
+            frames.append((ws.count.to_numpy()[replica].reshape(shape), (sent > 0).reshape(shape)))
+        ws.finish(0)
+        raw = ws.rec.to_numpy()[:, :1]
+        record = {k: int(v[replica, 0]) for k, v in records_from_raw(raw).items()}
+        return frames, record

@@ -1,0 +1,47 @@
+"""Fig. 1: toppling maps of a large avalanche in the scaling region and of an
+erosional slide (media/fig1.png), from the `fig1` and `fig1-erosion` scenes.
+
+    python scripts/fig1.py [--L 128] [--grains 100000]
+
+Runs both scenes through the command line (files fig1_scaling.h5 and
+fig1_erosion.h5 in --dir), then draws the largest avalanche of each.
+"""
+import argparse
+import os
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from taichi_slides import simulate
+from taichi_slides.recorder import read_run
+from taichi_slides.render import save_figure, toppling_map_figure
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--L", type=int, default=128)
+    p.add_argument("--grains", type=int, default=100_000)
+    p.add_argument("--dir", default="runs")
+    p.add_argument("--out", default="media/fig1.png")
+    a = p.parse_args()
+    os.makedirs(a.dir, exist_ok=True)
+    fig, axes = plt.subplots(2, 1, figsize=(9, 8), dpi=120, constrained_layout=True)
+    for ax, scene in zip(axes, ["fig1", "fig1-erosion"]):
+        path = os.path.join(a.dir, f"{scene}_L{a.L}.h5")
+        if not os.path.exists(path):
+            code = simulate.main(["--scene", scene, "--L", str(a.L), "--grains", str(a.grains),
+                                  "--out", path])
+            if code != 0:
+                raise SystemExit(code)
+        d = read_run(path)
+        r = int(np.argmax(d.maps["size"]))
+        count = d.maps["count"][r]
+        toppling_map_figure(count, ax=ax, title=(
+            f"{scene}: L={d.model.L}, mu0={d.model.mu0}, size {int(d.maps['size'][r])}, "
+            f"mass {int(count.sum())}, max {int(count.max())} topplings per site"))
+    save_figure(fig, a.out)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

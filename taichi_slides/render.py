@@ -1,0 +1,81 @@
+"""Pictures from run data: gray-scale toppling maps (Fig. 1) and GIF movies.
+
+Headless: matplotlib's Agg backend, imageio for GIFs.  Inputs are NumPy arrays
+(from `recorder.read_run` or an engine); nothing here simulates.
+
+The lattice is a brick array (odd rows shifted half a cell), so each site is
+drawn as two pixels wide and odd rows are offset by one pixel.  As in the
+paper, transport runs from left to right.
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import imageio.v2 as imageio  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import BoundaryNorm, ListedColormap  # noqa: E402
+
+# Fig. 1: untoppled white, then 1, 2, 3 and >= 4 topplings in darkening grays.
+TOPPLING_COLORS = ["#ffffff", "#c8c8c8", "#909090", "#505050", "#000000"]
+TOPPLING_LABELS = ["0", "1", "2", "3", "≥4"]
+
+
+def brick_image(values: np.ndarray) -> np.ndarray:
+    """(L, W) site values -> (W*2+1, L) pixels: rows of the lattice become columns."""
+    L, W = values.shape
+    img = np.zeros((L, 2 * W + 1), dtype=values.dtype)
+    for parity in (0, 1):
+        rows = values[parity::2]
+        img[parity::2, parity:parity + 2 * W:2] = rows
+        img[parity::2, parity + 1:parity + 2 * W:2] = rows
+    return img.T  # transport (row index) along x
+
+
+def toppling_levels(count: np.ndarray) -> np.ndarray:
+    """Map toppling counts to the five gray levels 0, 1, 2, 3, >=4."""
+    return np.minimum(np.asarray(count), 4)
+
+
+def toppling_map_figure(count: np.ndarray, title: str = "", ax=None):
+    """A Fig. 1 style map of one avalanche's toppling counts, shape (L, W)."""
+    if ax is None:
+        L, W = count.shape
+        fig, ax = plt.subplots(figsize=(min(12, 2 + L / 12), min(8, 1 + W / 12)), dpi=120)
+    else:
+        fig = ax.figure
+    cmap = ListedColormap(TOPPLING_COLORS)
+    norm = BoundaryNorm(np.arange(-0.5, 5.5), cmap.N)
+    im = ax.imshow(brick_image(toppling_levels(count)), cmap=cmap, norm=norm, interpolation="nearest",
+                   aspect="auto", origin="lower", extent=(0, count.shape[0], 0, count.shape[1]))
+    ax.set_xlabel("row i (transport →)")
+    ax.set_ylabel("column j")
+    if title:
+        ax.set_title(title)
+    cbar = fig.colorbar(im, ax=ax, ticks=range(5), fraction=0.03, pad=0.02)
+    cbar.ax.set_yticklabels(TOPPLING_LABELS)
+    cbar.set_label("topplings per site")
+    return fig
+
+
+def save_figure(fig, path: str) -> None:
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def frame_rgb(count: np.ndarray, active: np.ndarray | None = None, scale: int = 3) -> np.ndarray:
+    """One movie frame (uint8 RGB): toppling levels so far, sites toppling now in red."""
+    gray = np.array([int(c[1:3], 16) for c in TOPPLING_COLORS], dtype=np.uint8)
+    img = gray[brick_image(toppling_levels(count))]
+    rgb = np.repeat(img[:, :, None], 3, axis=2)
+    if active is not None:
+        hot = brick_image(np.asarray(active) > 0)
+        rgb[hot] = (220, 30, 30)
+    rgb = rgb[::-1]  # origin lower, as in the PNG maps
+    # a site is two pixels tall (brick offset) and one wide: widen to keep it square
+    return np.kron(rgb, np.ones((scale, 2 * scale, 1), dtype=np.uint8))
+
+
+def write_gif(frames: list[np.ndarray], path: str, fps: float = 12.0) -> None:
+    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
