@@ -119,3 +119,33 @@ def fit_scaling(x: np.ndarray, y: np.ndarray, xmin: float, xmax: float,
 def avalanches(records: dict[str, np.ndarray]) -> np.ndarray:
     """Mask of the records that are avalanches (size > 0)."""
     return np.asarray(records["size"]) > 0
+
+
+def log_binned_density(values: np.ndarray, bins_per_decade: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Probability density of positive integer values in logarithmic bins (centres, P)."""
+    v = np.asarray(values).ravel()
+    v = v[v > 0]
+    if v.size == 0:
+        return np.zeros(0), np.zeros(0)
+    top = np.log10(v.max() + 1)
+    edges = np.unique(np.floor(np.logspace(0, top, max(2, int(np.ceil(top * bins_per_decade)) + 1))))
+    edges = np.append(edges, edges[-1] + 1)
+    counts, _ = np.histogram(v, bins=edges)
+    widths = np.diff(edges)  # integers inside each bin
+    keep = counts > 0
+    centres = np.sqrt(edges[:-1] * (edges[1:] - 1).clip(min=1))
+    return centres[keep], counts[keep] / widths[keep] / v.size
+
+
+def multifractal_spectrum(x: np.ndarray, p: np.ndarray, L: float, L0: float = 0.25,
+                          X0: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's Eqs. (1)-(2): alpha = log(X/X0) / log(L/L0), phi = log P / log(L/L0).
+
+    Curves from several L collapse onto one phi(alpha) when the multifractal form
+    P(X, L) ~ (L/L0)^phi(alpha) holds (L0 = X0 = 1/4 in the paper).
+    """
+    x = np.asarray(x, np.float64)
+    p = np.asarray(p, np.float64)
+    keep = (x > 0) & (p > 0)
+    scale = np.log(L / L0)
+    return np.log(x[keep] / X0) / scale, np.log(p[keep]) / scale
