@@ -21,7 +21,7 @@ import taichi as ti
 from . import rng, runtime
 from .config import ConfigError, ModelConfig
 from .lattice import BOTTOM_SINK, build_neighbours
-from .rules import DISORDER_GLOBAL, DISORDER_SITE, decide, is_unstable
+from .rules import DISORDER_GLOBAL, DISORDER_SITE, decide, is_unstable, slope_possible
 from .state import (INIT_KINDS, POOL, RECORD_FIELDS, T_AVALANCHES, T_DIFFUSION, T_GRAINS, T_MOVED,
                     T_OUT_BOTTOM, T_OUT_SIDE, T_SLOPE, T_STEPS, T_TOPPLINGS, TOTAL_FIELDS,
                     check_grains, check_heights, concat_records, random_heights, records_from_raw)
@@ -74,8 +74,12 @@ class SharedFields:
 
     @ti.func
     def site_unstable(self, r, s, hc, sigma_c):
-        return is_unstable(self.h[r, s], self.height(r, self.down_left[s]),
-                           self.height(r, self.down_right[s]), hc, sigma_c)
+        h = self.h[r, s]
+        u = ti.i32(h >= hc)
+        if not u and slope_possible(h, sigma_c):  # rare: only then read the neighbours
+            u = is_unstable(h, self.height(r, self.down_left[s]),
+                            self.height(r, self.down_right[s]), hc, sigma_c)
+        return u
 
     @ti.func
     def decide_site(self, r, s, step_k, hc, sigma_c, thr, disorder):
@@ -96,21 +100,20 @@ class SharedFields:
         self.rec[r, g, 5] = out_side
         self.rec[r, g, 6] = length
         self.rec[r, g, 7] = width
-        self.totals[r, T_GRAINS] += 1
-        self.totals[r, T_AVALANCHES] += ti.i64(size > 0)
-        self.totals[r, T_TOPPLINGS] += mass
-        self.totals[r, T_DIFFUSION] += diffusion
-        self.totals[r, T_SLOPE] += slope
-        self.totals[r, T_MOVED] += moved
-        self.totals[r, T_OUT_BOTTOM] += out_bottom
-        self.totals[r, T_OUT_SIDE] += out_side
-        self.totals[r, T_STEPS] += duration
+        # Plain read-modify-write, not `+=`: Taichi compiles `field[...] += v` to an
+        # atomic (a `lock`ed instruction on x64) even inside the serial per-replica
+        # loop, and each replica owns its row of every field.
+        adds = (1, ti.i64(size > 0), mass, diffusion, slope, moved, out_bottom, out_side, duration)
+        for k in ti.static(range(9)):
+            col = ti.static((T_GRAINS, T_AVALANCHES, T_TOPPLINGS, T_DIFFUSION, T_SLOPE, T_MOVED,
+                             T_OUT_BOTTOM, T_OUT_SIDE, T_STEPS)[k])
+            self.totals[r, col] = self.totals[r, col] + adds[k]
         if ti.static(self.check):
             total = ti.i64(0)
             for s in range(self.N):
                 total += self.h[r, s]
             self.content[r, g] = total
-        self.grain_index[r] += 1
+        self.grain_index[r] = self.grain_index[r] + 1
 
     @ti.func
     def capture_if_largest(self, r, size):
@@ -142,33 +145,21 @@ class FastWorkspace(SharedFields):
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
         self.allocate_shared(replicas, L, W, batch, capture, check)
         n = self.N
-        self.touch_mark = ti.field(ti.i64, shape=(replicas, n))  # stamp: in the touched list of that step
         # Lists get one slack slot: branch-free appends write one past the last entry.
         self.active = ti.field(ti.i32, shape=(replicas, 2, n + 1))   # active sites, two buffers (now, next)
         self.top_site = ti.field(ti.i32, shape=(replicas, n + 1))    # topplers of this step ...
         self.top_left = ti.field(ti.i32, shape=(replicas, n + 1))    # ... grains each sends left
         self.top_right = ti.field(ti.i32, shape=(replicas, n + 1))   # ... and right
-        self.touched = ti.field(ti.i32, shape=(replicas, n + 1))     # sites whose height may change this step
-        self.touched_old = ti.field(ti.i32, shape=(replicas, n + 1))  # their heights at time t
-        self.toppled = ti.field(ti.i32, shape=(replicas, n))     # distinct sites toppled in this avalanche
+        self.toppled = ti.field(ti.i32, shape=(replicas, n + 1))     # distinct sites toppled in this avalanche
+        self.delta = ti.field(ti.i32, shape=(replicas, n))  # net height change in this step (all 0 between steps)
         self.n_toppled = ti.field(ti.i32, shape=replicas)
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`
 
     def reset(self) -> None:
         self.reset_stamps()
-        self.touch_mark.fill(NO_STAMP)
         self.n_toppled.fill(0)
+        self.delta.fill(0)
         self.row_count.fill(0)
-
-    @ti.func
-    def touch(self, r, x, T, n):
-        """Remember x's height at time t, once per step (branch-free append)."""
-        if x >= 0:
-            self.touched[r, n] = x
-            self.touched_old[r, n] = self.h[r, x]
-            n += ti.i32(self.touch_mark[r, x] != T)
-            self.touch_mark[r, x] = T
-        return n
 
     @ti.func
     def push_if_unstable(self, r, y, nxt, n, hc, sigma_c):
@@ -179,9 +170,11 @@ class FastWorkspace(SharedFields):
     def affect(self, r, y, T1, nxt, n, hc, sigma_c):
         """Mark y affected at T1 and list it if it could topple (once per site and step)."""
         if y >= 0:
-            if self.last_affected[r, y] != T1:
-                self.last_affected[r, y] = T1
-                n = self.push_if_unstable(r, y, nxt, n, hc, sigma_c)
+            # branch-free: whether y was already affected in this step is unpredictable
+            fresh = ti.i32(self.last_affected[r, y] != T1)
+            self.last_affected[r, y] = T1
+            self.active[r, nxt, n] = y
+            n += fresh & self.site_unstable(r, y, hc, sigma_c)
         return n
 
     @ti.func
@@ -192,7 +185,7 @@ class FastWorkspace(SharedFields):
         landing = column
         if landing < 0:
             landing = rng.drive_column(grain_k, self.W)
-        self.h[r, landing] += 1
+        self.h[r, landing] = self.h[r, landing] + 1  # not `+=`: that is atomic (see finish_record)
         T0 = self.clock[r] + 1
         self.last_affected[r, landing] = T0
         n_act = 0
@@ -205,7 +198,6 @@ class FastWorkspace(SharedFields):
         out_bottom = ti.i64(0)
         out_side = ti.i64(0)
         diffusion = ti.i64(0)
-        slope = ti.i64(0)
         length = 0
         while n_act > 0:
             T = T0 + t
@@ -215,72 +207,99 @@ class FastWorkspace(SharedFields):
             n_top = 0
             for k in range(n_act):
                 s = self.active[r, cur, k]
-                to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
+                h_s = self.h[r, s]
+                # The neighbours matter only if rule (ii) can fire; otherwise any
+                # heights >= 0 give the same decision, so pass non-sink zeros.
+                h_l = 0
+                h_r = 0
+                l_sink = 0
+                r_sink = 0
+                same = 0
+                if slope_possible(h_s, sigma_c):
+                    dl = self.down_left[s]
+                    dr = self.down_right[s]
+                    h_l = self.height(r, dl)
+                    h_r = self.height(r, dr)
+                    l_sink = ti.i32(dl < 0)
+                    r_sink = ti.i32(dr < 0)
+                    if ti.static(self.W == 1):  # one site below: only possible for W == 1
+                        same = ti.i32(dl == dr and dl >= 0)
+                to_left, to_right, d = decide(h_s, h_l, h_r, l_sink, r_sink, same,
+                                              hc, sigma_c, thr, disorder, step_k, s)
                 self.top_site[r, n_top] = s
                 self.top_left[r, n_top] = to_left
                 self.top_right[r, n_top] = to_right
                 n_top += ti.i32(to_left + to_right > 0)
-                diffusion += d
-                slope += to_left + to_right - 2 * d
+                diffusion += d  # the slope grains follow at the end: moved - 2 * diffusion
             if n_top == 0:
                 break
-            n_touch = 0
-            for k in range(n_top):
-                s = self.top_site[r, k]
-                n_touch = self.touch(r, s, T, n_touch)
-                n_touch = self.touch(r, self.down_left[s], T, n_touch)
-                n_touch = self.touch(r, self.down_right[s], T, n_touch)
-            # 2. all moves are applied at once
+            # 2. all moves are applied at once; `delta` collects each site's net
+            #    change of this step (it is all zero between steps)
             for k in range(n_top):
                 s = self.top_site[r, k]
                 to_left = self.top_left[r, k]
                 to_right = self.top_right[r, k]
-                self.h[r, s] -= to_left + to_right
+                sent = to_left + to_right
+                # plain read-modify-write, not `+=` (that is atomic, see finish_record)
+                self.h[r, s] = self.h[r, s] - sent
+                self.delta[r, s] = self.delta[r, s] - sent
                 for side in ti.static(range(2)):
                     x = self.down_left[s] if side == 0 else self.down_right[s]
-                    sent = to_left if side == 0 else to_right
+                    got = to_left if side == 0 else to_right
                     if x >= 0:
-                        self.h[r, x] += sent
+                        self.h[r, x] = self.h[r, x] + got
+                        self.delta[r, x] = self.delta[r, x] + got
                     elif x == BOTTOM_SINK:
-                        out_bottom += sent
+                        out_bottom += got
                     else:
-                        out_side += sent
+                        out_side += got
                 c = self.count[r, s] + 1
                 self.count[r, s] = c
-                if c == 1:
-                    self.toppled[r, size] = s
-                    size += 1
-                    length = ti.max(length, self.row[s] + 1)
-                mass += 1
-                moved += to_left + to_right
-            # 3. sites whose height changed, and the sites they feed from, are affected
+                first = ti.i32(c == 1)  # first toppling of s in this avalanche (branch-free)
+                self.toppled[r, size] = s
+                size += first
+                length = ti.max(length, first * (self.row[s] + 1))
+                moved += sent
+            mass += n_top
+            # 3. sites whose height changed, and the sites they feed from, are affected.
+            #    Only topplers and their downward neighbours can change; clearing
+            #    `delta` on the first visit also skips repeats of a site.
             T1 = T + 1
             nxt = 1 - cur
             n_next = 0
-            for k in range(n_touch):
-                x = self.touched[r, k]
-                if self.h[r, x] != self.touched_old[r, k]:
-                    n_next = self.affect(r, x, T1, nxt, n_next, hc, sigma_c)
-                    n_next = self.affect(r, self.up_a[x], T1, nxt, n_next, hc, sigma_c)
-                    n_next = self.affect(r, self.up_b[x], T1, nxt, n_next, hc, sigma_c)
+            for k in range(n_top):
+                s = self.top_site[r, k]
+                for side in ti.static(range(3)):
+                    x = s
+                    if ti.static(side == 1):
+                        x = self.down_left[s]
+                    if ti.static(side == 2):
+                        x = self.down_right[s]
+                    if x >= 0:
+                        if self.delta[r, x] != 0:
+                            self.delta[r, x] = 0
+                            n_next = self.affect(r, x, T1, nxt, n_next, hc, sigma_c)
+                            n_next = self.affect(r, self.up_a[x], T1, nxt, n_next, hc, sigma_c)
+                            n_next = self.affect(r, self.up_b[x], T1, nxt, n_next, hc, sigma_c)
             # 4. unaffected active sites stay active while their memory lasts; their
             #    heights and downward neighbours did not change, so they still could topple
             for k in range(n_act):
                 s = self.active[r, cur, k]
                 a = self.last_affected[r, s]
-                if a != T1 and T1 - a < memory:
-                    self.active[r, nxt, n_next] = s
-                    n_next += 1
+                self.active[r, nxt, n_next] = s
+                n_next += ti.i32(a != T1 and T1 - a < memory)  # branch-free append
             cur = nxt
             n_act = n_next
             t += 1
+        slope = moved - 2 * diffusion  # grains moved by rule (ii)
         self.clock[r] = T0 + t + 1
         self.n_toppled[r] = size
         width = 0
         for k in range(size):
             i = self.row[self.toppled[r, k]]
-            self.row_count[r, i] += 1
-            width = ti.max(width, self.row_count[r, i])
+            c = self.row_count[r, i] + 1
+            self.row_count[r, i] = c
+            width = ti.max(width, c)
         for k in range(size):
             self.row_count[r, self.row[self.toppled[r, k]]] = 0
         self.capture_if_largest(r, size)

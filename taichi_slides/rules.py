@@ -19,6 +19,14 @@ def is_unstable(h: ti.i32, h_left: ti.i32, h_right: ti.i32, hc: ti.i32, sigma_c:
 
 
 @ti.func
+def slope_possible(h: ti.i32, sigma_c: ti.i32) -> ti.i32:
+    """Can a slope of this site reach sigma_c?  Only if h >= sigma_c, because every
+    neighbour height (sinks read 0) is >= 0.  Lets callers skip reading the
+    neighbours' heights: with h < sigma_c, rule (ii) cannot fire whatever they are."""
+    return ti.i32(h >= sigma_c)
+
+
+@ti.func
 def decide(h: ti.i32, h_left: ti.i32, h_right: ti.i32,
            left_is_sink: ti.i32, right_is_sink: ti.i32, same_site: ti.i32,
            hc: ti.i32, sigma_c: ti.i32, mu0_threshold: ti.i64, disorder: ti.i32,
