@@ -5,8 +5,9 @@
 Prints, for the fast engine with 1 thread x 1 replica and 2 threads x 2
 replicas, and for the dense reference stepper: driven grains per second,
 topplings (mass) per second and the compile time of the first batch.  Each
-figure is the best of --repeats timed runs after a warm-up (the machine is
-shared and noisy; the best run is the least disturbed one).
+figure is the best of --repeats timed runs after a warm-up, the two fast
+configurations interleaved (the machine is shared and noisy; the best run is
+the least disturbed one, and interleaving exposes both to the same noise).
 """
 from __future__ import annotations
 
@@ -21,22 +22,25 @@ from taichi_slides.dense import DenseEngine
 from taichi_slides.engine import FastEngine
 
 
-def measure(engine_cls, cfg, threads, replicas, grains, repeats, seed=1):
+def measure(engine_cls, cfg, threads, replicas, grains, seed=1):
+    """One timed run of `grains` grains per replica after a warm-up from the random start."""
     runtime.init("cpu", threads=threads)
     eng = engine_cls(cfg, replicas=replicas, seed=seed, batch=min(grains, 8192))
     compile_s = eng.compile_seconds
     eng.initialize("random")
-    eng.run(max(grains // 4, 1))  # warm-up from the random start
-    best = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        recs = eng.run(grains)
-        dt = time.perf_counter() - t0
-        rate = (replicas * grains / dt, float(recs["mass"].sum()) / dt)
-        best = rate if best is None or rate[1] > best[1] else best
+    eng.run(max(grains // 4, 1))
+    t0 = time.perf_counter()
+    recs = eng.run(grains)
+    dt = time.perf_counter() - t0
     eng.close()
     return {"engine": engine_cls.name, "threads": threads, "replicas": replicas,
-            "grains_per_s": best[0], "topplings_per_s": best[1], "compile_s": compile_s}
+            "grains_per_s": replicas * grains / dt, "topplings_per_s": float(recs["mass"].sum()) / dt,
+            "compile_s": compile_s}
+
+
+def best_of(rows):
+    best = max(rows, key=lambda r: r["topplings_per_s"])
+    return {**best, "compile_s": rows[0]["compile_s"], "runs": [r["topplings_per_s"] for r in rows]}
 
 
 def main() -> None:
@@ -52,13 +56,18 @@ def main() -> None:
     cfg = ModelConfig(L=a.L, mu0=a.mu0, hc=2, sigma_c=8, boundary=a.boundary)
     print(f"config: L={cfg.L} W={cfg.W} mu0={cfg.mu0} hc={cfg.hc} sigma_c={cfg.sigma_c} "
           f"{cfg.boundary} sides, random start")
-    rows = [measure(FastEngine, cfg, 1, 1, a.grains, a.repeats),
-            measure(FastEngine, cfg, 2, 2, a.grains, a.repeats),
-            measure(DenseEngine, cfg, 2, 1, a.dense_grains, 1)]
-    print(f"{'engine':8s} {'threads':>7s} {'replicas':>8s} {'grains/s':>12s} {'topplings/s':>12s} {'compile s':>9s}")
+    runs = {(1, 1): [], (2, 2): []}
+    for _ in range(a.repeats):
+        for threads, replicas in runs:
+            runs[threads, replicas].append(measure(FastEngine, cfg, threads, replicas, a.grains))
+    rows = [best_of(runs[1, 1]), best_of(runs[2, 2]),
+            measure(DenseEngine, cfg, 2, 1, a.dense_grains)]
+    print(f"{'engine':8s} {'threads':>7s} {'replicas':>8s} {'grains/s':>12s} {'topplings/s':>12s} "
+          f"{'first compile s':>15s}")
     for r in rows:
+        comp = f"{r['compile_s']:15.2f}" if r["engine"] == "fast" else f"{'(per step)':>15s}"
         print(f"{r['engine']:8s} {r['threads']:7d} {r['replicas']:8d} {r['grains_per_s']:12.4g} "
-              f"{r['topplings_per_s']:12.4g} {r['compile_s']:9.2f}")
+              f"{r['topplings_per_s']:12.4g} {comp}")
     one, two, dense = rows
     scaling = two["topplings_per_s"] / one["topplings_per_s"]
     print(f"2-thread scaling: {scaling:.2f}x   fast/dense (1 replica): "
