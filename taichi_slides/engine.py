@@ -269,11 +269,11 @@ class FastWorkspace(SharedFields):
             n_next = 0
             for k in range(n_top):
                 s = self.top_site[r, k]
-                for side in ti.static(range(3)):
+                for side in range(3):  # a runtime loop: unrolling it triples the compile time
                     x = s
-                    if ti.static(side == 1):
+                    if side == 1:
                         x = self.down_left[s]
-                    if ti.static(side == 2):
+                    elif side == 2:
                         x = self.down_right[s]
                     if x >= 0:
                         if self.delta[r, x] != 0:
