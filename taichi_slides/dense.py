@@ -111,19 +111,12 @@ class DenseWorkspace(SharedFields):
                     elif x == SIDE_SINK:
                         ti.atomic_add(self.acc[r, A_OUT_SIDE], out)
 
-    @ti.func
-    def changed_at(self, r, x):
-        c = 0
-        if x >= 0:
-            c = self.changed[r, x]
-        return c
-
     @ti.kernel
     def affect_all(self):
         for r, s in self.h:
             if self.running[r] and self.toppled_any[r] > 0:
-                if self.changed[r, s] or self.changed_at(r, self.down_left[s]) or \
-                        self.changed_at(r, self.down_right[s]):
+                if self.changed[r, s] or self.at_site(self.changed, r, self.down_left[s]) or \
+                        self.at_site(self.changed, r, self.down_right[s]):
                     self.last_affected[r, s] = self.start[r] + self.steps[r] + 1
         for r in range(self.R):
             if self.running[r]:

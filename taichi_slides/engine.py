@@ -65,12 +65,17 @@ class SharedFields:
             getattr(self, name).from_numpy(getattr(nb, name))
 
     @ti.func
-    def height(self, r, x):
-        """Height of site x, or 0 for a sink (x < 0)."""
-        v = 0
+    def at_site(self, f: ti.template(), r, x):
+        """f[r, x] for a site, 0 for a sink (x < 0)."""
+        v = ti.cast(0, f.dtype)
         if x >= 0:
-            v = self.h[r, x]
+            v = f[r, x]
         return v
+
+    @ti.func
+    def height(self, r, x):
+        """Height of site x; a sink reads 0."""
+        return self.at_site(self.h, r, x)
 
     @ti.func
     def site_unstable(self, r, s, hc, sigma_c):
