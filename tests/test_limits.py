@@ -95,6 +95,19 @@ def test_dhar_ramaswamy_exponents():
     assert abs(slope_w - 0.5) < 0.05
 
 
+def test_steady_state_outflow_is_one_per_grain():
+    # MODEL.md: in the steady state the mean of J is 1 per driven grain.  Over 2 x 100k grains
+    # J - 1 = -(change of the pile content) / grains, and the content of a 32 x 32 pile at
+    # mu0 = 0.7 fluctuates by far less than 1 % of 10^5 grains.
+    cfg = ModelConfig(L=32, W=32, mu0=0.7, boundary="periodic")
+    eng, _ = run(cfg, 20_000)
+    recs = eng.run(100_000)
+    eng.close()
+    J = recs["outflow_bottom"] + recs["outflow_side"]
+    assert abs(J.mean() - 1) < 0.01
+    assert recs["outflow_side"].sum() == 0  # periodic: no side sinks
+
+
 # --- mu0 = 0: only the slope rule ------------------------------------------------
 
 def test_mu0_zero_only_the_slope_rule_moves_grains():
@@ -169,4 +182,39 @@ def test_large_lattice_512():
     recs = eng.run(4000)
     assert_conserved(eng, recs, before)
     assert recs["length"].max() <= 512
+    eng.close()
+
+
+# --- slow: longer, larger runs (python -m pytest -m slow) ---------------------------
+
+@pytest.mark.slow
+def test_dhar_ramaswamy_exponents_at_L256():
+    # 2 x 1M grains at L = 256, periodic (~10 s).  Measured: tau_t = 1.495 +- 0.002 on [8, 128],
+    # tau_s = 1.34 on [16, 500]; the remaining offsets are corrections to scaling, hence 0.03.
+    cfg = ModelConfig(L=256, mu0=1.0, boundary="periodic")
+    eng, recs = run(cfg, 1_000_000, replicas=2, batch=50_000)
+    eng.close()
+    aval = recs["size"] > 0
+    fit_t = fit_cumulative(recs["duration"][aval], 8, 128)
+    fit_s = fit_cumulative(recs["size"][aval], 16, 500)
+    assert abs(fit_t.tau - 1.5) < 0.03, fit_t
+    assert abs(fit_s.tau - 4 / 3) < 0.03, fit_s
+    assert np.array_equal(recs["size"], recs["mass"])
+
+
+@pytest.mark.slow
+def test_long_build_up_at_tiny_mu0_on_48x48():
+    # mu0 = 1e-6 from empty: ~1.6 M grains fill a 48 x 48 pile to its slope limit (mean height
+    # ~115, measured); the totals stay exact (64-bit) and the outflow then balances the input.
+    cfg = ModelConfig(L=48, W=48, mu0=1e-6)
+    eng = FastEngine(cfg, replicas=2, seed=8, batch=20_000)
+    eng.initialize("empty")
+    recs = eng.run(2_000_000)
+    t = eng.totals()
+    content = eng.heights().reshape(2, -1).sum(1)
+    assert np.array_equal(content + t["outflow_bottom"] + t["outflow_side"], t["grains"])
+    J = recs["outflow_bottom"] + recs["outflow_side"]
+    assert J[:, :100_000].mean() < 0.5
+    assert abs(J[:, -300_000:].mean() - 1) < 0.01
+    assert slopes_stable(eng.heights(), cfg)
     eng.close()
