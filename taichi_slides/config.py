@@ -60,7 +60,10 @@ def parse_memory(value: Any) -> int | str:
         return INF
     if isinstance(value, float) and math.isinf(value) and value > 0:
         return INF
-    return _in_range("memory", _integer("memory", value), 1)
+    try:
+        return _in_range("memory", _integer("memory", value), 1)
+    except ConfigError:
+        raise ConfigError(f"memory must be an integer >= 1 or inf, got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,22 @@ def parse_transient(value: Any) -> int | str:
         raise ConfigError(f"transient must be 'auto' or an integer >= 0, got {value!r}") from None
 
 
+def _parse_record(value: Any) -> tuple[str, ...] | None:
+    """None (all), 'none' or [] (no tables), a comma-separated string or a list of names."""
+    from .state import RECORD_FIELDS  # local: state imports this module
+    if value is None or value == "all":
+        return None
+    if value == "none":
+        return ()
+    if isinstance(value, str):
+        value = [r.strip() for r in value.split(",") if r.strip()]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(r, str) for r in value):
+        raise ConfigError(f"record must be all, none, or a list of {', '.join(RECORD_FIELDS)}; got {value!r}")
+    for name in value:
+        _choice("record", name, RECORD_FIELDS)
+    return tuple(dict.fromkeys(value))
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """How a run is carried out.  Results depend only on (model, replicas, seed, init,
@@ -166,7 +185,7 @@ class RunConfig:
     arch: str = "cpu"
     engine: str = "fast"
     batch: int = 8192             # grains per replica per kernel call, at most
-    record: tuple[str, ...] = ()  # observables to store; () = all of them
+    record: tuple[str, ...] | None = None  # observables to store; None = all, () = none
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
 
     def __post_init__(self) -> None:
@@ -175,6 +194,9 @@ class RunConfig:
         set_("transient", parse_transient(self.transient))
         if not isinstance(self.init, str) or not self.init:
             raise ConfigError(f"init must be empty, random or a path to an .h5 file, got {self.init!r}")
+        for name in ("arch", "engine"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
         set_("replicas", _in_range("replicas", _integer("replicas", self.replicas), 1, 1 << 16))
         set_("seed", _in_range("seed", _integer("seed", self.seed), 0, 2**64 - 1))
         if self.threads is not None:
@@ -182,18 +204,14 @@ class RunConfig:
         set_("arch", _choice("arch", self.arch, ARCH_CHOICES))
         set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
         set_("batch", _in_range("batch", _integer("batch", self.batch), 1, 1 << 20))
-        from .state import RECORD_FIELDS  # local: state imports this module
-        record = tuple(self.record) if not isinstance(self.record, str) else tuple(
-            r.strip() for r in self.record.split(",") if r.strip())
-        for name in record:
-            _choice("record", name, RECORD_FIELDS)
-        set_("record", record)
-        set_("maps", bool(self.maps))
+        set_("record", _parse_record(self.record))
+        if not isinstance(self.maps, bool):
+            raise ConfigError(f"maps must be true or false, got {self.maps!r}")
 
     @property
     def recorded_fields(self) -> tuple[str, ...]:
         from .state import RECORD_FIELDS
-        return self.record or RECORD_FIELDS
+        return RECORD_FIELDS if self.record is None else self.record
 
     @property
     def init_is_file(self) -> bool:
@@ -201,7 +219,7 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d["record"] = list(self.record)
+        d["record"] = None if self.record is None else list(self.record)
         return d
 
     def replace(self, **changes: Any) -> "RunConfig":

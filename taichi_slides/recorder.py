@@ -3,8 +3,11 @@
 Layout (format 1; also in README.md):
 
     /                attrs: model="tadic-landslide", format, taichi_slides_version,
-                     config (resolved configuration, JSON), scene, seed, created,
-                     versions (JSON: python, taichi, numpy, h5py), status
+                     config (resolved configuration of the first leg, JSON), scene,
+                     seed (a decimal string: seeds go up to 2**64-1), created,
+                     versions (JSON: python, taichi, numpy, h5py), legs (JSON: one
+                     entry per invocation, the first and each resume: when, how
+                     many grains, threads, arch, engine, batch), status
                      ("running" | "interrupted" | "complete")
     /records/NAME    (replicas, grains) integer, one per recorded observable, in
                      driving order; chunked, gzip-compressed, grows along axis 1
@@ -41,7 +44,7 @@ from .state import RECORD_DTYPES, TOTAL_FIELDS
 
 MODEL_NAME = "tadic-landslide"
 FORMAT = 1
-CHUNK = 16384
+CHUNK_VALUES = 1 << 21  # values per chunk (16 MiB of int64): far below HDF5's 4 GiB chunk limit
 
 
 class RunFileError(ConfigError):
@@ -109,6 +112,13 @@ def read_run(path: str, records: bool = True) -> RunData:
     return data
 
 
+def _leg(run: dict[str, Any], resume: bool) -> dict[str, Any]:
+    """Provenance of one invocation (the first, or a resume): how it ran, not what it computes."""
+    return {"started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "resume": resume, "taichi_slides_version": __version__, "host": platform.node(),
+            **{k: run[k] for k in ("grains", "threads", "arch", "engine", "batch")}}
+
+
 class RunWriter:
     """Writes one run file through a private sibling, renamed into place by `commit`."""
 
@@ -134,11 +144,13 @@ class RunWriter:
         h5.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         h5.attrs["versions"] = json.dumps(library_versions())
         h5.attrs["status"] = "running"
+        h5.attrs["legs"] = json.dumps([_leg(run, resume=False)])
         R = run["replicas"]
         rec = h5.create_group("records")
         for name in record_fields:
             rec.create_dataset(name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
-                               chunks=(R, CHUNK), compression="gzip", compression_opts=4, shuffle=True)
+                               chunks=(R, max(1, min(16384, CHUNK_VALUES // R))),
+                               compression="gzip", compression_opts=4, shuffle=True)
         st = h5.create_group("state")
         st.create_dataset("height", shape=(R, model.L, model.W), dtype=np.int32)
         st.create_dataset("grains", shape=(R,), dtype=np.int64)
@@ -157,12 +169,22 @@ class RunWriter:
         return cls(path, temp, h5)
 
     @classmethod
-    def reopen(cls, path: str) -> "RunWriter":
-        """Continue an existing run file (for --resume), through a copy."""
+    def reopen(cls, path: str, run: dict[str, Any]) -> "RunWriter":
+        """Continue an existing run file (for --resume), through a copy.
+
+        Records beyond the saved state (a run killed between writing a batch's
+        records and its state) are dropped, so the file continues exactly.
+        """
         temp = cls._temp_for(path)
         shutil.copy2(path, temp)
         h5 = h5py.File(temp, "r+")
         h5.attrs["status"] = "running"
+        recorded = int(h5["state"].attrs["recorded"])
+        for ds in h5["records"].values():
+            if ds.shape[1] > recorded:
+                ds.resize(recorded, axis=1)
+        legs = json.loads(h5.attrs.get("legs", "[]"))
+        h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True)])
         return cls(path, temp, h5)
 
     # --- writing --------------------------------------------------------------

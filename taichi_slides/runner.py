@@ -23,13 +23,18 @@ from .recorder import RunWriter, read_run
 from .state import TOTAL_FIELDS
 
 # Automatic transient (documented in README, "Transient"): blocks of
-# max(1000, L*W/4) grains per replica; settled once the mean outflow per grain
-# over the last SETTLE_BLOCKS blocks is within OUTFLOW_TOL of the input (1) and
-# the mean height moved by less than HEIGHT_TOL (relative) over those blocks.
-SETTLE_BLOCKS = 4
-OUTFLOW_TOL = 0.05
-HEIGHT_TOL = 0.02
-MAX_TRANSIENT_BLOCKS = 400
+# max(1000, L*W/4) grains per replica, the mean height taken after each block.
+# After at least MIN_BLOCKS blocks, the last half of the blocks is split in two
+# quarters; the transient is over when the mean height of the later quarter
+# equals that of the earlier one within SETTLE_SIGMAS standard errors (from the
+# block-to-block scatter; floor: HEIGHT_FLOOR relative, for frozen piles), and
+# the mean outflow over the last half is 1 within the same tolerance (floor
+# OUTFLOW_FLOOR).  A slow fill drifts by more than its noise and keeps going.
+MIN_BLOCKS = 16
+SETTLE_SIGMAS = 2.0
+HEIGHT_FLOOR = 1e-3
+OUTFLOW_FLOOR = 0.01
+MAX_TRANSIENT_BLOCKS = 2000
 TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 
 
@@ -68,11 +73,18 @@ def auto_block(model: ModelConfig) -> int:
 
 
 def transient_settled(mean_height: list[float], mean_outflow: list[float]) -> bool:
-    if len(mean_height) <= SETTLE_BLOCKS:
+    k = len(mean_height)
+    if k < MIN_BLOCKS:
         return False
-    j = float(np.mean(mean_outflow[-SETTLE_BLOCKS:]))
-    h_now, h_then = mean_height[-1], mean_height[-1 - SETTLE_BLOCKS]
-    return abs(j - 1.0) < OUTFLOW_TOL and abs(h_now - h_then) / max(h_now, 0.05) < HEIGHT_TOL
+    half_h = np.asarray(mean_height[k - k // 2:])
+    half_j = np.asarray(mean_outflow[k - k // 2:])
+    early, late = np.array_split(half_h, 2)
+    drift = late.mean() - early.mean()
+    se_drift = np.sqrt(early.var(ddof=1) / early.size + late.var(ddof=1) / late.size)
+    se_j = half_j.std(ddof=1) / np.sqrt(half_j.size)
+    height_ok = abs(drift) <= max(SETTLE_SIGMAS * se_drift, HEIGHT_FLOOR * abs(half_h.mean()))
+    outflow_ok = abs(half_j.mean() - 1.0) <= max(SETTLE_SIGMAS * se_j, OUTFLOW_FLOOR)
+    return bool(height_ok and outflow_ok)
 
 
 def _engine_for(plan: Plan):
@@ -99,11 +111,12 @@ def execute(plan: Plan) -> dict[str, Any]:
         recorded = int(st["recorded"])
         transient_done = bool(st["transient_done"])
         transient = dict(old.transient)
+        # totals when recording began; absent while the transient is not over
         start_totals = ({n: np.asarray(old.summary[f"start_{n}"], np.int64) for n in TOTAL_FIELDS}
-                        if "start_grains" in old.summary else None)
+                        if transient_done and "start_grains" in old.summary else None)
         wall_before = float(old.summary.get("wall_seconds", 0.0))
         record_seconds_before = float(old.summary.get("record_seconds", 0.0))
-        writer = RunWriter.reopen(plan.out)
+        writer = RunWriter.reopen(plan.out, plan.run.to_dict())
     else:
         if plan.run.init_is_file:
             src = read_run(plan.run.init, records=False).state
@@ -184,6 +197,14 @@ def _run_transient(plan: Plan, eng, transient: dict, stop_now) -> bool:
     else:
         block, total = max(1, min(int(policy), plan.run.batch)), int(policy)
     transient["block"] = block
+    transient["criterion"] = (f"auto: >= {MIN_BLOCKS} blocks; last-half quarters' mean heights equal "
+                              f"within {SETTLE_SIGMAS} s.e. (floor {HEIGHT_FLOOR} relative) and mean "
+                              f"outflow 1 within {SETTLE_SIGMAS} s.e. (floor {OUTFLOW_FLOOR})"
+                              if policy == "auto" else f"fixed: {total} grains")
+    if policy == "auto" and plan.run.init == "empty" and done == 0:
+        tqdm.write("warning: from an empty lattice the pile can fill too slowly for any finite-time "
+                   "test to see (MODEL.md: at mu0=1, L=128 the mean height is still 0.44 after 10^6 "
+                   "grains); prefer --init random or the state of an earlier run", file=sys.stderr)
     over = False
     with _bar(plan, None if total is None else total * R, "transient", done * R) as bar:
         while not over:
@@ -232,6 +253,7 @@ def _summary(eng, recorded: int, start_totals, wall: float, record_seconds: floa
         "grains_per_second": d["grains"] / max(record_seconds, 1e-9),
         "topplings_per_second": d["topplings"] / max(record_seconds, 1e-9),
     }
-    for n in TOTAL_FIELDS:
-        out[f"start_{n}"] = np.asarray(start[n], np.int64)
+    if start_totals is not None:  # only once recording has begun
+        for n in TOTAL_FIELDS:
+            out[f"start_{n}"] = np.asarray(start_totals[n], np.int64)
     return out

@@ -3,7 +3,7 @@
 A scene is a set of settings in the same keys as a config file.  Layering, as
 in pyro2: built-in defaults < scene < `--config FILE.toml` < command-line flags.
 Each scene records only what it needs: the statistics scenes store no maps, the
-map scenes store no long tables, the outflow scenes only the outflow.
+map scenes (Fig. 1) no record tables at all, the outflow scenes only the outflow.
 """
 from __future__ import annotations
 
@@ -31,10 +31,10 @@ _SCENES = [
                replicas=2, out="dhar_ramaswamy.h5")),
     Scene("fig1", "Fig. 1 top: toppling maps of the largest avalanches in the scaling region, L=128, mu0=0.7",
           dict(L=128, mu0=0.7, init="random", transient="auto", grains=100_000, replicas=2,
-               record=["size", "mass", "duration"], maps=True, out="fig1_scaling.h5")),
+               record="none", maps=True, out="fig1_scaling.h5")),
     Scene("fig1-erosion", "Fig. 1 bottom: a large erosional slide, L=128, mu0=0.3",
           dict(L=128, mu0=0.3, init="random", transient="auto", grains=100_000, replicas=2,
-               record=["size", "mass", "duration"], maps=True, out="fig1_erosion.h5")),
+               record="none", maps=True, out="fig1_erosion.h5")),
     Scene("fig2", "Figs. 2-3: duration, size and mass distributions, L=128, open (set --mu0, default 0.4)",
           dict(L=128, mu0=0.4, init="random", transient="auto", grains=1_000_000, replicas=2,
                record=["duration", "size", "mass", "length", "width"], out="fig2_mu0.h5")),

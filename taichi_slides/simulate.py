@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--arch", choices=["cpu", "gpu"], help="Taichi backend (default cpu; gpu = CUDA)")
     r.add_argument("--engine", choices=["fast", "dense"], help="candidate-list engine or the dense reference")
     r.add_argument("--batch", type=int, help="grains per replica per kernel call, at most (default 8192)")
-    r.add_argument("--record", help="comma-separated observables to store (default: all)")
+    r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
     r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
     r.add_argument("--out", help="output HDF5 file (default slides.h5)")
     r.add_argument("--resume", action="store_true", help="continue the run in --out for --grains more grains")
@@ -124,6 +124,8 @@ def plan_from_args(argv: list[str] | None = None):
     settings = {**scene.settings, **explicit}
     model, run = _model_from(settings), _run_from(settings)
     out = settings.get("out", "slides.h5")
+    if not isinstance(out, str) or not out:
+        raise UsageError(f"out must be a file path, got {out!r}")
     _check_output(out, force)
     if run.init_is_file:
         _check_init_file(run.init, model, run.replicas)
@@ -134,9 +136,12 @@ def plan_from_args(argv: list[str] | None = None):
 def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
     from .runner import Plan
     out = explicit.get("out", "slides.h5")
+    if not isinstance(out, str) or not os.path.exists(out):
+        stale = [n for n in os.listdir(os.path.dirname(os.path.abspath(str(out))) or ".")
+                 if n.startswith(os.path.basename(str(out)) + ".partial-")] if isinstance(out, str) else []
+        hint = f" ({stale[0]} is left from a killed run: rename it to {out} to resume it)" if stale else ""
+        raise UsageError(f"--resume: run file {out} does not exist{hint}")
     old = read_run(out, records=False)
-    if old.status == "running":
-        raise UsageError(f"--resume: {out} is marked running (another run, or one that crashed)")
     file_settings = {**{("width" if k == "W" else k): v for k, v in old.model.to_dict().items()},
                      **old.run}
     for key, value in explicit.items():
@@ -156,6 +161,8 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
 
 
 def _check_output(out: str, force: bool) -> None:
+    if os.path.isdir(out):
+        raise UsageError(f"--out: {out} is a directory; name a file")
     parent = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(parent):
         raise UsageError(f"--out: directory {parent} does not exist")

@@ -1,4 +1,5 @@
 """The command line, the HDF5 file, resume and interruption."""
+import ctypes.util
 import hashlib
 import json
 import os
@@ -34,10 +35,17 @@ def digest(path):
     return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
+SUMMARY_KEYS = ("grains_recorded", "avalanches", "mean_outflow", "mean_mass", "mean_height",
+                "transient_grains", "transient_settled")
+
+
 def same_run(a, b):
     ra, rb = read_run(a), read_run(b)
+    assert sorted(ra.records) == sorted(rb.records)
     for k in ra.records:
         assert np.array_equal(ra.records[k], rb.records[k]), k
+    for k in SUMMARY_KEYS:
+        assert ra.summary[k] == rb.summary[k], k
     assert np.array_equal(ra.state["heights"], rb.state["heights"])
     assert np.array_equal(ra.state["grains"], rb.state["grains"])
     for k in ra.state["totals"]:
@@ -175,7 +183,14 @@ def test_scene_records_only_what_it_needs(tmp_path):
     assert run_cli("--scene", "fig1", "--L", 16, "--grains", 500, "--transient", 0, "--out", out,
                    "--quiet") == 0
     d = read_run(str(out))
-    assert "grains_moved" not in d.records
+    assert d.records == {} and d.maps["count"].shape == (2, 16, 16)  # maps, no tables
+    maps = d.maps
+    out = tmp_path / "fig1_tables.h5"  # the same run with two tables, to check the maps
+    assert run_cli("--scene", "fig1", "--L", 16, "--grains", 500, "--transient", 0, "--out", out,
+                   "--quiet", "--record", "size,mass") == 0
+    d = read_run(str(out))
+    assert sorted(d.records) == ["mass", "size"]
+    assert all(np.array_equal(maps[k], d.maps[k]) for k in maps)
     r = int(np.argmax(d.maps["size"]))
     g = int(d.maps["grain"][r])
     assert (d.maps["count"][r] > 0).sum() == d.maps["size"][r] == d.records["size"].max(axis=1)[r]
@@ -206,8 +221,13 @@ BAD = [
     (["--scene", "fig99"], "scene"),
     (["--record", "size,colour"], "record"),
     (["--init", "no_such_file.h5"], "does not exist"),
-    (["--arch", "gpu"], "gpu"),
+    (["--seed", "-1"], "seed"),
+    (["--threads", "0"], "threads"),
+    (["--width", "0"], "W"),
+    (["--L", "100000"], "L"),
 ]
+if ctypes.util.find_library("cuda") is None:  # where CUDA exists, --arch gpu is valid input
+    BAD.append((["--arch", "gpu"], "gpu"))
 
 
 @pytest.mark.parametrize("args,word", BAD, ids=[b[1] for b in BAD])
@@ -228,6 +248,11 @@ def test_bad_files_are_refused_and_existing_files_untouched(tmp_path, capsys):
     junk.write_text("not hdf5")
     toml = tmp_path / "c.toml"
     toml.write_text("L = 8\ncolour = 'red'\n")
+    typed = {}
+    for name, text in {"record": "record = 5", "out": "out = 5", "maps": "maps = 'no'",
+                       "mu0": "mu0 = 'high'", "memory": "memory = 'soon'"}.items():
+        typed[name] = tmp_path / f"{name}.toml"
+        typed[name].write_text(text + "\n")
     cases = [
         ([*SMALL, "--grains", 10, "--out", good], "exists"),                        # no --force
         (["--resume", "--out", good, "--grains", 10, "--mu0", 0.5], "mu0"),          # other model
@@ -240,7 +265,9 @@ def test_bad_files_are_refused_and_existing_files_untouched(tmp_path, capsys):
          "slope"),
         (["--config", toml, "--out", tmp_path / "n.h5"], "colour"),
         (["--config", tmp_path / "missing.toml"], "does not exist"),
-    ]
+        ([*SMALL, "--out", tmp_path, "--force"], "directory"),
+    ] + [(["--config", path] + ([] if name == "out" else ["--out", tmp_path / "n.h5"]), name)
+         for name, path in typed.items()]
     for args, word in cases:
         code = run_cli(*args, "--quiet")
         err = capsys.readouterr().err.strip().splitlines()
@@ -270,3 +297,63 @@ def test_force_overwrites_but_a_failing_run_keeps_the_old_file(tmp_path, monkeyp
     monkeypatch.undo()
     assert run_cli(*SMALL, "--grains", 400, "--out", out, "--force") == 0
     assert read_run(str(out)).records["size"].shape == (2, 400)
+
+
+def test_auto_transient_criterion():
+    from taichi_slides.runner import MIN_BLOCKS, transient_settled
+    rng = np.random.default_rng(0)
+    flat = list(0.5 + 0.01 * rng.standard_normal(40))
+    ones = list(1 + 0.05 * rng.standard_normal(40))
+    assert not transient_settled(flat[:MIN_BLOCKS - 1], ones[:MIN_BLOCKS - 1])  # too few blocks
+    assert transient_settled(flat, ones)                                          # stationary noise
+    rising = list(np.linspace(0.2, 0.4, 40) + 0.01 * rng.standard_normal(40))
+    assert not transient_settled(rising, ones)                                    # a drift beyond noise
+    assert not transient_settled(flat, list(np.full(40, 0.9)))                    # outflow below input
+    assert transient_settled([3.0] * 20, [1.0] * 20)                              # a frozen pile
+
+
+def test_auto_transient_from_the_steady_state_stops_at_the_minimum(tmp_path):
+    # mu0 = 1: the uniform random start is the steady state, so the test passes at its first chance
+    from taichi_slides.runner import MIN_BLOCKS
+    out = tmp_path / "dr.h5"
+    assert run_cli("--L", 48, "--mu0", 1, "--boundary", "periodic", "--grains", 100, "--out", out,
+                   "--quiet", "--transient", "auto") == 0
+    d = read_run(str(out), records=False)
+    assert d.transient["settled"] and d.transient["grains"] <= (MIN_BLOCKS + 3) * d.transient["block"]
+    assert abs(d.state["heights"].mean() - 0.5) < 0.03
+
+
+def test_a_killed_runs_partial_file_can_be_resumed(tmp_path):
+    # A run killed with no chance to clean up (SIGKILL, power loss) leaves NAME.partial-PID with
+    # status "running", possibly with one batch of records written but not its state.  Renamed to
+    # NAME it resumes exactly: records past the saved state are dropped first.
+    one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
+    assert run_cli(*SMALL, "--grains", 2000, "--out", one) == 0
+    assert run_cli(*SMALL, "--grains", 2000, "--out", cut, "--stop-after-batches", 2) == 130
+    with h5py.File(cut, "r+") as f:  # make it look killed mid-batch
+        f.attrs["status"] = "running"
+        n = f["state"].attrs["recorded"]
+        for ds in f["records"].values():
+            ds.resize(n + 7, axis=1)
+            ds[:, n:] = 99
+    killed = tmp_path / "cut.h5.partial-4242"
+    os.rename(cut, killed)
+    assert run_cli("--resume", "--out", cut, "--grains", 10, "--quiet") == 2  # says how to recover
+    os.rename(killed, cut)
+    assert run_cli("--resume", "--out", cut, "--grains", 2000 - n, "--quiet") == 0
+    same_run(one, cut)
+    legs = json.loads(read_run(str(cut)).attrs["legs"])
+    assert [leg["resume"] for leg in legs] == [False, True] and legs[1]["grains"] == 2000 - n
+
+
+def test_no_arguments_runs_the_default_scene(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert run_cli("--grains", 3000) == 0  # the default scene, shortened
+    captured = capsys.readouterr()
+    assert "recording" in captured.err and "grains/s" in captured.err  # the progress bar
+    d = read_run("slides.h5")
+    assert (d.model.L, d.model.mu0, d.model.boundary, d.run["init"], d.run["transient"]) == \
+        (64, 0.7, "open", "random", "auto")
+    assert d.scene == "default" and d.transient["settled"]
+    assert run_cli("--list-scenes") == 0
+    assert "fig6" in capsys.readouterr().out

@@ -213,10 +213,16 @@ def test_grains_are_conserved_in_every_record(shape, params):
     mu0, hc, sigma_c, boundary, memory, disorder = params
     cfg = ModelConfig(L=L, W=W, mu0=mu0, hc=hc, sigma_c=sigma_c, boundary=boundary,
                       memory=memory, disorder=disorder)
-    with FastEngine(cfg, replicas=2, seed=9, batch=256, check_conservation=True) as eng:
+    # the dense stepper is checked too, on the smaller shapes (it takes a Python step per step)
+    for engine, grains in [(FastEngine, 600)] + ([(DenseEngine, 60)] if L * W <= 28 else []):
+        _check_conservation(engine, cfg, grains)
+
+
+def _check_conservation(engine, cfg, grains):
+    with engine(cfg, replicas=2, seed=9, batch=256, check_conservation=True) as eng:
         eng.initialize("random")
         before = eng.heights().reshape(2, -1).sum(1)
-        recs = eng.run(600)
+        recs = eng.run(grains)
         content = eng.take_content()
         previous = np.concatenate([before[:, None], content[:, :-1]], axis=1)
         out = recs["outflow_bottom"] + recs["outflow_side"]

@@ -61,9 +61,14 @@ def test_dhar_ramaswamy_heights_are_uncorrelated():
     eng, _ = run(cfg, 50_000, replicas=2)
     h = eng.heights().astype(float) - 0.5
     eng.close()
-    # nearest neighbours along a row and along the two downward links: |corr| < 4 / sqrt(n)
+    # along a row, and along both downward links ((i, j) -> (i+1, j) and the other diagonal,
+    # (i+1, j-1) below even rows and (i+1, j+1) below odd rows): |corr| < 4 / sqrt(n)
     n = h.size
-    for a, b in [(h[:, :, :-1], h[:, :, 1:]), (h[:, :-1, :], h[:, 1:, :])]:
+    even, odd = h[:, 0:-1:2, :], h[:, 1:-1:2, :]
+    below_even, below_odd = h[:, 1::2, :], h[:, 2::2, :]
+    pairs = [(h[:, :, :-1], h[:, :, 1:]), (h[:, :-1, :], h[:, 1:, :]),
+             (even[:, :, 1:], below_even[:, :, :-1]), (odd[:, :, :-1], below_odd[:, :, 1:])]
+    for a, b in pairs:
         corr = (a * b).mean() / 0.25
         assert abs(corr) < 4 / np.sqrt(n)
 
@@ -181,8 +186,31 @@ def test_large_lattice_512():
     before = eng.heights().reshape(1, -1).sum(1)
     recs = eng.run(4000)
     assert_conserved(eng, recs, before)
-    assert recs["length"].max() <= 512
+    assert 256 < recs["length"].max() <= 512  # some avalanches run deep into the lattice
     eng.close()
+
+
+@pytest.mark.parametrize("engine", ["fast", "dense"])
+@pytest.mark.parametrize("mu0,sigma_c", [(1.0, 8), (0.5, 3), (0.2, 1)])
+def test_every_grain_moved_lowers_the_potential_by_one(engine, mu0, sigma_c):
+    # With periodic sides every move goes one row down (or from the last row into the bottom
+    # sink).  With Phi = sum (L - i) h(i, j), dropping a grain adds L and each grain moved
+    # lowers Phi by 1: Phi_after = Phi_before + L - grains_moved, exactly, for every record.
+    from taichi_slides.dense import DenseEngine
+    cfg = ModelConfig(L=9, W=6, mu0=mu0, sigma_c=sigma_c, boundary="periodic")
+    weight = (cfg.L - np.arange(cfg.L))[None, :, None]
+    cls = FastEngine if engine == "fast" else DenseEngine
+    with cls(cfg, replicas=2, seed=11, batch=1, check_conservation=True) as eng:
+        eng.initialize("random")
+        phi = (weight * eng.heights()).sum(axis=(1, 2))
+        for _ in range(150):
+            h_before = eng.heights().reshape(2, -1).sum(1)
+            rec = eng.run(1)
+            new_phi = (weight * eng.heights()).sum(axis=(1, 2))
+            assert np.array_equal(new_phi, phi + cfg.L - rec["grains_moved"][:, 0])
+            assert np.array_equal(eng.heights().reshape(2, -1).sum(1) + rec["outflow_bottom"][:, 0],
+                                  h_before + 1)
+            phi = new_phi
 
 
 # --- slow: longer, larger runs (python -m pytest -m slow) ---------------------------
