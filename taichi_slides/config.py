@@ -187,6 +187,7 @@ class RunConfig:
     batch: int = 8192             # grains per replica per kernel call, at most
     record: tuple[str, ...] | None = None  # observables to store; None = all, () = none
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
+    movie: bool = False           # replay the largest of `grains` grains step by step (frames)
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -205,8 +206,11 @@ class RunConfig:
         set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
         set_("batch", _in_range("batch", _integer("batch", self.batch), 1, 1 << 20))
         set_("record", _parse_record(self.record))
-        if not isinstance(self.maps, bool):
-            raise ConfigError(f"maps must be true or false, got {self.maps!r}")
+        for name in ("maps", "movie"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.movie and self.record:
+            raise ConfigError("record must be none for a movie run (it stores frames, not tables)")
 
     @property
     def recorded_fields(self) -> tuple[str, ...]:

@@ -17,6 +17,7 @@ Layout (format 1; also in README.md):
     /state           attrs: recorded (grains recorded per replica), transient_done
     /transient       mean_height, mean_outflow per block; attrs policy, block, grains, settled
     /maps            count (replicas, L, W), size, grain: largest avalanche per replica
+    /frames          count, toppling (steps, L, W); attrs replica, grain, record (movie runs)
     /summary         attrs: grains_recorded, avalanches, mean_outflow, mean_height,
                      wall_seconds, topplings_per_second, ...
 
@@ -72,6 +73,7 @@ class RunData:
     transient: dict[str, Any] = field(default_factory=dict)
     summary: dict[str, Any] = field(default_factory=dict)
     maps: dict[str, np.ndarray] = field(default_factory=dict)
+    frames: dict[str, Any] = field(default_factory=dict)
 
 
 def _attrs(obj) -> dict[str, Any]:
@@ -105,6 +107,9 @@ def read_run(path: str, records: bool = True) -> RunData:
                 data.summary = _attrs(f["summary"])
             if "maps" in f:
                 data.maps = {k: f["maps"][k][()] for k in f["maps"]}
+            if "frames" in f:
+                data.frames = {**_attrs(f["frames"]), **{k: f["frames"][k][()] for k in f["frames"]}}
+                data.frames["record"] = json.loads(data.frames["record"])
             if records and "records" in f:
                 data.records = {k: f["records"][k][()] for k in f["records"]}
         except (KeyError, ValueError, TypeError) as exc:
@@ -225,6 +230,15 @@ class RunWriter:
             g["count"][...] = count
             g["size"][...] = np.where(better, sizes, g["size"][()])
             g["grain"][...] = np.where(better, grains, g["grain"][()])
+
+    def write_frames(self, frames, record: dict[str, int], replica: int, grain: int) -> None:
+        """One avalanche, step by step: counts so far and the sites toppling in each step."""
+        g = self.h5.create_group("frames")
+        count = np.stack([c for c, _ in frames]).astype(np.int32)
+        toppling = np.stack([a for _, a in frames]).astype(np.uint8)
+        g.create_dataset("count", data=count, compression="gzip", compression_opts=4)
+        g.create_dataset("toppling", data=toppling, compression="gzip", compression_opts=4)
+        g.attrs.update(replica=replica, grain=grain, record=json.dumps(record))
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         for k, v in summary.items():

@@ -79,3 +79,47 @@ def frame_rgb(count: np.ndarray, active: np.ndarray | None = None, scale: int = 
 
 def write_gif(frames: list[np.ndarray], path: str, fps: float = 12.0) -> None:
     imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+
+
+def main(argv=None) -> int:
+    """python -m taichi_slides.render FILE.h5 [--out PATH]: a GIF of a movie run's
+    frames, or a PNG of the largest avalanche map of a run stored with maps."""
+    import argparse
+    import sys
+
+    from .recorder import RunFileError, read_run
+    p = argparse.ArgumentParser(prog="python -m taichi_slides.render", description=main.__doc__)
+    p.add_argument("file")
+    p.add_argument("--out", help="output image (default: FILE with .gif or .png)")
+    p.add_argument("--fps", type=float, default=15.0)
+    a = p.parse_args(argv)
+    try:
+        d = read_run(a.file, records=False)
+    except RunFileError as exc:
+        print(f"render: error: {exc}", file=sys.stderr)
+        return 2
+    stem = a.file[:-3] if a.file.endswith(".h5") else a.file
+    if d.frames:
+        out = a.out or stem + ".gif"
+        images = [frame_rgb(c, t) for c, t in zip(d.frames["count"], d.frames["toppling"])]
+        write_gif(images + [images[-1]] * int(a.fps), out, fps=a.fps)
+        rec = d.frames["record"]
+        print(f"{out}: grain {d.frames['grain']} of replica {d.frames['replica']}, "
+              f"{len(images)} steps, size {rec['size']}, mass {rec['mass']}")
+    elif d.maps:
+        out = a.out or stem + ".png"
+        r = int(np.argmax(d.maps["size"]))
+        count = d.maps["count"][r]
+        title = (f"L={d.model.L}, mu0={d.model.mu0}: size {int(d.maps['size'][r])}, "
+                 f"mass {int(count.sum())}, grain {int(d.maps['grain'][r])}")
+        save_figure(toppling_map_figure(count, title=title), out)
+        print(f"{out}: the largest avalanche of replica {r}")
+    else:
+        print(f"render: error: {a.file} holds neither frames (--scene movie) nor maps (--maps)",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -15,22 +15,34 @@ from .engine import FastEngine
 from .state import RECORD_FIELDS
 
 
+def replay_largest(fast: FastEngine, search: int, progress=None):
+    """Drive `search` grains per replica on `fast` and replay the largest avalanche (by size).
+
+    Returns (frames, record, replica, grain index); see `DenseEngine.avalanche_frames`.
+    `fast` ends in the state after the search, as if it had only run it.
+    """
+    start = fast.state()
+    recs = fast.run(search, progress=progress)
+    end = fast.state()
+    r, g = (int(v) for v in np.unravel_index(np.argmax(recs["size"]), recs["size"].shape))
+    fast.set_state(**start)
+    fast.run(g)
+    before = fast.state()
+    with DenseEngine(fast.config, replicas=fast.replicas, seed=fast.seed) as dense:
+        dense.set_state(**before)
+        frames, record = dense.avalanche_frames(replica=r)
+    fast.set_state(**end)
+    expected = {k: int(recs[k][r, g]) for k in RECORD_FIELDS}
+    if record != expected:
+        raise AssertionError(f"replay differs from the search: {record} != {expected}")
+    return frames, record, r, int(before["grains"][r])
+
+
 def largest_avalanche_frames(config: ModelConfig, seed: int, transient: int, search: int,
                              init: str = "random"):
-    """(frames, record, grain index) of the largest (by size) of `search` grains after `transient`."""
+    """(frames, record, grain index) of the largest of `search` grains after `transient`."""
     with FastEngine(config, replicas=1, seed=seed, batch=min(max(search, 1), 8192)) as fast:
         fast.initialize(init)
         fast.run(transient)
-        before_search = fast.state()
-        recs = fast.run(search)
-        g = int(np.argmax(recs["size"][0]))
-        fast.set_state(**before_search)
-        fast.run(g)
-        before_grain = fast.state()
-    expected = {k: int(recs[k][0, g]) for k in RECORD_FIELDS}
-    with DenseEngine(config, replicas=1, seed=seed) as dense:
-        dense.set_state(**before_grain)
-        frames, record = dense.avalanche_frames()
-    if record != expected:
-        raise AssertionError(f"replay differs from the search: {record} != {expected}")
-    return frames, record, transient + g
+        frames, record, _, grain = replay_largest(fast, search)
+    return frames, record, grain

@@ -20,6 +20,7 @@ from .config import ModelConfig, RunConfig
 from .dense import DenseEngine
 from .engine import FastEngine
 from .recorder import RunWriter, read_run
+from .replay import replay_largest
 from .state import TOTAL_FIELDS
 
 # Automatic transient (documented in README, "Transient"): blocks of
@@ -152,6 +153,13 @@ def execute(plan: Plan) -> dict[str, Any]:
             # --- recording ---------------------------------------------------------
             target = recorded + (plan.run.grains if transient_done else 0)
             record_start = time.perf_counter()
+            if plan.run.movie and transient_done and not stop_now():
+                with _bar(plan, target * R, "searching") as bar:
+                    frames, record, replica, grain = replay_largest(
+                        eng, plan.run.grains, progress=lambda n: bar.update(n * R))
+                writer.write_frames(frames, record, replica, grain)
+                recorded = target
+                writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
             chunk = min(plan.run.batch, 1024)
             with _bar(plan, target * R, "recording", recorded * R) as bar:
                 while transient_done and recorded < target and not stop_now():

@@ -3,7 +3,8 @@
 A scene is a set of settings in the same keys as a config file.  Layering, as
 in pyro2: built-in defaults < scene < `--config FILE.toml` < command-line flags.
 Each scene records only what it needs: the statistics scenes store no maps, the
-map scenes (Fig. 1) no record tables at all, the outflow scenes only the outflow.
+map scenes (Fig. 1) and the movie scene no record tables at all, the outflow
+scenes only the outflow.
 """
 from __future__ import annotations
 
@@ -35,6 +36,9 @@ _SCENES = [
     Scene("fig1-erosion", "Fig. 1 bottom: a large erosional slide, L=128, mu0=0.3",
           dict(L=128, mu0=0.3, init="random", transient="auto", grains=100_000, replicas=2,
                record="none", maps=True, out="fig1_erosion.h5")),
+    Scene("movie", "one large avalanche step by step (frames; render with python -m taichi_slides.render)",
+          dict(L=64, mu0=0.6, init="random", transient="auto", grains=20_000, replicas=1,
+               record="none", movie=True, out="movie.h5")),
     Scene("fig2", "Figs. 2-3: duration, size and mass distributions, L=128, open (set --mu0, default 0.4)",
           dict(L=128, mu0=0.4, init="random", transient="auto", grains=1_000_000, replicas=2,
                record=["duration", "size", "mass", "length", "width"], out="fig2_mu0.h5")),

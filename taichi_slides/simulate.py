@@ -25,7 +25,7 @@ from .state import check_heights
 
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
-            "batch", "record", "maps")
+            "batch", "record", "maps", "movie")
 OTHER_KEYS = ("out",)
 # What --resume may change: how the run is carried out, never what it computes.
 RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch")
@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--batch", type=int, help="grains per replica per kernel call, at most (default 8192)")
     r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
     r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
+    r.add_argument("--movie", action="store_true",
+                   help="replay the largest of --grains grains step by step and store its frames")
     r.add_argument("--out", help="output HDF5 file (default slides.h5)")
     r.add_argument("--resume", action="store_true", help="continue the run in --out for --grains more grains")
     r.add_argument("--force", action="store_true", help="overwrite an existing --out file")
@@ -142,6 +144,8 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
         hint = f" ({stale[0]} is left from a killed run: rename it to {out} to resume it)" if stale else ""
         raise UsageError(f"--resume: run file {out} does not exist{hint}")
     old = read_run(out, records=False)
+    if old.run.get("movie"):
+        raise UsageError(f"--resume: {out} is a movie run; movies are made in one go")
     file_settings = {**{("width" if k == "W" else k): v for k, v in old.model.to_dict().items()},
                      **old.run}
     for key, value in explicit.items():

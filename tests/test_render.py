@@ -42,3 +42,29 @@ def test_replayed_avalanche_is_the_one_found_and_makes_a_gif(tmp_path):
     path = tmp_path / "a.gif"
     write_gif(images, str(path))
     assert len(imageio.mimread(path)) == len(images)
+
+
+def test_movie_scene_stores_frames_that_render_to_a_gif(tmp_path, capsys):
+    from taichi_slides import render, runtime, simulate
+    from taichi_slides.recorder import read_run
+
+    from .conftest import THREADS
+    out = tmp_path / "movie.h5"
+    try:
+        assert simulate.main(["--scene", "movie", "--L", "16", "--grains", "800", "--transient", "200",
+                              "--out", str(out), "--quiet"]) == 0
+        assert simulate.main(["--resume", "--out", str(out), "--grains", "10"]) == 2  # made in one go
+        assert simulate.main(["--L", "16", "--movie", "--record", "size", "--out",
+                              str(tmp_path / "x.h5")]) == 2  # frames, not tables
+    finally:
+        runtime.init("cpu", threads=THREADS)
+    d = read_run(str(out))
+    assert d.records == {} and not d.maps
+    rec, count, toppling = d.frames["record"], d.frames["count"], d.frames["toppling"]
+    assert count.shape == toppling.shape == (rec["duration"], 16, 16)
+    assert (count[-1] > 0).sum() == rec["size"] and count[-1].sum() == rec["mass"]
+    assert np.array_equal(np.cumsum(toppling, axis=0), count)  # counts so far = sum of topplers
+    assert d.state["grains"][0] == 1000  # transient + the searched grains
+    gif = tmp_path / "movie.gif"
+    assert render.main([str(out), "--out", str(gif)]) == 0
+    assert len(imageio.mimread(gif)) >= rec["duration"]
