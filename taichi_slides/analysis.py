@@ -122,14 +122,20 @@ def avalanches(records: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def log_binned_density(values: np.ndarray, bins_per_decade: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """Probability density of positive integer values in logarithmic bins (centres, P)."""
+    """Probability per integer of positive integer values in logarithmic bins (centres, P).
+
+    Bin edges after the first are even, so each wide bin holds as many even as
+    odd integers: outflows come in pairs at mu0 = 1, and unequal parity counts
+    would make the density zigzag.
+    """
     v = np.asarray(values).ravel()
     v = v[v > 0]
     if v.size == 0:
         return np.zeros(0), np.zeros(0)
-    top = np.log10(v.max() + 1)
-    edges = np.unique(np.floor(np.logspace(0, top, max(2, int(np.ceil(top * bins_per_decade)) + 1))))
-    edges = np.append(edges, edges[-1] + 1)
+    top = np.log10(v.max() + 2)
+    raw = np.logspace(np.log10(2), top, max(2, int(np.ceil(top * bins_per_decade)) + 1))
+    edges = np.unique(np.concatenate([[1, 2], 2 * np.ceil(raw / 2)]))
+    edges = np.append(edges[edges <= v.max()], v.max() + 1)  # the last bin ends at the maximum
     counts, _ = np.histogram(v, bins=edges)
     widths = np.diff(edges)  # integers inside each bin
     keep = counts > 0

@@ -57,17 +57,24 @@ def is_complete(path: str) -> bool:
 
 def sweep(scene: str, settings: list[str], directory: str, extra: list[str] | None = None,
           scheduler: str | None = None, workers: int = 2) -> list[str]:
-    """Run every grid point; returns the output paths (raises if a run failed)."""
+    """Run every grid point; returns the output paths (raises if a run failed).
+
+    workers = 0 without a scheduler runs the points one after the other, without Dask.
+    """
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
-        raise ConfigError("sweeps need Dask: pip install 'taichi_slides[sweep]'") from None
+        if workers or scheduler:
+            raise ConfigError("sweeps need Dask: pip install 'taichi_slides[sweep]' (or --workers 0)") from None
     os.makedirs(directory, exist_ok=True)
     points = grid_points(settings)
     outs = [os.path.join(directory, run_name(p) + ".h5") for p in points]
     todo = [simulate_command(scene, list(extra or []), p, o) for p, o in zip(points, outs)
             if not is_complete(o)]
-    if todo:
+    if todo and workers == 0 and not scheduler:  # no Dask: one run after the other
+        results = [run_one(cmd) for cmd in todo]
+        _raise_on_failure(results)
+    elif todo:
         if scheduler:
             client = Client(scheduler)
         else:  # one single-threaded Taichi process per worker
@@ -75,11 +82,15 @@ def sweep(scene: str, settings: list[str], directory: str, extra: list[str] | No
                                          dashboard_address=None))
         with client:
             results = client.gather(client.map(run_one, todo, pure=False))
-        failed = [(cmd, code, log) for cmd, code, log in results if code != 0]
-        if failed:
-            cmd, code, log = failed[0]
-            raise RuntimeError(f"{len(failed)} run(s) failed; first: exit {code}: {' '.join(cmd)}\n{log}")
+        _raise_on_failure(results)
     return outs
+
+
+def _raise_on_failure(results) -> None:
+    failed = [(cmd, code, log) for cmd, code, log in results if code != 0]
+    if failed:
+        cmd, code, log = failed[0]
+        raise RuntimeError(f"{len(failed)} run(s) failed; first: exit {code}: {' '.join(cmd)}\n{log}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=V1,V2",
                    help="a grid axis (repeat for a product grid)")
     p.add_argument("--dir", required=True, help="folder of the output files")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="local Dask workers; 0: one run after the other")
     p.add_argument("--scheduler", help="address of a running Dask scheduler")
     args, extra = p.parse_known_args(argv)
     try:
