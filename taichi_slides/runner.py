@@ -50,18 +50,23 @@ class Plan:
     stop_after_batches: int | None = None  # tests: behave as if interrupted after K batches
 
 
-class _StopFlag:
-    def __init__(self):
-        self.signal = None
+class _Stop:
+    """Asks the run to stop: a signal arrived, or (tests) `limit` batches were recorded."""
 
-    def __call__(self, signum, frame):
+    def __init__(self, limit: int | None):
+        self.signal, self.batches, self.limit = None, 0, limit
+
+    def handler(self, signum, frame):
         self.signal = signum
+
+    def __call__(self) -> bool:
+        return self.signal is not None or (self.limit is not None and self.batches >= self.limit)
 
 
 @contextmanager
-def _interruptible(flag: _StopFlag):
+def _interruptible(stop: _Stop):
     """Ctrl-C and SIGTERM end the run after the current batch, with a valid file."""
-    old = {s: signal.signal(s, flag) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, stop.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
@@ -133,15 +138,10 @@ def execute(plan: Plan) -> dict[str, Any]:
         start_totals = None
         writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
                                   plan.run.recorded_fields, plan.run.maps)
-    flag = _StopFlag()
-    batches = 0
-
-    def stop_now() -> bool:
-        return flag.signal is not None or (
-            plan.stop_after_batches is not None and batches >= plan.stop_after_batches)
+    stop_now = _Stop(plan.stop_after_batches)
 
     try:
-        with _interruptible(flag):
+        with _interruptible(stop_now):
             # --- transient: driven, not recorded --------------------------------
             if not transient_done:
                 transient_done = _run_transient(plan, eng, transient, stop_now)
@@ -160,23 +160,8 @@ def execute(plan: Plan) -> dict[str, Any]:
                 writer.write_frames(frames, record, replica, grain)
                 recorded = target
                 writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
-            chunk = min(plan.run.batch, 1024)
-            with _bar(plan, target * R, "recording", recorded * R) as bar:
-                while transient_done and recorded < target and not stop_now():
-                    n = int(min(chunk, target - recorded))
-                    t0 = time.perf_counter()
-                    recs = eng.run(n)
-                    dt = max(time.perf_counter() - t0, 1e-6)
-                    chunk = int(np.clip(n / dt * TARGET_CALL_SECONDS, 64, plan.run.batch))
-                    writer.append_records(recs)
-                    recorded += n
-                    if plan.run.maps:
-                        writer.update_maps(*eng.largest_map())
-                        eng.reset_largest()
-                    writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
-                    writer.flush()
-                    batches += 1
-                    bar.update(n * R)
+            elif transient_done:
+                recorded = _record(plan, eng, writer, recorded, target, stop_now)
             record_seconds = record_seconds_before + time.perf_counter() - record_start
             finished = transient_done and recorded >= target
             summary = _summary(eng, recorded, start_totals, wall_before + time.perf_counter() - wall0,
@@ -189,8 +174,33 @@ def execute(plan: Plan) -> dict[str, Any]:
     finally:
         eng.close()
     summary.update(status="complete" if finished else "interrupted", out=plan.out,
-                   signal=flag.signal)
+                   signal=stop_now.signal)
     return summary
+
+
+def _record(plan: Plan, eng, writer: RunWriter, recorded: int, target: int, stop_now: _Stop) -> int:
+    """Record grains in batches until `target` per replica (or a stop); returns the count."""
+    R = plan.run.replicas
+    chunk = min(plan.run.batch, 1024)
+    with _bar(plan, target * R, "recording", recorded * R) as bar:
+        while recorded < target and not stop_now():
+            n = int(min(chunk, target - recorded))
+            t0 = time.perf_counter()
+            recs = eng.run(n)
+            # batches of about TARGET_CALL_SECONDS keep Ctrl-C responsive; records do not
+            # depend on the batch size
+            chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
+                                64, plan.run.batch))
+            writer.append_records(recs)
+            recorded += n
+            if plan.run.maps:
+                writer.update_maps(*eng.largest_map())
+                eng.reset_largest()
+            writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
+            writer.flush()
+            stop_now.batches += 1
+            bar.update(n * R)
+    return recorded
 
 
 def _run_transient(plan: Plan, eng, transient: dict, stop_now) -> bool:
