@@ -15,7 +15,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 
 from taichi_slides import ModelConfig, runtime
 from taichi_slides.dense import DenseEngine

@@ -9,7 +9,7 @@ slopes (analysis.fit_cumulative) on [L/8, L/2] for t and [L, L^1.5/2] for s and
 n (large avalanches), [2, L/16] and [2, L/8] (small ones); errors are block
 bootstraps (statistical only: the window choice adds a systematic shift).
 """
-from _figures import np, parser, plt, plot_cumulative, pooled, run_grid, save, window
+from _figures import parser, plt, plot_cumulative, pooled, run_grid, save, window
 
 from taichi_slides.analysis import fit_cumulative
 

@@ -8,9 +8,9 @@ P(t) and D(s) are the integrated distributions, as in the paper; P(J) is the
 density of J > 0 in logarithmic bins.  Curves of all L collapsing onto one
 phi(alpha) is the multifractal scaling the paper reports.
 """
-from _figures import np, parser, plt, plot_cumulative, pooled, run_grid, save
+from _figures import parser, plt, plot_cumulative, pooled, run_grid, save
 
-from taichi_slides.analysis import cumulative, log_binned_density, multifractal_spectrum
+from taichi_slides.analysis import log_binned_density, multifractal_spectrum
 
 
 def main():

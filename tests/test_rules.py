@@ -1,6 +1,5 @@
 """Hand-worked checks of the toppling rule of one site (rules.decide)."""
 import numpy as np
-import pytest
 import taichi as ti
 
 from taichi_slides import rng
