@@ -219,7 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ConfigError, RunFileError, RuntimeSetupError) as exc:
         print(f"simulate: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    _print_summary(summary)
+    try:
+        _print_summary(summary)
+    except BrokenPipeError:  # e.g. piped into `head`: the file is written, nothing is lost
+        sys.stdout = None
     if summary["status"] != "complete":
         return 128 + int(summary["signal"] or 2)
     return 0
