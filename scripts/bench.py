@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 
 
@@ -37,6 +39,15 @@ def measure(engine_cls, cfg, threads, replicas, grains, seed=1):
             "compile_s": compile_s}
 
 
+def two_processes(a) -> float:
+    """Topplings/s of two independent single-thread processes at once: the machine's own
+    two-core ceiling, to read the 2-thread scaling against (shared hosts fall short of 2x)."""
+    cmd = [sys.executable, __file__, "--L", str(a.L), "--mu0", str(a.mu0), "--boundary", a.boundary,
+           "--grains", str(a.grains), "--one-process"]
+    procs = [subprocess.Popen(cmd + [str(seed)], stdout=subprocess.PIPE, text=True) for seed in (1, 2)]
+    return sum(float(p.communicate()[0].split()[-1]) for p in procs)
+
+
 def best_of(rows):
     best = max(rows, key=lambda r: r["topplings_per_s"])
     return {**best, "compile_s": rows[0]["compile_s"], "runs": [r["topplings_per_s"] for r in rows]}
@@ -51,8 +62,12 @@ def main() -> None:
     p.add_argument("--dense-grains", type=int, default=300)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", help="also write the results here")
+    p.add_argument("--one-process", type=int, metavar="SEED", help=argparse.SUPPRESS)
     a = p.parse_args()
     cfg = ModelConfig(L=a.L, mu0=a.mu0, hc=2, sigma_c=8, boundary=a.boundary)
+    if a.one_process is not None:  # a child of two_processes()
+        print(measure(FastEngine, cfg, 1, 1, a.grains, seed=a.one_process)["topplings_per_s"])
+        return
     print(f"config: L={cfg.L} W={cfg.W} mu0={cfg.mu0} hc={cfg.hc} sigma_c={cfg.sigma_c} "
           f"{cfg.boundary} sides, random start")
     runs = {(1, 1): [], (2, 2): []}
@@ -69,13 +84,15 @@ def main() -> None:
               f"{r['topplings_per_s']:12.4g} {comp}")
     one, two, dense = rows
     scaling = two["topplings_per_s"] / one["topplings_per_s"]
-    print(f"2-thread scaling: {scaling:.2f}x   fast/dense (1 replica): "
-          f"{one['topplings_per_s'] / dense['topplings_per_s']:.0f}x")
+    ceiling = max(two_processes(a) for _ in range(2)) / one["topplings_per_s"]
+    print(f"2-thread scaling: {scaling:.2f}x   (two independent 1-thread processes at once: "
+          f"{ceiling:.2f}x)   fast/dense (1 replica): {one['topplings_per_s'] / dense['topplings_per_s']:.0f}x")
     print(f"targets: 1 thread >= 1e7 topplings/s: {'met' if one['topplings_per_s'] >= 1e7 else 'NOT met'};"
           f" 2 threads >= 1.8x: {'met' if scaling >= 1.8 else 'NOT met'}")
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"config": cfg.to_dict(), "rows": rows, "scaling": scaling}, fh, indent=2)
+            json.dump({"config": cfg.to_dict(), "rows": rows, "scaling": scaling,
+                       "two_process_ceiling": ceiling}, fh, indent=2)
 
 
 if __name__ == "__main__":

@@ -28,11 +28,12 @@ class DenseWorkspace(SharedFields):
         self.to_left = ti.field(ti.i32, shape=(replicas, n))   # grains each site sends left this step
         self.to_right = ti.field(ti.i32, shape=(replicas, n))  # ... and right
         self.changed = ti.field(ti.i32, shape=(replicas, n))   # 1 if the height changed this step
-        self.running = ti.field(ti.i32, shape=replicas)        # 1 while the replica's avalanche goes on
-        self.toppled_any = ti.field(ti.i32, shape=replicas)    # topplers in this step
-        self.start = ti.field(ti.i64, shape=replicas)          # clock stamp T0 of the avalanche
-        self.steps = ti.field(ti.i64, shape=replicas)          # steps with topplings so far
-        self.grain_k = ti.field(ti.u64, shape=replicas)        # RNG key of the current grain
+        self.running = self.replica_scalar(ti.i32)      # 1 while the replica's avalanche goes on
+        self.toppled_any = self.replica_scalar(ti.i32)  # topplers in this step
+        self.start = self.replica_scalar(ti.i64)        # clock stamp T0 of the avalanche
+        self.steps = self.replica_scalar(ti.i64)        # steps with topplings so far
+        self.grain_k = self.replica_scalar(ti.u64)      # RNG key of the current grain
+        self.place_replica_scalars()
         self.acc = ti.field(ti.i64, shape=(replicas, 9))       # per-avalanche sums (A_* above)
         self.row_count = ti.field(ti.i32, shape=(replicas, L))  # toppled sites per row
 

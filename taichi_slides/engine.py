@@ -32,6 +32,10 @@ from .state import (INIT_KINDS, POOL, RECORD_FIELDS, T_AVALANCHES, T_DIFFUSION, 
 # threads (checked by scripts/bench.py).  GPU threads need no padding.
 CPU_REPLICA_PAD = 512
 NO_STAMP = -1
+# Each replica's scalars (clock, counters, totals) fill whole 128-byte blocks:
+# replicas on different threads then never write to one cache line (false sharing).
+REPLICA_BLOCK_BYTES = 128
+TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (9 used)
 
 
 class SharedFields:
@@ -50,14 +54,27 @@ class SharedFields:
         self.h = ti.field(ti.i32, shape=(replicas, n))          # height h(i, j)
         self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
         self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected
-        self.clock = ti.field(ti.i64, shape=replicas)           # internal-time stamp, grows across avalanches
-        self.grain_index = ti.field(ti.i64, shape=replicas)     # grains driven so far: the RNG counter
-        self.totals = ti.field(ti.i64, shape=(replicas, len(TOTAL_FIELDS)))  # 64-bit running totals
+        self.replica_scalars = []               # (field, bytes), placed by place_replica_scalars
+        self.clock = self.replica_scalar(ti.i64)        # internal-time stamp, grows across avalanches
+        self.grain_index = self.replica_scalar(ti.i64)  # grains driven so far: the RNG counter
+        self.totals = ti.field(ti.i64, shape=(replicas, TOTALS_STRIDE))  # 64-bit running totals
         self.rec = ti.field(ti.i64, shape=(replicas, batch, len(RECORD_FIELDS)))  # records of the batch
         self.content = ti.field(ti.i64, shape=(replicas, batch if check else 1))  # grains on the lattice after each record
         self.best_map = ti.field(ti.i32, shape=(replicas, n if capture else 1))  # counts of the largest avalanche
-        self.best_size = ti.field(ti.i64, shape=replicas)
-        self.best_grain = ti.field(ti.i64, shape=replicas)
+        self.best_size = self.replica_scalar(ti.i64)    # size of the largest avalanche so far
+        self.best_grain = self.replica_scalar(ti.i64)   # ... and its grain index
+
+    def replica_scalar(self, dtype):
+        """A field with one value per replica; placed later, with the others."""
+        f = ti.field(dtype)
+        self.replica_scalars.append((f, 8 if dtype in (ti.i64, ti.u64, ti.f64) else 4))
+        return f
+
+    def place_replica_scalars(self) -> None:
+        """Place the per-replica scalar fields together (one struct per replica), padded."""
+        size = sum(nbytes for _, nbytes in self.replica_scalars)
+        pads = [ti.field(ti.i32) for _ in range((-size % REPLICA_BLOCK_BYTES) // 4)]
+        ti.root.dense(ti.i, self.R).place(*(f for f, _ in self.replica_scalars), *pads)
 
     def load_neighbours(self, config: ModelConfig) -> None:
         nb = build_neighbours(config)
@@ -157,8 +174,9 @@ class FastWorkspace(SharedFields):
         self.top_right = ti.field(ti.i32, shape=(replicas, n + 1))   # ... and right
         self.toppled = ti.field(ti.i32, shape=(replicas, n + 1))     # distinct sites toppled in this avalanche
         self.delta = ti.field(ti.i32, shape=(replicas, n))  # net height change in this step (all 0 between steps)
-        self.n_toppled = ti.field(ti.i32, shape=replicas)
+        self.n_toppled = self.replica_scalar(ti.i32)  # distinct sites toppled in the last avalanche
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`
+        self.place_replica_scalars()
 
     def reset(self) -> None:
         self.reset_stamps()
@@ -376,9 +394,10 @@ class Engine:
             else check_heights(heights, cfg, self.replicas)
         self._ws.h.from_numpy(h.reshape(self.replicas, cfg.sites))
         self._ws.grain_index.from_numpy(check_grains(grains, self.replicas))
-        t = np.zeros((self.replicas, len(TOTAL_FIELDS)), np.int64)
+        t = np.zeros((self.replicas, TOTALS_STRIDE), np.int64)
         if totals is not None:
-            t = np.stack([np.asarray(totals[n], np.int64).reshape(self.replicas) for n in TOTAL_FIELDS], 1)
+            for k, n in enumerate(TOTAL_FIELDS):
+                t[:, k] = np.asarray(totals[n], np.int64).reshape(self.replicas)
         self._ws.totals.from_numpy(t)
         self._ws.reset()
 
