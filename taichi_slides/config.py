@@ -209,8 +209,13 @@ class RunConfig:
         for name in ("maps", "movie"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        if self.movie and self.record:
-            raise ConfigError("record must be none for a movie run (it stores frames, not tables)")
+        if self.movie:  # a movie stores frames: no tables, no maps
+            if self.record is None:
+                set_("record", ())
+            elif self.record:
+                raise ConfigError("record must be none for a movie run (it stores frames, not tables)")
+            if self.maps:
+                raise ConfigError("maps must be false for a movie run (it stores frames)")
 
     @property
     def recorded_fields(self) -> tuple[str, ...]:

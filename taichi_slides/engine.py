@@ -440,11 +440,14 @@ class Engine:
         return np.concatenate(parts, axis=1) if parts else np.zeros((self.replicas, 0), np.int64)
 
     # --- running ------------------------------------------------------------
-    def run(self, grains: int, column: int | None = None, progress=None) -> dict[str, np.ndarray]:
+    def run(self, grains: int, column: int | None = None, progress=None,
+            should_stop=None) -> dict[str, np.ndarray]:
         """Drive `grains` grains per replica; returns their records, (replicas, grains) each.
 
         column: drop every grain on this column of row 0 (hand-worked tests)
         instead of a random one.  progress: callable(n_done) after each batch.
+        should_stop: callable checked between batches; when it says True the run
+        ends early and returns the records of the grains driven so far.
         """
         if not (isinstance(grains, (int, np.integer)) and grains >= 0):
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
@@ -452,7 +455,7 @@ class Engine:
             raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
         parts = []
         done = 0
-        while done < grains:
+        while done < grains and not (should_stop is not None and should_stop()):
             n = int(min(self.batch, grains - done))
             self._run_chunk(n, -1 if column is None else int(column))
             raw = self._ws.rec.to_numpy()[:, :n]

@@ -112,8 +112,8 @@ def read_run(path: str, records: bool = True) -> RunData:
                 data.frames["record"] = json.loads(data.frames["record"])
             if records and "records" in f:
                 data.records = {k: f["records"][k][()] for k in f["records"]}
-        except (KeyError, ValueError, TypeError) as exc:
-            raise RunFileError(f"{path} is incomplete or of another format ({exc})") from None
+        except (KeyError, ValueError, TypeError, OSError) as exc:
+            raise RunFileError(f"{path} is incomplete, damaged or of another format ({exc})") from None
     return data
 
 
@@ -183,11 +183,18 @@ class RunWriter:
         temp = cls._temp_for(path)
         shutil.copy2(path, temp)
         h5 = h5py.File(temp, "r+")
-        h5.attrs["status"] = "running"
-        recorded = int(h5["state"].attrs["recorded"])
-        for ds in h5["records"].values():
-            if ds.shape[1] > recorded:
-                ds.resize(recorded, axis=1)
+        try:
+            h5.attrs["status"] = "running"
+            recorded = int(h5["state"].attrs["recorded"])
+            for name, ds in h5["records"].items():
+                if ds.shape[1] > recorded:
+                    ds.resize(recorded, axis=1)
+                for start in range(0, recorded, 1 << 20):  # every chunk must still decompress
+                    ds[:, start:start + (1 << 20)]
+        except (OSError, KeyError) as exc:
+            h5.close()
+            os.remove(temp)
+            raise RunFileError(f"{path} is damaged (cut off while writing?): {exc}") from None
         legs = json.loads(h5.attrs.get("legs", "[]"))
         h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True)])
         return cls(path, temp, h5)

@@ -78,7 +78,10 @@ def frame_rgb(count: np.ndarray, active: np.ndarray | None = None, scale: int = 
 
 
 def write_gif(frames: list[np.ndarray], path: str, fps: float = 12.0) -> None:
-    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+    if not fps > 0:
+        raise ValueError(f"fps must be > 0, got {fps}")
+    # imageio's pillow plugin takes the frame duration in milliseconds
+    imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
 
 
 def main(argv=None) -> int:
@@ -93,6 +96,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="output image (default: FILE with .gif or .png)")
     p.add_argument("--fps", type=float, default=15.0)
     a = p.parse_args(argv)
+    if not a.fps > 0:
+        print(f"render: error: --fps must be > 0, got {a.fps}", file=sys.stderr)
+        return 2
     try:
         d = read_run(a.file, records=False)
     except RunFileError as exc:

@@ -15,14 +15,27 @@ from .engine import FastEngine
 from .state import RECORD_FIELDS
 
 
-def replay_largest(fast: FastEngine, search: int, progress=None):
+class SearchInterrupted(Exception):
+    """The search was stopped (Ctrl-C, SIGTERM) before it covered its grains."""
+
+
+class NothingToReplay(ValueError):
+    """No grain of the search toppled anything."""
+
+
+def replay_largest(fast: FastEngine, search: int, progress=None, should_stop=None):
     """Drive `search` grains per replica on `fast` and replay the largest avalanche (by size).
 
     Returns (frames, record, replica, grain index); see `DenseEngine.avalanche_frames`.
     `fast` ends in the state after the search, as if it had only run it.
     """
     start = fast.state()
-    recs = fast.run(search, progress=progress)
+    recs = fast.run(search, progress=progress, should_stop=should_stop)
+    if recs["size"].shape[1] < search:
+        raise SearchInterrupted(f"stopped after {recs['size'].shape[1]} of {search} grains")
+    if recs["size"].max(initial=0) == 0:
+        raise NothingToReplay(f"movie: none of the {search} searched grains toppled a site; "
+                              "raise --grains")
     end = fast.state()
     r, g = (int(v) for v in np.unravel_index(np.argmax(recs["size"]), recs["size"].shape))
     fast.set_state(**start)

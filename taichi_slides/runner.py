@@ -138,30 +138,43 @@ def execute(plan: Plan) -> dict[str, Any]:
         start_totals = None
         writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
                                   plan.run.recorded_fields, plan.run.maps)
+        writer.write_transient(transient)  # a consistent file from the start, should it be cut off
+        writer.write_state(eng.heights(), eng.grains(), eng.totals(), 0, False)
+        writer.flush()
     stop_now = _Stop(plan.stop_after_batches)
 
     try:
         with _interruptible(stop_now):
             # --- transient: driven, not recorded --------------------------------
             if not transient_done:
-                transient_done = _run_transient(plan, eng, transient, stop_now)
-                writer.write_transient(transient)
-                writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, transient_done)
-                writer.flush()
+                def checkpoint(done: bool) -> None:  # after every transient block
+                    writer.write_transient(transient)
+                    writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, done)
+                    writer.flush()
+                transient_done = _run_transient(plan, eng, transient, stop_now, checkpoint)
             if transient_done and start_totals is None:
                 start_totals = eng.totals()
+                writer.write_summary(_summary(eng, recorded, start_totals, 0.0, 0.0,
+                                              eng.compile_seconds, transient))
+            if plan.run.maps:
+                eng.reset_largest()  # maps are of recorded grains, not of the transient
             # --- recording ---------------------------------------------------------
             target = recorded + (plan.run.grains if transient_done else 0)
             record_start = time.perf_counter()
             if plan.run.movie and transient_done and not stop_now():
                 with _bar(plan, target * R, "searching") as bar:
                     frames, record, replica, grain = replay_largest(
-                        eng, plan.run.grains, progress=lambda n: bar.update(n * R))
+                        eng, plan.run.grains, progress=lambda n: bar.update(n * R),
+                        should_stop=stop_now)
                 writer.write_frames(frames, record, replica, grain)
                 recorded = target
                 writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
             elif transient_done:
-                recorded = _record(plan, eng, writer, recorded, target, stop_now)
+                recorded = _record(plan, eng, writer, recorded, target, stop_now,
+                                   lambda rec, secs: _summary(eng, rec, start_totals,
+                                                              wall_before + time.perf_counter() - wall0,
+                                                              record_seconds_before + secs,
+                                                              eng.compile_seconds, transient))
             record_seconds = record_seconds_before + time.perf_counter() - record_start
             finished = transient_done and recorded >= target
             summary = _summary(eng, recorded, start_totals, wall_before + time.perf_counter() - wall0,
@@ -178,10 +191,16 @@ def execute(plan: Plan) -> dict[str, Any]:
     return summary
 
 
-def _record(plan: Plan, eng, writer: RunWriter, recorded: int, target: int, stop_now: _Stop) -> int:
-    """Record grains in batches until `target` per replica (or a stop); returns the count."""
+def _record(plan: Plan, eng, writer: RunWriter, recorded: int, target: int, stop_now: _Stop,
+            summary_now) -> int:
+    """Record grains in batches until `target` per replica (or a stop); returns the count.
+
+    State and summary are written with every batch, so a file cut off without
+    a chance to clean up is still consistent up to its last flushed batch.
+    """
     R = plan.run.replicas
     chunk = min(plan.run.batch, 1024)
+    started = time.perf_counter()
     with _bar(plan, target * R, "recording", recorded * R) as bar:
         while recorded < target and not stop_now():
             n = int(min(chunk, target - recorded))
@@ -197,14 +216,18 @@ def _record(plan: Plan, eng, writer: RunWriter, recorded: int, target: int, stop
                 writer.update_maps(*eng.largest_map())
                 eng.reset_largest()
             writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
+            writer.write_summary(summary_now(recorded, time.perf_counter() - started))
             writer.flush()
             stop_now.batches += 1
             bar.update(n * R)
     return recorded
 
 
-def _run_transient(plan: Plan, eng, transient: dict, stop_now) -> bool:
-    """Drive the transient (continuing `transient`); True once it is over, False if interrupted."""
+def _run_transient(plan: Plan, eng, transient: dict, stop_now, checkpoint) -> bool:
+    """Drive the transient (continuing `transient`); True once it is over, False if interrupted.
+
+    `checkpoint(over)` saves `transient` and the engine state after every block.
+    """
     policy = plan.run.transient
     R = plan.run.replicas
     heights = [float(v) for v in transient["mean_height"]]
@@ -243,8 +266,11 @@ def _run_transient(plan: Plan, eng, transient: dict, stop_now) -> bool:
                 done += n
                 heights.append(float(eng.heights().mean()))
                 outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
+                transient.update(grains=done, mean_height=heights, mean_outflow=outflow)
+                checkpoint(False)
                 bar.update(n * R)
     transient.update(grains=done, mean_height=heights, mean_outflow=outflow)
+    checkpoint(over)
     return over
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from .config import ConfigError, ModelConfig, RunConfig
 from .recorder import RunFileError, read_run
+from .replay import NothingToReplay, SearchInterrupted
 from .runtime import RuntimeSetupError
 from .scenes import SCENES, get_scene
 from .state import check_heights
@@ -114,8 +115,12 @@ def plan_from_args(argv: list[str] | None = None):
     args = vars(build_parser().parse_args(argv))
     if args.pop("list_scenes", False):
         return None
-    scene = get_scene(args.pop("scene", "default"))
     resume = args.pop("resume", False)
+    if resume:
+        for flag in ("scene", "force"):
+            if flag in args:
+                raise UsageError(f"--resume takes every setting from the file; drop --{flag}")
+    scene = get_scene(args.pop("scene", "default"))
     force = args.pop("force", False)
     quiet = args.pop("quiet", False)
     stop_after = args.pop("stop_after_batches", None)
@@ -216,9 +221,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         from .runner import execute
         summary = execute(plan)
-    except (UsageError, ConfigError, RunFileError, RuntimeSetupError) as exc:
+    except (UsageError, ConfigError, RunFileError, RuntimeSetupError, NothingToReplay) as exc:
         print(f"simulate: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except SearchInterrupted as exc:  # movies are made in one go: nothing was written
+        print(f"simulate: interrupted: the movie search {exc}; no file written", file=sys.stderr)
+        return 130
     try:
         _print_summary(summary)
     except BrokenPipeError:  # e.g. piped into `head`: the file is written, nothing is lost

@@ -357,3 +357,64 @@ def test_no_arguments_runs_the_default_scene(tmp_path, monkeypatch, capsys):
     assert d.scene == "default" and d.transient["settled"]
     assert run_cli("--list-scenes") == 0
     assert "fig6" in capsys.readouterr().out
+
+
+def test_maps_are_of_recorded_grains_only(tmp_path):
+    # the transient has many more grains than the recording; the stored map must still be one of
+    # the recorded avalanches (grain index at or after the transient, size among the records)
+    out = tmp_path / "m.h5"
+    assert run_cli("--L", 16, "--mu0", 0.6, "--transient", 5000, "--grains", 60, "--maps",
+                   "--record", "size", "--out", out, "--quiet") == 0
+    d = read_run(str(out))
+    assert (d.maps["grain"] >= 5000).all()
+    assert np.array_equal(d.maps["size"], d.records["size"].max(axis=1))
+
+
+def test_movie_refusals_and_resume_refusals(tmp_path, capsys):
+    base = ["--L", 8, "--transient", 0, "--quiet"]
+    cases = [
+        ([*base, "--movie", "--record", "size", "--out", tmp_path / "a.h5"], "record"),
+        ([*base, "--movie", "--maps", "--out", tmp_path / "b.h5"], "maps"),
+        # a single grain on an empty lattice topples nothing: nothing to film
+        ([*base, "--movie", "--grains", 1, "--init", "empty", "--out", tmp_path / "c.h5"], "toppled"),
+    ]
+    for args, word in cases:
+        assert run_cli(*args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0], err
+    assert not any(p.suffix == ".h5" for p in tmp_path.iterdir())
+    out = tmp_path / "ok.h5"
+    assert run_cli(*base, "--movie", "--grains", 200, "--out", out) == 0  # --movie implies no tables
+    assert read_run(str(out)).records == {}
+    for flag in (["--scene", "fig6"], ["--force"]):
+        assert run_cli("--resume", "--out", out, "--grains", 5, *flag) == 2
+        assert "drop --" in capsys.readouterr().err
+
+
+def test_a_run_cut_off_during_the_transient_restarts_it_exactly(tmp_path):
+    # the file is consistent from its creation on: cut off inside the transient (no clean-up),
+    # it resumes to the same result as a run done in one go
+    one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
+    args = ["--L", "16", "--mu0", "0.6", "--transient", "3000", "--quiet", "--batch", "256"]
+    assert run_cli(*args, "--grains", 400, "--out", one) == 0
+    assert run_cli(*args, "--grains", 400, "--out", cut, "--stop-after-batches", 0) == 130
+    with h5py.File(cut, "r+") as f:  # as a SIGKILL would leave it: status running, no summary
+        f.attrs["status"] = "running"
+        for k in list(f["summary"].attrs):
+            del f["summary"].attrs[k]
+    assert run_cli("--resume", "--out", cut, "--grains", 400, "--quiet") == 0
+    same_run(one, cut)
+
+
+def test_a_damaged_file_is_refused_in_one_line(tmp_path, capsys):
+    out = tmp_path / "d.h5"
+    assert run_cli(*SMALL, "--grains", 3000, "--out", out) == 0
+    raw = bytearray(out.read_bytes())
+    # overwrite the middle of the file (chunk data) with garbage
+    mid = len(raw) // 2
+    raw[mid:mid + 4096] = b"\xff" * 4096
+    out.write_bytes(bytes(raw))
+    code = run_cli("--resume", "--out", out, "--grains", 10, "--quiet")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and ("damaged" in err[0] or "readable" in err[0]), err
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]

@@ -40,8 +40,12 @@ def test_replayed_avalanche_is_the_one_found_and_makes_a_gif(tmp_path):
     images = [frame_rgb(c, now) for c, now in frames]
     assert images[0].shape == (3 * (2 * 16 + 1), 6 * 20, 3)
     path = tmp_path / "a.gif"
-    write_gif(images, str(path))
+    write_gif(images, str(path), fps=10)
     assert len(imageio.mimread(path)) == len(images)
+    from PIL import Image
+    with Image.open(path) as gif:
+        gif.seek(1)
+        assert gif.info["duration"] == 100  # milliseconds per frame at 10 frames per second
 
 
 def test_movie_scene_stores_frames_that_render_to_a_gif(tmp_path, capsys):
