@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402,F401  (re-exported for the scripts)
 import numpy as np  # noqa: E402
 
-from taichi_slides.analysis import cumulative  # noqa: E402
+from taichi_slides.analysis import avalanches, cumulative  # noqa: E402
 from taichi_slides.recorder import read_run  # noqa: E402
 from taichi_slides.sweep import sweep  # noqa: E402
 
@@ -36,7 +36,7 @@ def run_grid(args, scene, axes, subdir, extra=()):
 def pooled(data, name, avalanches_only=True):
     """All replicas' values of one observable (of avalanches only, by default)."""
     v = data.records[name].ravel()
-    return v[data.records["size"].ravel() > 0] if avalanches_only and "size" in data.records else v
+    return v[avalanches(data.records).ravel()] if avalanches_only and "size" in data.records else v
 
 
 def plot_cumulative(ax, values, **kw):

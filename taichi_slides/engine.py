@@ -105,11 +105,25 @@ class SharedFields:
 
     @ti.func
     def decide_site(self, r, s, step_k, hc, sigma_c, thr, disorder):
-        dl = self.down_left[s]
-        dr = self.down_right[s]
-        return decide(self.h[r, s], self.height(r, dl), self.height(r, dr),
-                      ti.i32(dl < 0), ti.i32(dr < 0), ti.i32(dl == dr and dl >= 0),
-                      hc, sigma_c, thr, disorder, step_k, s)
+        """`rules.decide` for site s of replica r, with its neighbours read from the lattice."""
+        h_s = self.h[r, s]
+        # The neighbours matter only if rule (ii) can fire; otherwise any heights
+        # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
+        h_l = 0
+        h_r = 0
+        l_sink = 0
+        r_sink = 0
+        same = 0
+        if slope_possible(h_s, sigma_c):
+            dl = self.down_left[s]
+            dr = self.down_right[s]
+            h_l = self.height(r, dl)
+            h_r = self.height(r, dr)
+            l_sink = ti.i32(dl < 0)
+            r_sink = ti.i32(dr < 0)
+            if ti.static(self.W == 1):  # one site below: only possible for W == 1
+                same = ti.i32(dl == dr and dl >= 0)
+        return decide(h_s, h_l, h_r, l_sink, r_sink, same, hc, sigma_c, thr, disorder, step_k, s)
 
     @ti.func
     def finish_record(self, r, g, duration, size, mass, moved, out_bottom, out_side, length, width,
@@ -230,25 +244,7 @@ class FastWorkspace(SharedFields):
             n_top = 0
             for k in range(n_act):
                 s = self.active[r, cur, k]
-                h_s = self.h[r, s]
-                # The neighbours matter only if rule (ii) can fire; otherwise any
-                # heights >= 0 give the same decision, so pass non-sink zeros.
-                h_l = 0
-                h_r = 0
-                l_sink = 0
-                r_sink = 0
-                same = 0
-                if slope_possible(h_s, sigma_c):
-                    dl = self.down_left[s]
-                    dr = self.down_right[s]
-                    h_l = self.height(r, dl)
-                    h_r = self.height(r, dr)
-                    l_sink = ti.i32(dl < 0)
-                    r_sink = ti.i32(dr < 0)
-                    if ti.static(self.W == 1):  # one site below: only possible for W == 1
-                        same = ti.i32(dl == dr and dl >= 0)
-                to_left, to_right, d = decide(h_s, h_l, h_r, l_sink, r_sink, same,
-                                              hc, sigma_c, thr, disorder, step_k, s)
+                to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
                 self.top_site[r, n_top] = s
                 self.top_left[r, n_top] = to_left
                 self.top_right[r, n_top] = to_right

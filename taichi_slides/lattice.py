@@ -34,16 +34,6 @@ class Neighbours:
     row: np.ndarray
 
 
-def downward_columns(i: int, j: int) -> tuple[int, int]:
-    """Columns of the left and right downward neighbours of (i, j), before wrapping."""
-    return (j - 1, j) if i % 2 == 0 else (j, j + 1)
-
-
-def upward_columns(i: int, j: int) -> tuple[int, int]:
-    """Columns of the two sites in row i-1 whose downward neighbours include (i, j)."""
-    return (j - 1, j) if i % 2 == 0 else (j, j + 1)
-
-
 def build_neighbours(config: ModelConfig) -> Neighbours:
     L, W, periodic = config.L, config.W, config.boundary == "periodic"
     i, j = np.divmod(np.arange(L * W, dtype=np.int64), W)

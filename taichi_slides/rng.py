@@ -96,11 +96,6 @@ def drive_column_py(grain_k: int, width: int) -> int:
     return (low * width) >> 32
 
 
-def uniform_bits_py(draw: int) -> int:
-    """The 32-bit integer compared with the mu0 threshold (rule (i))."""
-    return draw >> 32
-
-
 def finalize_np(z: np.ndarray) -> np.ndarray:
     """Vectorised `finalize` for statistical tests of the stream."""
     z = np.asarray(z, dtype=np.uint64)

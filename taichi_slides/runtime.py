@@ -65,13 +65,5 @@ def generation() -> int:
     return _state["generation"]
 
 
-def current_arch() -> str | None:
-    return _state["arch"]
-
-
-def current_threads() -> int | None:
-    return _state["threads"]
-
-
 def is_gpu() -> bool:
     return _state["arch"] not in (None, "cpu")

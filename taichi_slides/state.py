@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import rng, runtime
-from .config import ConfigError, ModelConfig
+from .config import INIT_CHOICES, ConfigError, ModelConfig
 from .lattice import slopes_stable
 
 RECORD_FIELDS = ("duration", "size", "mass", "grains_moved",
@@ -23,7 +23,7 @@ RECORD_DTYPES = {"duration": np.int32, "size": np.int32, "mass": np.int64,
 TOTAL_FIELDS = ("grains", "avalanches", "topplings", "diffusion_topplings", "slope_grains",
                 "grains_moved", "outflow_bottom", "outflow_side", "steps")
 T_GRAINS, T_AVALANCHES, T_TOPPLINGS, T_DIFFUSION, T_SLOPE, T_MOVED, T_OUT_BOTTOM, T_OUT_SIDE, T_STEPS = range(9)
-INIT_KINDS = ("empty", "random")
+INIT_KINDS = INIT_CHOICES
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
 
 
