@@ -10,7 +10,7 @@ import numpy as np  # noqa: E402
 
 from taichi_slides.analysis import avalanches, cumulative  # noqa: E402
 from taichi_slides.recorder import read_run  # noqa: E402
-from taichi_slides.sweep import sweep  # noqa: E402
+from taichi_slides.sweep import SweepFailed, sweep  # noqa: E402
 
 
 def parser(doc, grains, replicas=2):
@@ -26,10 +26,12 @@ def parser(doc, grains, replicas=2):
 
 def run_grid(args, scene, axes, subdir, extra=()):
     """One run per point of the grid `axes` (['mu0=1,0.5', ...]); returns the RunData, in order."""
-    threads = ["--threads", "1"] if args.workers else []  # Dask runs one single-threaded run per worker
-    flags = ["--grains", str(args.grains), "--replicas", str(args.replicas), *threads, *extra]
-    paths = sweep(scene, axes, os.path.join(args.dir, subdir), extra=flags,
-                  scheduler=args.scheduler, workers=args.workers)
+    flags = ["--grains", str(args.grains), "--replicas", str(args.replicas), *extra]
+    try:  # the sweep gives each run its share of the cores and reuses only matching files
+        paths = sweep(scene, axes, os.path.join(args.dir, subdir), extra=flags,
+                      scheduler=args.scheduler, workers=args.workers)
+    except SweepFailed as exc:
+        raise SystemExit(str(exc)) from None
     return [read_run(p) for p in paths]
 
 

@@ -1,34 +1,192 @@
-"""Sweeps on a local Dask cluster: one run per grid point, equal to a direct run."""
+"""Sweeps: specs and --set grids, the index, failures, re-runs, resume, stale and damaged files."""
+import json
+import os
+
 import numpy as np
 import pytest
 
-from taichi_slides import runtime, simulate
+from taichi_slides import runtime, simulate, sweep as sw
 from taichi_slides.recorder import read_run
-from taichi_slides.sweep import grid_points, run_name, sweep
 
 from .conftest import THREADS
 
-
-def test_grid_is_the_cartesian_product():
-    pts = grid_points(["mu0=1,0.5", "sigma_c=4,8"])
-    assert pts == [{"mu0": "1", "sigma-c": "4"}, {"mu0": "1", "sigma-c": "8"},
-                   {"mu0": "0.5", "sigma-c": "4"}, {"mu0": "0.5", "sigma-c": "8"}]
-    assert run_name(pts[1]) == "mu01_sigmac8"
+TINY = {"L": 10, "grains": 300, "transient": 0, "replicas": 1}
 
 
-def test_sweep_runs_every_point_like_a_direct_run(tmp_path):
-    pytest.importorskip("dask.distributed")
-    extra = ["--L", "12", "--grains", "300", "--transient", "0", "--replicas", "1"]
-    outs = sweep("fig6", ["mu0=1,0.4"], str(tmp_path / "s"), extra=extra, workers=2)
-    assert [read_run(o).model.mu0 for o in outs] == [1.0, 0.4]
-    direct = tmp_path / "direct.h5"
+def write_spec(path, base, grid, scene="fig6"):
+    lines = [f'scene = "{scene}"', "[base]"]
+    lines += [f"{k} = {sw._toml_value(v)}" for k, v in base.items()]
+    lines += ["[grid]"] + [f"{k} = {sw._toml_value(v)}" for k, v in grid.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def index(d):
+    return json.loads((d / "index.json").read_text())
+
+
+def snapshot(d):
+    """Bytes and mtimes of every file in the folder."""
+    return {n: (os.stat(d / n).st_mtime_ns, (d / n).read_bytes()) for n in sorted(os.listdir(d))
+            if os.path.isfile(d / n)}
+
+
+def direct_run(tmp_path, argv):
+    out = tmp_path / "direct.h5"
     try:
-        assert simulate.main(["--scene", "fig6", *extra, "--mu0", "0.4", "--out", str(direct), "--quiet"]) == 0
+        assert simulate.main([*argv, "--out", str(out), "--quiet"]) == 0
     finally:
         runtime.init("cpu", threads=THREADS)
-    a, b = read_run(outs[1]), read_run(str(direct))
-    assert sorted(a.records) == ["outflow_bottom", "outflow_side"]
-    for k in a.records:
-        assert np.array_equal(a.records[k], b.records[k])
-    # a second call finds the complete files and runs nothing
-    assert sweep("fig6", ["mu0=1,0.4"], str(tmp_path / "s"), extra=extra) == outs
+    return read_run(str(out))
+
+
+def test_grid_is_the_cartesian_product_and_names_are_readable_and_unique():
+    pts = sw.grid_points(["mu0=1,0.5", "sigma-c=4,8"])
+    assert pts == [{"mu0": "1", "sigma_c": "4"}, {"mu0": "1", "sigma_c": "8"},
+                   {"mu0": "0.5", "sigma_c": "4"}, {"mu0": "0.5", "sigma_c": "8"}]
+    assert sw.run_label(pts[1]) == "mu01_sigmac8"
+    assert sw._unique(["a", "b", "a"]) == ["a-1", "b", "a-2"]
+
+
+def test_names_hash_the_resolved_configuration(tmp_path):
+    """Another --grains or L gives another file; threads, batch or engine do not."""
+    def point_file(*extra):
+        [p] = sw.make_points(str(tmp_path), "fig6", list(extra), ["mu0=0.5"])
+        sw.resolve(p, str(tmp_path))
+        return os.path.basename(p.file)
+    base = point_file("--L", "10", "--grains", "300")
+    assert base.startswith("mu00.5_") and base.endswith(".h5")
+    assert point_file("--L", "10", "--grains", "300", "--threads", "1", "--batch", "64",
+                      "--engine", "dense") == base
+    assert point_file("--L", "10", "--grains", "301") != base
+    assert point_file("--L", "12", "--grains", "300") != base
+    assert os.listdir(tmp_path) == []  # resolving writes nothing
+
+
+def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys):
+    d = str(tmp_path / "s")
+    spec = write_spec(tmp_path / "a.toml", {"L": 10, "colour": 3}, {"mu0": [0.5]})
+    cases = [
+        ([spec, "--dir", d], "unknown key 'colour'"),
+        ([write_spec(tmp_path / "b.toml", {}, {"mu0": 0.5}), "--dir", d], "non-empty list"),
+        ([write_spec(tmp_path / "c.toml", {"mu0": 1}, {"mu0": [0.5]}), "--dir", d], "both"),
+        (["--set", "mu0=1", "--mu0", "0.5", "--dir", d], "grid axis and also a flag"),
+        (["--set", "mu0=1", "--out", "x.h5", "--dir", d], "--out is set by the sweep"),
+        (["--set", "mu0", "--dir", d], "KEY=V1,V2"),
+        ([str(tmp_path / "none.toml"), "--dir", d], "does not exist"),
+        (["--dir", d], "spec file"),
+    ]
+    for argv, message in cases:
+        assert sw.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (argv, err)
+    (tmp_path / "file").write_text("x")
+    assert sw.main(["--set", "mu0=1", "--dir", str(tmp_path / "file")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    assert not os.path.exists(d) or os.listdir(d) in ([], [sw.POINTS_DIR])
+
+
+def test_spec_on_a_local_cluster_runs_the_valid_points_and_reruns_nothing(tmp_path, capsys):
+    pytest.importorskip("dask.distributed")
+    d = tmp_path / "s"
+    spec = write_spec(tmp_path / "spec.toml", TINY, {"mu0": [0.4, 2.0, 1.0]})
+    assert sw.main([spec, "--dir", str(d), "--workers", "2", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("sweep: 2 of 3 points done, 1 failed: mu02.0: mu0 must be in [0, 1], got 2.0")
+    idx = index(d)
+    assert [p["status"] for p in idx["points"]] == ["done", "failed", "done"]
+    assert idx["sweep"]["counts"] == {"done": 2, "failed": 1, "running": 0, "pending": 0}
+    bad = idx["points"][1]
+    assert bad["file"] is None and bad["error"] == "mu0 must be in [0, 1], got 2.0"
+    for p in (idx["points"][0], idx["points"][2]):
+        data = read_run(str(d / p["file"]))
+        assert data.status == "complete" and data.model.mu0 == p["grid"]["mu0"]
+        assert data.model.L == 10 and data.records["outflow_bottom"].shape == (1, 300)
+        assert sw._canonical(data.model.to_dict(), data.run) == p["config"]
+        assert p["wall_seconds"] > 0 and p["host"]
+        # each of the two workers got one of the two cores (or more where there are more)
+        legs = json.loads(data.attrs["legs"])
+        assert legs[0]["threads"] == max(1, (os.cpu_count() or 1) // 2)
+    # the point equals a direct run of the same settings
+    direct = direct_run(tmp_path, ["--scene", "fig6", "--L", "10", "--grains", "300", "--transient",
+                                   "0", "--replicas", "1", "--mu0", "0.4"])
+    a = read_run(str(d / idx["points"][0]["file"]))
+    for k in direct.records:
+        assert np.array_equal(a.records[k], direct.records[k])
+    # a re-run rewrites nothing: same bytes, same mtimes, index included
+    before = snapshot(d)
+    assert sw.main([spec, "--dir", str(d), "--workers", "2", "--no-progress"]) == 1
+    assert snapshot(d) == before
+
+
+def test_interrupted_point_resumes_bit_identical_and_damaged_file_is_reported(tmp_path, capsys):
+    d = tmp_path / "s"
+    spec = write_spec(tmp_path / "spec.toml", {**TINY, "batch": 100, "mu0": 0.6}, {"seed": [3, 4]})
+    points = sw.make_points(str(d), None, [], spec=spec)
+    for p in points:
+        sw.resolve(p, str(d))
+    damaged = points[1].file
+    with open(damaged, "wb") as fh:
+        fh.write(b"\x89HDF\r\n\x1a\n" + bytes(range(256)) * 8)
+    damaged_bytes = open(damaged, "rb").read()
+    # first sweep: the runner's test hook stops the run after one batch
+    assert sw.main([spec, "--dir", str(d), "--workers", "0", "--no-progress",
+                    "--stop-after-batches", "1"]) == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("sweep: 0 of 2 points done, 2 failed: seed3: interrupted with 200 grains to go")
+    assert "seed4: " in line and "is damaged" in line
+    st = {p["label"]: p["status"] for p in index(d)["points"]}
+    assert st == {"seed3": "failed", "seed4": "failed"}
+    assert read_run(points[0].file, records=False).status == "interrupted"
+    # second sweep: the interrupted point is continued, the damaged file left as it was
+    assert sw.main([spec, "--dir", str(d), "--workers", "0", "--no-progress"]) == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("sweep: 1 of 2 points done, 1 failed: seed4: ") and "damaged" in line
+    assert open(damaged, "rb").read() == damaged_bytes
+    resumed = read_run(points[0].file)
+    assert resumed.status == "complete" and [leg["resume"] for leg in json.loads(resumed.attrs["legs"])] \
+        == [False, True]
+    direct = direct_run(tmp_path, ["--scene", "fig6", "--config", str(d / ".points" / "seed3.toml")])
+    for k in direct.records:
+        assert np.array_equal(resumed.records[k], direct.records[k]), k
+    assert np.array_equal(resumed.state["heights"], direct.state["heights"])
+    for k in direct.state["totals"]:
+        assert np.array_equal(resumed.state["totals"][k], direct.state["totals"][k])
+
+
+def test_stale_file_of_other_grains_is_never_reused(tmp_path):
+    """A file at a point's name with another configuration is refused and left untouched."""
+    d = tmp_path / "s"
+    [p] = sw.make_points(str(d), "fig6", ["--L", "10", "--grains", "300", "--transient", "0",
+                                          "--replicas", "1"], ["mu0=0.5"])
+    os.makedirs(d)
+    sw.resolve(p, str(d))
+    try:  # a complete file with 200 grains, placed under the 300-grain point's name
+        assert simulate.main(["--scene", "fig6", "--L", "10", "--grains", "200", "--transient", "0",
+                              "--replicas", "1", "--mu0", "0.5", "--out", p.file, "--quiet"]) == 0
+    finally:
+        runtime.init("cpu", threads=THREADS)
+    before = open(p.file, "rb").read()
+    sw.probe(p)
+    assert p.status == "failed" and "another configuration (run.grains differs)" in p.error
+    assert open(p.file, "rb").read() == before
+    with pytest.raises(sw.SweepFailed, match="run.grains differs"):
+        sw.sweep("fig6", ["mu0=0.5"], str(d), extra=["--L", "10", "--grains", "300", "--transient",
+                                                     "0", "--replicas", "1"], workers=0, progress=False)
+    assert open(p.file, "rb").read() == before
+
+
+def test_success_is_judged_by_the_file_not_only_the_exit_status(tmp_path):
+    d = tmp_path / "s"
+    [p] = sw.make_points(str(d), "fig6", ["--L", "10", "--grains", "100", "--transient", "0",
+                                          "--replicas", "1"], ["mu0=0.5"])
+    os.makedirs(d)
+    sw.resolve(p, str(d))
+    sw.judge(p, {"returncode": 0, "log": "", "wall": 1.0, "host": "h"})  # exit 0, no file
+    assert p.status == "failed" and p.error.startswith("exit status 0")
+    try:
+        assert simulate.main([*p.argv, "--out", p.file, "--quiet"]) == 0
+    finally:
+        runtime.init("cpu", threads=THREADS)
+    sw.judge(p, {"returncode": -11, "log": "Segmentation fault", "wall": 1.0, "host": "h"})
+    assert p.status == "done" and p.note == "exit status -11 after writing a complete file"
