@@ -3,8 +3,10 @@ erosional slide (media/fig1.png), from the `fig1` and `fig1-erosion` scenes.
 
     python scripts/fig1.py [--L 128] [--grains 100000]
 
-Runs both scenes through the command line (files fig1_scaling.h5 and
-fig1_erosion.h5 in --dir), then draws the largest avalanche of each.
+Runs both scenes through `taichi_slides.sweep` (one command-line run each, in
+--dir/fig1 and --dir/fig1-erosion; complete files are reused), then draws the
+largest avalanche of each.  Like every figure script, it reads files and
+never imports Taichi.
 """
 import argparse
 import os
@@ -12,9 +14,9 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from taichi_slides import simulate
 from taichi_slides.recorder import read_run
 from taichi_slides.render import save_figure, toppling_map_figure
+from taichi_slides.sweep import sweep
 
 
 def main():
@@ -27,12 +29,8 @@ def main():
     os.makedirs(a.dir, exist_ok=True)
     fig, axes = plt.subplots(2, 1, figsize=(9, 8), dpi=120, constrained_layout=True)
     for ax, scene in zip(axes, ["fig1", "fig1-erosion"]):
-        path = os.path.join(a.dir, f"{scene}_L{a.L}.h5")
-        if not os.path.exists(path):
-            code = simulate.main(["--scene", scene, "--L", str(a.L), "--grains", str(a.grains),
-                                  "--out", path])
-            if code != 0:
-                raise SystemExit(code)
+        [path] = sweep(scene, [f"L={a.L}"], os.path.join(a.dir, scene),
+                       extra=["--grains", str(a.grains)], workers=0)
         d = read_run(path)
         r = int(np.argmax(d.maps["size"]))
         count = d.maps["count"][r]

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from .schema import RECORD_FIELDS
+
 BOUNDARIES = ("open", "periodic")
 DISORDERS = ("site", "global")
 INF = "inf"
@@ -157,7 +159,6 @@ def parse_transient(value: Any) -> int | str:
 
 def _parse_record(value: Any) -> tuple[str, ...] | None:
     """None (all), 'none' or [] (no tables), a comma-separated string or a list of names."""
-    from .state import RECORD_FIELDS  # local: state imports this module
     if value is None or value == "all":
         return None
     if value == "none":
@@ -219,7 +220,6 @@ class RunConfig:
 
     @property
     def recorded_fields(self) -> tuple[str, ...]:
-        from .state import RECORD_FIELDS
         return RECORD_FIELDS if self.record is None else self.record
 
     @property

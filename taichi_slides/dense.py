@@ -12,12 +12,13 @@ import numpy as np
 import taichi as ti
 
 from . import rng
-from .engine import Engine, SharedFields
+from .engine import Avalanche, Engine, SharedFields
 from .lattice import BOTTOM_SINK, SIDE_SINK
-from .state import records_from_raw
+from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, records_from_raw
 
-# Per-avalanche accumulators in `acc`.
-A_MASS, A_MOVED, A_OUT_BOTTOM, A_OUT_SIDE, A_DIFFUSION, A_SLOPE, A_SIZE, A_LENGTH, A_WIDTH = range(9)
+# Column of each per-avalanche sum in `acc` (names of schema.AVALANCHE_FIELDS).
+A = AVALANCHE_INDEX  # constant subscripts, resolved when the kernels compile
+N_SUMS = len(AVALANCHE_FIELDS)
 
 
 @ti.data_oriented
@@ -34,7 +35,7 @@ class DenseWorkspace(SharedFields):
         self.steps = self.replica_scalar(ti.i64)        # steps with topplings so far
         self.grain_k = self.replica_scalar(ti.u64)      # RNG key of the current grain
         self.place_replica_scalars()
-        self.acc = ti.field(ti.i64, shape=(replicas, 9))       # per-avalanche sums (A_* above)
+        self.acc = ti.field(ti.i64, shape=(replicas, N_SUMS))  # per-avalanche sums, columns A
         self.row_count = ti.field(ti.i32, shape=(replicas, L))  # toppled sites per row
 
     def reset(self) -> None:
@@ -53,7 +54,7 @@ class DenseWorkspace(SharedFields):
             self.last_affected[r, landing] = self.start[r]
             self.steps[r] = 0
             self.running[r] = 1
-            for a in range(9):
+            for a in range(N_SUMS):
                 self.acc[r, a] = 0
         for r, s in self.count:
             self.count[r, s] = 0
@@ -75,8 +76,8 @@ class DenseWorkspace(SharedFields):
                     self.to_right[r, s] = to_right
                     if to_left + to_right > 0:
                         ti.atomic_add(self.toppled_any[r], 1)
-                        ti.atomic_add(self.acc[r, A_DIFFUSION], d)
-                        ti.atomic_add(self.acc[r, A_SLOPE], to_left + to_right - 2 * d)
+                        ti.atomic_add(self.acc[r, A["diffusion_topplings"]], d)
+                        ti.atomic_add(self.acc[r, A["slope_grains"]], to_left + to_right - 2 * d)
 
     @ti.func
     def received_from(self, r, u, s):
@@ -102,15 +103,15 @@ class DenseWorkspace(SharedFields):
                 self.changed[r, s] = ti.i32(got != sent)
                 if sent > 0:
                     self.count[r, s] += 1
-                    ti.atomic_add(self.acc[r, A_MASS], 1)
-                    ti.atomic_add(self.acc[r, A_MOVED], sent)
+                    ti.atomic_add(self.acc[r, A["mass"]], 1)
+                    ti.atomic_add(self.acc[r, A["grains_moved"]], sent)
                 for side in ti.static(range(2)):
                     x = self.down_left[s] if side == 0 else self.down_right[s]
                     out = self.to_left[r, s] if side == 0 else self.to_right[r, s]
                     if x == BOTTOM_SINK:
-                        ti.atomic_add(self.acc[r, A_OUT_BOTTOM], out)
+                        ti.atomic_add(self.acc[r, A["outflow_bottom"]], out)
                     elif x == SIDE_SINK:
-                        ti.atomic_add(self.acc[r, A_OUT_SIDE], out)
+                        ti.atomic_add(self.acc[r, A["outflow_side"]], out)
 
     @ti.kernel
     def affect_all(self):
@@ -133,18 +134,18 @@ class DenseWorkspace(SharedFields):
             self.row_count[r, i] = 0
         for r, s in self.count:
             if self.count[r, s] > 0:
-                ti.atomic_add(self.acc[r, A_SIZE], 1)
-                ti.atomic_max(self.acc[r, A_LENGTH], self.row[s] + 1)
+                ti.atomic_add(self.acc[r, A["size"]], 1)
+                ti.atomic_max(self.acc[r, A["length"]], self.row[s] + 1)
                 ti.atomic_add(self.row_count[r, self.row[s]], 1)
         for r, i in self.row_count:
-            ti.atomic_max(self.acc[r, A_WIDTH], self.row_count[r, i])
+            ti.atomic_max(self.acc[r, A["width"]], self.row_count[r, i])
         for r in range(self.R):
-            size = self.acc[r, A_SIZE]
-            self.capture_if_largest(r, size)
-            self.finish_record(r, g, self.steps[r], size, self.acc[r, A_MASS], self.acc[r, A_MOVED],
-                               self.acc[r, A_OUT_BOTTOM], self.acc[r, A_OUT_SIDE],
-                               self.acc[r, A_LENGTH], self.acc[r, A_WIDTH],
-                               self.acc[r, A_DIFFUSION], self.acc[r, A_SLOPE])
+            self.acc[r, A["duration"]] = self.steps[r]
+            av = Avalanche(0)
+            for name in ti.static(AVALANCHE_FIELDS):
+                av[name] = self.acc[r, A[name]]
+            self.capture_if_largest(r, av.size)
+            self.finish_record(r, g, av)
 
 
 class DenseEngine(Engine):

@@ -22,9 +22,10 @@ from . import rng, runtime
 from .config import ConfigError, ModelConfig
 from .lattice import BOTTOM_SINK, build_neighbours
 from .rules import DISORDER_GLOBAL, DISORDER_SITE, decide, is_unstable, slope_possible
-from .state import (INIT_KINDS, POOL, RECORD_FIELDS, T_AVALANCHES, T_DIFFUSION, T_GRAINS, T_MOVED,
-                    T_OUT_BOTTOM, T_OUT_SIDE, T_SLOPE, T_STEPS, T_TOPPLINGS, TOTAL_FIELDS,
-                    check_grains, check_heights, concat_records, random_heights, records_from_raw)
+from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_FIELDS, RECORD_INDEX, TOTAL_FIELDS,
+                     TOTAL_INDEX, TOTAL_SOURCES, concat_records, records_from_raw, totals_from_rows,
+                     totals_to_rows)
+from .state import INIT_KINDS, POOL, check_grains, check_heights, random_heights
 
 # The CPU backend hands a range-for to its threads in chunks of about 512
 # iterations, so a loop over R replicas alone runs on one thread.  Padding the
@@ -35,7 +36,11 @@ NO_STAMP = -1
 # Each replica's scalars (clock, counters, totals) fill whole 128-byte blocks:
 # replicas on different threads then never write to one cache line (false sharing).
 REPLICA_BLOCK_BYTES = 128
-TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (9 used)
+TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (len(TOTAL_FIELDS) used)
+assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
+
+# What one avalanche measured (schema.AVALANCHE_FIELDS), handed to `finish_record`.
+Avalanche = ti.types.struct(**{name: ti.i64 for name in AVALANCHE_FIELDS})
 
 
 class SharedFields:
@@ -126,24 +131,21 @@ class SharedFields:
         return decide(h_s, h_l, h_r, l_sink, r_sink, same, hc, sigma_c, thr, disorder, step_k, s)
 
     @ti.func
-    def finish_record(self, r, g, duration, size, mass, moved, out_bottom, out_side, length, width,
-                      diffusion, slope):
-        self.rec[r, g, 0] = duration
-        self.rec[r, g, 1] = size
-        self.rec[r, g, 2] = mass
-        self.rec[r, g, 3] = moved
-        self.rec[r, g, 4] = out_bottom
-        self.rec[r, g, 5] = out_side
-        self.rec[r, g, 6] = length
-        self.rec[r, g, 7] = width
+    def finish_record(self, r, g, av):
+        """Store the record of grain g (an `Avalanche`) and add it to the running totals."""
+        for name in ti.static(RECORD_FIELDS):
+            self.rec[r, g, ti.static(RECORD_INDEX[name])] = av[name]
         # Plain read-modify-write, not `+=`: Taichi compiles `field[...] += v` to an
         # atomic (a `lock`ed instruction on x64) even inside the serial per-replica
         # loop, and each replica owns its row of every field.
-        adds = (1, ti.i64(size > 0), mass, diffusion, slope, moved, out_bottom, out_side, duration)
-        for k in ti.static(range(9)):
-            col = ti.static((T_GRAINS, T_AVALANCHES, T_TOPPLINGS, T_DIFFUSION, T_SLOPE, T_MOVED,
-                             T_OUT_BOTTOM, T_OUT_SIDE, T_STEPS)[k])
-            self.totals[r, col] = self.totals[r, col] + adds[k]
+        for name in ti.static(TOTAL_FIELDS):
+            col = ti.static(TOTAL_INDEX[name])
+            add = ti.i64(1)  # GRAIN
+            if ti.static(TOTAL_SOURCES[name] == AVALANCHE):
+                add = ti.i64(av.size > 0)
+            elif ti.static(TOTAL_SOURCES[name] != GRAIN):
+                add = av[TOTAL_SOURCES[name]]
+            self.totals[r, col] = self.totals[r, col] + add
         if ti.static(self.check):
             total = ti.i64(0)
             for s in range(self.N):
@@ -322,8 +324,10 @@ class FastWorkspace(SharedFields):
         for k in range(size):
             self.row_count[r, self.row[self.toppled[r, k]]] = 0
         self.capture_if_largest(r, size)
-        self.finish_record(r, g, t, size, mass, moved, out_bottom, out_side, length, width,
-                           diffusion, slope)
+        self.finish_record(r, g, Avalanche(
+            duration=t, size=size, mass=mass, grains_moved=moved, outflow_bottom=out_bottom,
+            outflow_side=out_side, length=length, width=width, diffusion_topplings=diffusion,
+            slope_grains=slope))
 
     @ti.kernel
     def run_batch(self, n: ti.i32, seed: ti.u64, thr: ti.i64, hc: ti.i32, sigma_c: ti.i32,
@@ -390,11 +394,7 @@ class Engine:
             else check_heights(heights, cfg, self.replicas)
         self._ws.h.from_numpy(h.reshape(self.replicas, cfg.sites))
         self._ws.grain_index.from_numpy(check_grains(grains, self.replicas))
-        t = np.zeros((self.replicas, TOTALS_STRIDE), np.int64)
-        if totals is not None:
-            for k, n in enumerate(TOTAL_FIELDS):
-                t[:, k] = np.asarray(totals[n], np.int64).reshape(self.replicas)
-        self._ws.totals.from_numpy(t)
+        self._ws.totals.from_numpy(totals_to_rows(totals, self.replicas, TOTALS_STRIDE))
         self._ws.reset()
 
     def initialize(self, kind: str = "empty") -> None:
@@ -409,8 +409,7 @@ class Engine:
         return self._ws.grain_index.to_numpy()
 
     def totals(self) -> dict[str, np.ndarray]:
-        t = self._ws.totals.to_numpy()
-        return {n: t[:, k].copy() for k, n in enumerate(TOTAL_FIELDS)}
+        return totals_from_rows(self._ws.totals.to_numpy())
 
     def state(self) -> dict:
         return {"heights": self.heights(), "grains": self.grains(), "totals": self.totals()}

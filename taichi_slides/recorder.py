@@ -29,6 +29,7 @@ leaves NAME as it was.
 from __future__ import annotations
 
 import datetime
+import importlib.metadata
 import json
 import os
 import platform
@@ -41,7 +42,7 @@ import numpy as np
 
 from . import __version__
 from .config import ConfigError, ModelConfig
-from .state import RECORD_DTYPES, TOTAL_FIELDS
+from .schema import RECORD_DTYPES, TOTAL_FIELDS
 
 MODEL_NAME = "tadic-landslide"
 FORMAT = 1
@@ -53,8 +54,9 @@ class RunFileError(ConfigError):
 
 
 def library_versions() -> dict[str, str]:
-    import taichi
-    return {"python": platform.python_version(), "taichi": ".".join(map(str, taichi.__version__)),
+    # Taichi's version from its package metadata: importing taichi here would
+    # start it in every reader (render, sweep, figure scripts).
+    return {"python": platform.python_version(), "taichi": importlib.metadata.version("taichi"),
             "numpy": np.__version__, "h5py": h5py.__version__}
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from .config import ModelConfig
 from .dense import DenseEngine
 from .engine import FastEngine
-from .state import RECORD_FIELDS
+from .schema import RECORD_FIELDS
 
 
 class SearchInterrupted(Exception):

@@ -21,7 +21,7 @@ from .dense import DenseEngine
 from .engine import FastEngine
 from .recorder import RunWriter, read_run
 from .replay import replay_largest
-from .state import TOTAL_FIELDS
+from .schema import TOTAL_FIELDS
 
 # Automatic transient (documented in README, "Transient"): blocks of
 # max(1000, L*W/4) grains per replica, the mean height taken after each block.

@@ -20,6 +20,7 @@ import numpy as np
 from .config import ConfigError, ModelConfig, RunConfig
 from .recorder import RunFileError, read_run
 from .replay import NothingToReplay, SearchInterrupted
+from .runner import Plan, execute
 from .runtime import RuntimeSetupError
 from .scenes import SCENES, get_scene
 from .state import check_heights
@@ -111,7 +112,6 @@ def _run_from(settings: dict[str, Any]) -> RunConfig:
 
 def plan_from_args(argv: list[str] | None = None):
     """Parse, layer and validate everything; returns a runner.Plan.  Raises UsageError."""
-    from .runner import Plan
     args = vars(build_parser().parse_args(argv))
     if args.pop("list_scenes", False):
         return None
@@ -141,7 +141,6 @@ def plan_from_args(argv: list[str] | None = None):
 
 
 def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
-    from .runner import Plan
     out = explicit.get("out", "slides.h5")
     if not isinstance(out, str) or not os.path.exists(out):
         stale = [n for n in os.listdir(os.path.dirname(os.path.abspath(str(out))) or ".")
@@ -219,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
             for s in SCENES.values():
                 print(f"{s.name:16s} {s.description}")
             return 0
-        from .runner import execute
         summary = execute(plan)
     except (UsageError, ConfigError, RunFileError, RuntimeSetupError, NothingToReplay) as exc:
         print(f"simulate: error: {exc}", file=sys.stderr)

@@ -1,11 +1,9 @@
-"""What both engines share: record layout, totals, initial states, the workspace pool.
+"""Initial states and their validation, and the pool of compiled workspaces.
 
-Shapes and dtypes
+Shapes and dtypes (the record and total layout is in `schema`)
 -----------------
-records : dict name -> ndarray (replicas, grains); dtypes in RECORD_DTYPES
 heights : ndarray (replicas, L, W) int32
 grains  : ndarray (replicas,) int64, grains driven so far (the RNG counter)
-totals  : dict name -> ndarray (replicas,) int64, cumulative since the start
 """
 from __future__ import annotations
 
@@ -15,27 +13,8 @@ from . import rng, runtime
 from .config import INIT_CHOICES, ConfigError, ModelConfig
 from .lattice import slopes_stable
 
-RECORD_FIELDS = ("duration", "size", "mass", "grains_moved",
-                 "outflow_bottom", "outflow_side", "length", "width")
-RECORD_DTYPES = {"duration": np.int32, "size": np.int32, "mass": np.int64,
-                 "grains_moved": np.int64, "outflow_bottom": np.int64,
-                 "outflow_side": np.int64, "length": np.int32, "width": np.int32}
-TOTAL_FIELDS = ("grains", "avalanches", "topplings", "diffusion_topplings", "slope_grains",
-                "grains_moved", "outflow_bottom", "outflow_side", "steps")
-T_GRAINS, T_AVALANCHES, T_TOPPLINGS, T_DIFFUSION, T_SLOPE, T_MOVED, T_OUT_BOTTOM, T_OUT_SIDE, T_STEPS = range(9)
 INIT_KINDS = INIT_CHOICES
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
-
-
-def records_from_raw(raw: np.ndarray) -> dict[str, np.ndarray]:
-    """Split the kernels' (replicas, grains, 8) int64 buffer into named arrays."""
-    return {name: raw[:, :, k].astype(RECORD_DTYPES[name]) for k, name in enumerate(RECORD_FIELDS)}
-
-
-def concat_records(parts: list[dict[str, np.ndarray]], replicas: int) -> dict[str, np.ndarray]:
-    if not parts:
-        return {n: np.zeros((replicas, 0), RECORD_DTYPES[n]) for n in RECORD_FIELDS}
-    return {n: np.concatenate([p[n] for p in parts], axis=1) for n in RECORD_FIELDS}
 
 
 def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
@@ -43,7 +22,7 @@ def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
 
     m = hc is MODEL.md's random start.  When hc > sigma_c that start would hold
     slopes >= sigma_c that no rule relaxes until something lands nearby, so the
-    range is capped at sigma_c (documented in README, "Initial states").
+    range is capped at sigma_c (README, "Decisions": "Random start").
     """
     m = min(config.hc, config.sigma_c)
     key = rng.finalize_py(seed ^ _RANDOM_INIT_TAG)

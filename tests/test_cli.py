@@ -14,7 +14,7 @@ import pytest
 
 from taichi_slides import runtime, simulate
 from taichi_slides.recorder import MODEL_NAME, read_run
-from taichi_slides.state import RECORD_FIELDS
+from taichi_slides.schema import RECORD_FIELDS
 
 from .conftest import THREADS
 

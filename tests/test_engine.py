@@ -7,7 +7,8 @@ import pytest
 from taichi_slides import ModelConfig, runtime
 from taichi_slides.dense import DenseEngine
 from taichi_slides.engine import FastEngine
-from taichi_slides.state import RECORD_FIELDS, random_heights
+from taichi_slides.schema import RECORD_FIELDS
+from taichi_slides.state import random_heights
 
 from .conftest import THREADS
 from .oracle import Oracle

@@ -22,7 +22,7 @@ import pytest
 from taichi_slides import ModelConfig, runtime
 from taichi_slides.dense import DenseEngine
 from taichi_slides.engine import FastEngine
-from taichi_slides.state import RECORD_FIELDS, TOTAL_FIELDS
+from taichi_slides.schema import RECORD_FIELDS, TOTAL_FIELDS
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "golden")
 GOLDEN_VERSION = 1  # bump, with a README note, whenever results change on purpose
