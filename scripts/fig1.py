@@ -16,7 +16,7 @@ import numpy as np
 
 from taichi_slides.recorder import read_run
 from taichi_slides.render import save_figure, toppling_map_figure
-from taichi_slides.sweep import sweep
+from taichi_slides.sweep import SweepFailed, sweep
 
 
 def main():
@@ -29,8 +29,11 @@ def main():
     os.makedirs(a.dir, exist_ok=True)
     fig, axes = plt.subplots(2, 1, figsize=(9, 8), dpi=120, constrained_layout=True)
     for ax, scene in zip(axes, ["fig1", "fig1-erosion"]):
-        [path] = sweep(scene, [f"L={a.L}"], os.path.join(a.dir, scene),
-                       extra=["--grains", str(a.grains)], workers=0)
+        try:
+            [path] = sweep(scene, [f"L={a.L}"], os.path.join(a.dir, scene),
+                           extra=["--grains", str(a.grains)], workers=0)
+        except SweepFailed as exc:
+            raise SystemExit(str(exc)) from None
         d = read_run(path)
         r = int(np.argmax(d.maps["size"]))
         count = d.maps["count"][r]
