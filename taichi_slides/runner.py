@@ -124,14 +124,7 @@ def execute(plan: Plan) -> dict[str, Any]:
         record_seconds_before = float(old.summary.get("record_seconds", 0.0))
         writer = RunWriter.reopen(plan.out, plan.run.to_dict())
     else:
-        if plan.run.init_is_file:
-            src = read_run(plan.run.init, records=False).state
-            heights = src["heights"]
-            if heights.shape[0] == 1 and R > 1:
-                heights = np.repeat(heights, R, axis=0)
-            eng.set_state(heights, grains=np.resize(src["grains"], R))  # continue its RNG counter
-        else:
-            eng.initialize(plan.run.init)
+        start_engine(eng, plan.run)
         recorded, transient_done, wall_before, record_seconds_before = 0, False, 0.0, 0.0
         transient = {"policy": str(plan.run.transient), "grains": 0, "settled": False,
                      "mean_height": [], "mean_outflow": []}
@@ -301,3 +294,24 @@ def _summary(eng, recorded: int, start_totals, wall: float, record_seconds: floa
         for n in TOTAL_FIELDS:
             out[f"start_{n}"] = np.asarray(start_totals[n], np.int64)
     return out
+
+
+def start_engine(eng, run: RunConfig) -> None:
+    """Put `eng` in `run`'s initial state: empty, random, or an earlier run's final state."""
+    if run.init_is_file:
+        src = read_run(run.init, records=False).state
+        heights = src["heights"]
+        if heights.shape[0] == 1 and run.replicas > 1:
+            heights = np.repeat(heights, run.replicas, axis=0)
+        eng.set_state(heights, grains=np.resize(src["grains"], run.replicas))  # continue its RNG counter
+    else:
+        eng.initialize(run.init)
+
+
+def drive_transient(plan: Plan, eng) -> bool:
+    """Drive `plan`'s transient on `eng`, writing nothing (render); False if interrupted."""
+    transient = {"policy": str(plan.run.transient), "grains": 0, "settled": False,
+                 "mean_height": [], "mean_outflow": []}
+    stop = _Stop(None)
+    with _interruptible(stop):
+        return _run_transient(plan, eng, transient, stop, lambda over: None)

@@ -43,10 +43,8 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m taichi_slides.simulate",
-                description="Simulate Tadic's temporally disordered sandpile (landslide) model.",
-                argument_default=argparse.SUPPRESS)
+def add_model_flags(p: argparse.ArgumentParser):
+    """The model flags (MODEL.md); simulate and render share them."""
     m = p.add_argument_group("model (MODEL.md)")
     m.add_argument("--L", type=int, help="rows (default 64)")
     m.add_argument("--width", type=int, help="columns W (default L)")
@@ -56,16 +54,30 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--boundary", choices=["open", "periodic"], help="transverse boundary (default open)")
     m.add_argument("--memory", help="correlation time t_c: an integer >= 1 or inf (default inf)")
     m.add_argument("--disorder", choices=["site", "global"], help="random numbers per site or per step")
+    return m
+
+
+def add_start_flags(p: argparse.ArgumentParser):
+    """The run flags that say where a run starts and how it runs; simulate and render share them."""
     r = p.add_argument_group("run")
     r.add_argument("--scene", help=f"named preset: {', '.join(SCENES)} (default: default)")
     r.add_argument("--config", help="TOML file of the same keys (flags override it)")
-    r.add_argument("--grains", type=int, help="recorded grains per replica")
     r.add_argument("--transient", help="grains driven before recording, or auto")
     r.add_argument("--init", help="empty, random, or PATH.h5 (the final state of an earlier run)")
-    r.add_argument("--replicas", type=int, help="independent lattices run side by side")
     r.add_argument("--seed", type=int, help="seed of the counter-based random numbers")
     r.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
     r.add_argument("--arch", choices=["cpu", "gpu"], help="Taichi backend (default cpu; gpu = CUDA)")
+    return r
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m taichi_slides.simulate",
+                description="Simulate Tadic's temporally disordered sandpile (landslide) model.",
+                argument_default=argparse.SUPPRESS)
+    add_model_flags(p)
+    r = add_start_flags(p)
+    r.add_argument("--grains", type=int, help="recorded grains per replica")
+    r.add_argument("--replicas", type=int, help="independent lattices run side by side")
     r.add_argument("--engine", choices=["fast", "dense"], help="candidate-list engine or the dense reference")
     r.add_argument("--batch", type=int, help="grains per replica per kernel call, at most (default 8192)")
     r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
@@ -79,6 +91,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--list-scenes", action="store_true", help="list the scenes and exit")
     r.add_argument("--stop-after-batches", type=int, help=argparse.SUPPRESS)  # tests: simulated Ctrl-C
     return p
+
+
+def resolve_start(args: dict[str, Any], replicas: int = 1, defaults: dict[str, Any] | None = None):
+    """(scene name, model, run) from the flags of `add_model_flags` and `add_start_flags`
+    (parsed with argparse.SUPPRESS), layered scene < --config < flags and validated as
+    for a run of `replicas` replicas, an --init file included.  `defaults` lie between
+    the scene and the config file.  For render: tables, maps and movie settings of the
+    scene are dropped.  Raises UsageError, ConfigError."""
+    args = dict(args)
+    scene = get_scene(args.pop("scene", "default"))
+    explicit = _read_toml(args.pop("config")) if "config" in args else {}
+    explicit.update(args)
+    settings = {**scene.settings, **(defaults or {}), **explicit, "replicas": replicas}
+    for key in ("record", "maps", "movie", "out"):
+        settings.pop(key, None)
+    model, run = _model_from(settings), _run_from(settings)
+    if run.init_is_file:
+        _check_init_file(run.init, model, run.replicas)
+    return scene.name, model, run
 
 
 def _read_toml(path: str) -> dict[str, Any]:
