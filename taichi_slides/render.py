@@ -302,18 +302,21 @@ def pile_palette():
 def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str, vmax: float,
                title: str, progress=None) -> list[np.ndarray]:
     """Palette frames of a pile movie: `fields` (frames, L, W) after `grains[k]` grains,
-    drawn on [0, vmax], and the outflow J per grain (all grains) as a strip below, up to now."""
+    drawn on [0, vmax], and the outflow J (all grains) as a strip below, up to now."""
     n, L, W = fields.shape
     scale = movie_scale(L, W)
     lat_h, lat_w = (2 * W + 1) * scale, 2 * L * scale
     width = max(lat_w, 360) + 2 * MARGIN_PX
     strip_w = width - 2 * MARGIN_PX
     height = HEADER_PX + lat_h + 16 + PILE_STRIP_PX + 14
-    # J per strip pixel: the largest of its grains (single discharges stay visible)
+    # J per strip pixel: the mean over its grains, against the balance J = 1 (below it
+    # the pile grows, far above it a discharge empties it)
     edges = np.linspace(0, J.size, strip_w + 1).astype(np.int64)
-    peak = np.array([J[a:b].max(initial=0) for a, b in zip(edges[:-1], edges[1:])])
-    jmax = max(int(J.max(initial=0)), 1)
-    bar = np.round(peak / jmax * (PILE_STRIP_PX - 1)).astype(int)
+    mean = np.array([J[a:b].mean() if b > a else 0.0 for a, b in zip(edges[:-1], edges[1:])])
+    jtop = max(float(mean.max(initial=0)), 2.0)
+    bar = np.round(mean / jtop * (PILE_STRIP_PX - 1)).astype(int)
+    one = int(round(1 / jtop * (PILE_STRIP_PX - 1)))
+    per_px = J.size / strip_w
     frames = []
     for k in range(n):
         frame = np.zeros((height, width), np.uint8)
@@ -327,16 +330,19 @@ def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str
         for x in range(min(now + 1, strip_w)):
             if bar[x] > 0:
                 frame[base - bar[x] + 1:base + 1, MARGIN_PX + x] = 2
+        frame[base - one, MARGIN_PX:MARGIN_PX + strip_w:3] = 1  # J = 1, dotted
         frame[top:base + 1, MARGIN_PX + min(now, strip_w - 1)] = 3
         frame[base + 1, MARGIN_PX:MARGIN_PX + strip_w] = 1
         img = Image.fromarray(frame, mode="P")
         _text(img, (MARGIN_PX, 2), title, 1)
         _text(img, (MARGIN_PX, 15), f"grain {int(grains[k]):,}: {label} (0 .. {vmax:g}, "
-                                    f"dark to light); mean {fields[k].mean():.3f}", 1)
-        _text(img, (MARGIN_PX, top - 14), f"outflow J per grain (strip: largest per pixel; "
-                                          f"top = {jmax:,})", 1)
+                                    f"dark to light); mean {fields[k].mean():.3f}, largest {fields[k].max():g}", 1)
+        _text(img, (MARGIN_PX, top - 14), f"outflow J: mean of {per_px:.0f} grains per pixel; "
+                                          f"dotted J = 1, top {jtop:.1f}; largest single J {int(J.max(initial=0))}", 1)
         _text(img, (MARGIN_PX, base + 2), "0", 1)
-        _text(img, (width - MARGIN_PX - 60, base + 2), f"{J.size:,} grains", 1)
+        right = f"{J.size:,} grains"
+        _text(img, (width - MARGIN_PX - ImageDraw.Draw(img).textlength(right, font=_font()), base + 2),
+              right, 1)
         frames.append(np.asarray(img))
         if progress is not None:
             progress(1)
@@ -457,7 +463,7 @@ RENDER_KEYS = ("min_size", "min_duration", "largest_in", "search_limit", "png", 
 def build_parser() -> argparse.ArgumentParser:
     from .simulate import add_model_flags, add_start_flags
     p = _Parser(prog="python -m taichi_slides.render", argument_default=argparse.SUPPRESS,
-                description="Render an avalanche picked by a criterion, or a movie of the pile.")
+                description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_model_flags(p)
     add_start_flags(p)
     g = p.add_argument_group("which avalanche (one of)")
@@ -620,7 +626,9 @@ def _render_pile(a, model, run) -> int:
     finally:
         fast.close()
     J = np.concatenate(J)
-    vmax = float(model.sigma_c) if a.show == "slope" else float(max(fields.max(), 1))
+    # slopes on [0, sigma_c] (rule (ii)'s threshold); heights up to their 99.9th percentile,
+    # so that a few tall sites do not wash out the pile (taller ones are drawn at the top colour)
+    vmax = float(model.sigma_c) if a.show == "slope" else float(max(np.ceil(np.percentile(fields, 99.9)), 1))
     label = "heights" if a.show == "height" else "local slope max(h - h_down)"
     title = f"pile: L={model.L} W={model.W} mu0={model.mu0} {model.boundary} sigma_c={model.sigma_c} seed {run.seed}"
     with _bar(a.quiet, n, "frames", " frames") as bar:

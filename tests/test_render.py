@@ -203,3 +203,25 @@ def test_movie_scene_stores_frames_that_render_to_a_gif(tmp_path, capsys):
     assert render.main([str(out), "--out", str(tmp_path / "none" / "x.gif")]) == 2  # one line, no traceback
     assert "does not exist" in capsys.readouterr().err.strip().splitlines()[-1]
     assert gif.read_bytes() == before
+
+
+def test_a_128_by_128_avalanche_movie_stays_within_a_few_megabytes(tmp_path):
+    """A spreading front over 250 steps (synthetic counts: the encoder, not the engine)."""
+    rng = np.random.default_rng(1)
+    L = W = 128
+    count = np.zeros((L, W), np.int32)
+    frames = []
+    for t in range(250):
+        i = min(L - 1, t // 2)
+        width = 1 + t // 3
+        j0 = max(0, W // 2 - width // 2)
+        active = np.zeros((L, W), bool)
+        active[i, j0:j0 + width] = rng.random(min(width, W - j0)) < 0.7
+        active[max(0, i - 3):i, j0:j0 + width] |= rng.random((min(3, i), min(width, W - j0))) < 0.2
+        count = count + active
+        frames.append((count.copy(), active))
+    images, cut = render.avalanche_movie(frames, "synthetic", max_frames=1000)
+    assert not cut and len(images) == 251
+    path = tmp_path / "big.gif"
+    render.avalanche_gif(images, str(path), fps=15)
+    assert path.stat().st_size < 3_000_000

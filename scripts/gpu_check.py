@@ -1,0 +1,113 @@
+"""GPU check: one configuration on the CPU and on the GPU, compared bit for bit, and throughput.
+
+    python scripts/gpu_check.py [--arch gpu] [--L 64] [--mu0 0.7] [--replicas 64] [--grains 2000]
+
+1. Runs the configuration (random start, --grains grains per replica) with the
+   reference (CPU, --ref-threads threads, --ref-batch) and on --arch (--threads,
+   --batch), and compares every record and the final heights, grain counters and
+   totals bit for bit.
+2. Prints topplings/s on --arch for R = 1, 256, 4096 and 65536 replicas
+   (--bench-replicas) at --bench-L, each after a warm-up run that compiles.
+
+Exit status 0 when everything is identical, 1 when something differs, 2 when
+the arch cannot be started (no GPU: one line, nothing else is run).
+With --arch cpu it checks the same things between two CPU settings (the test
+suite does this; the GPU path itself has not been run, see README.md).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from taichi_slides import ModelConfig, runtime
+from taichi_slides.engine import FastEngine
+from taichi_slides.runtime import RuntimeSetupError
+
+BENCH_REPLICAS = (1, 256, 4096, 65536)
+
+
+def run_once(arch: str, threads: int | None, batch: int, cfg: ModelConfig, replicas: int, grains: int,
+             seed: int) -> dict:
+    """Records and final state of one run from the random start."""
+    runtime.init(arch, threads)
+    with FastEngine(cfg, replicas=replicas, seed=seed, batch=batch) as eng:
+        eng.initialize("random")
+        records = eng.run(grains)
+        return {"records": records, "heights": eng.heights(), "grains": eng.grains(), "totals": eng.totals()}
+
+
+def differences(a: dict, b: dict) -> list[str]:
+    """Names of everything that is not bit-identical between two `run_once` results."""
+    bad = [f"records/{k}" for k in a["records"] if not np.array_equal(a["records"][k], b["records"][k])]
+    bad += [k for k in ("heights", "grains") if not np.array_equal(a[k], b[k])]
+    bad += [f"totals/{k}" for k in a["totals"] if not np.array_equal(a["totals"][k], b["totals"][k])]
+    return bad
+
+
+def throughput(arch: str, threads: int | None, cfg: ModelConfig, replicas: int, grains: int,
+               seed: int = 1) -> tuple[float, float]:
+    """(topplings/s, grains/s) of `grains` grains per replica, after a compiling warm-up."""
+    runtime.init(arch, threads)
+    with FastEngine(cfg, replicas=replicas, seed=seed, batch=grains) as eng:
+        eng.initialize("random")
+        eng.run(grains)  # warm-up: the kernels compile, the pile leaves its random start
+        before = int(eng.totals()["topplings"].sum())
+        t0 = time.perf_counter()
+        eng.run(grains)
+        secs = time.perf_counter() - t0
+        topplings = int(eng.totals()["topplings"].sum()) - before
+    return topplings / secs, replicas * grains / secs
+
+
+def bench_grains(replicas: int, total: int) -> int:
+    """Grains per replica: about `total` in all, at least 16 each."""
+    return max(16, total // replicas)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--arch", default="gpu", choices=["cpu", "gpu"], help="the backend checked (default gpu)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads of --arch cpu")
+    p.add_argument("--batch", type=int, default=512, help="grains per kernel call on --arch")
+    p.add_argument("--ref-threads", type=int, default=None, help="CPU threads of the reference")
+    p.add_argument("--ref-batch", type=int, default=4096, help="grains per kernel call of the reference")
+    p.add_argument("--L", type=int, default=64)
+    p.add_argument("--mu0", type=float, default=0.7)
+    p.add_argument("--boundary", default="open", choices=["open", "periodic"])
+    p.add_argument("--replicas", type=int, default=64)
+    p.add_argument("--grains", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--bench-L", type=int, default=32)
+    p.add_argument("--bench-mu0", type=float, default=0.7)
+    p.add_argument("--bench-replicas", default=",".join(map(str, BENCH_REPLICAS)))
+    p.add_argument("--bench-total", type=int, default=1 << 20, help="grains per benchmark, over all replicas")
+    a = p.parse_args(argv)
+    cfg = ModelConfig(L=a.L, mu0=a.mu0, boundary=a.boundary)
+    try:
+        runtime.init(a.arch, a.threads)  # refuse an absent GPU before any work
+    except RuntimeSetupError as exc:
+        print(f"gpu_check: {a.arch} unavailable: {exc}", file=sys.stderr)
+        return 2
+    import taichi as ti
+    device = ti.lang.impl.current_cfg().arch.name
+    ref = run_once("cpu", a.ref_threads, a.ref_batch, cfg, a.replicas, a.grains, a.seed)
+    got = run_once(a.arch, a.threads, a.batch, cfg, a.replicas, a.grains, a.seed)
+    bad = differences(ref, got)
+    events = int(ref["totals"]["topplings"].sum())
+    print(f"L={a.L} mu0={a.mu0} {a.boundary}, {a.replicas} replicas x {a.grains} grains, seed {a.seed}: "
+          f"{events:,} topplings; {a.arch} ({device}) vs cpu reference: "
+          + ("records and final state bit-identical" if not bad else "DIFFER in " + ", ".join(bad)))
+    bcfg = ModelConfig(L=a.bench_L, mu0=a.bench_mu0)
+    for R in (int(v) for v in a.bench_replicas.split(",")):
+        g = bench_grains(R, a.bench_total)
+        tps, gps = throughput(a.arch, a.threads, bcfg, R, g)
+        print(f"{a.arch} ({device}) L={a.bench_L} mu0={a.bench_mu0} R={R:6d} x {g} grains: "
+              f"{tps:.3g} topplings/s, {gps:.3g} grains/s")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
