@@ -29,10 +29,20 @@ from taichi_slides.runtime import RuntimeSetupError
 BENCH_REPLICAS = (1, 256, 4096, 65536)
 
 
+_started: list = [None]
+
+
+def start(arch: str, threads: int | None) -> None:
+    """runtime.init, skipped when Taichi already runs as asked (a restart recompiles)."""
+    if _started[0] != (arch, threads):
+        runtime.init(arch, threads)
+        _started[0] = (arch, threads)
+
+
 def run_once(arch: str, threads: int | None, batch: int, cfg: ModelConfig, replicas: int, grains: int,
              seed: int) -> dict:
     """Records and final state of one run from the random start."""
-    runtime.init(arch, threads)
+    start(arch, threads)
     with FastEngine(cfg, replicas=replicas, seed=seed, batch=batch) as eng:
         eng.initialize("random")
         records = eng.run(grains)
@@ -50,7 +60,7 @@ def differences(a: dict, b: dict) -> list[str]:
 def throughput(arch: str, threads: int | None, cfg: ModelConfig, replicas: int, grains: int,
                seed: int = 1) -> tuple[float, float]:
     """(topplings/s, grains/s) of `grains` grains per replica, after a compiling warm-up."""
-    runtime.init(arch, threads)
+    start(arch, threads)
     with FastEngine(cfg, replicas=replicas, seed=seed, batch=grains) as eng:
         eng.initialize("random")
         eng.run(grains)  # warm-up: the kernels compile, the pile leaves its random start
@@ -86,24 +96,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bench-total", type=int, default=1 << 20, help="grains per benchmark, over all replicas")
     a = p.parse_args(argv)
     cfg = ModelConfig(L=a.L, mu0=a.mu0, boundary=a.boundary)
+    _started[0] = None
     try:
-        runtime.init(a.arch, a.threads)  # refuse an absent GPU before any work
+        start(a.arch, a.threads)  # refuse an absent GPU before any work
     except RuntimeSetupError as exc:
         print(f"gpu_check: {a.arch} unavailable: {exc}", file=sys.stderr)
         return 2
     import taichi as ti
     device = ti.lang.impl.current_cfg().arch.name
-    ref = run_once("cpu", a.ref_threads, a.ref_batch, cfg, a.replicas, a.grains, a.seed)
+    # the checked arch first, its benchmark while it runs, the reference last: one restart
     got = run_once(a.arch, a.threads, a.batch, cfg, a.replicas, a.grains, a.seed)
+    bcfg = ModelConfig(L=a.bench_L, mu0=a.bench_mu0)
+    rates = []
+    for R in (int(v) for v in a.bench_replicas.split(",")):
+        g = bench_grains(R, a.bench_total)
+        rates.append((R, g, *throughput(a.arch, a.threads, bcfg, R, g)))
+    ref = run_once("cpu", a.ref_threads, a.ref_batch, cfg, a.replicas, a.grains, a.seed)
     bad = differences(ref, got)
     events = int(ref["totals"]["topplings"].sum())
     print(f"L={a.L} mu0={a.mu0} {a.boundary}, {a.replicas} replicas x {a.grains} grains, seed {a.seed}: "
           f"{events:,} topplings; {a.arch} ({device}) vs cpu reference: "
           + ("records and final state bit-identical" if not bad else "DIFFER in " + ", ".join(bad)))
-    bcfg = ModelConfig(L=a.bench_L, mu0=a.bench_mu0)
-    for R in (int(v) for v in a.bench_replicas.split(",")):
-        g = bench_grains(R, a.bench_total)
-        tps, gps = throughput(a.arch, a.threads, bcfg, R, g)
+    for R, g, tps, gps in rates:
         print(f"{a.arch} ({device}) L={a.bench_L} mu0={a.bench_mu0} R={R:6d} x {g} grains: "
               f"{tps:.3g} topplings/s, {gps:.3g} grains/s")
     return 1 if bad else 0

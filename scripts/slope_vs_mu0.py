@@ -11,18 +11,14 @@ the lattice and the replicas; its error is the spread between replicas.
 """
 from _figures import np, parser, plt, run_grid, save
 
+from taichi_slides.lattice import down_heights
 
-def mean_slope(heights):
-    """Per replica: mean over sites of h(i, j) - (h(i+1, j_left) + h(i+1, j_right)) / 2,
-    with the bottom sink at height 0 (periodic sides)."""
-    R, L, W = heights.shape
-    h = np.concatenate([heights, np.zeros((R, 1, W), heights.dtype)], axis=1).astype(float)
-    slopes = []
-    for i in range(L):
-        left = np.roll(h[:, i + 1], 1, axis=1) if i % 2 == 0 else h[:, i + 1]
-        right = h[:, i + 1] if i % 2 == 0 else np.roll(h[:, i + 1], -1, axis=1)
-        slopes.append(h[:, i] - (left + right) / 2)
-    return np.mean(slopes, axis=(0, 2))
+
+def mean_slope(heights, config):
+    """Per replica: mean over sites of h(i, j) - (h_left + h_right) / 2 over the two
+    downward neighbours of the lattice (taichi_slides.lattice), sinks at height 0."""
+    left, right = down_heights(heights, config)
+    return (heights - (left + right) / 2).mean(axis=(1, 2))
 
 
 def main():
@@ -36,7 +32,7 @@ def main():
                     extra=["--boundary", "periodic", "--record", "none"])
     rows = []
     for d in sorted(runs, key=lambda d: d.model.mu0):
-        s = mean_slope(d.state["heights"])
+        s = mean_slope(d.state["heights"], d.model)
         rows.append((d.model.mu0, s.mean(), s.std(ddof=1) / np.sqrt(s.size) if s.size > 1 else 0.0,
                      d.transient.get("settled", False)))
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120, constrained_layout=True)

@@ -75,13 +75,19 @@ def _check_consistent(nb: Neighbours) -> None:
             raise AssertionError("neighbour tables disagree: a downward link has no upward twin")
 
 
+def down_heights(heights: np.ndarray, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Heights of each site's left and right downward neighbours (a sink reads 0), shaped
+    like `heights` ((L, W) or (replicas, L, W)): the geometry of rule (ii), for any boundary."""
+    nb = build_neighbours(config)
+    shape = np.shape(heights)
+    h = np.asarray(heights).reshape(-1, config.sites).astype(np.int64)
+    padded = np.concatenate([h, np.zeros((h.shape[0], 1), np.int64)], axis=1)  # index `sites` -> 0
+    return tuple(padded[:, np.where(down < 0, config.sites, down)].reshape(shape)
+                 for down in (nb.down_left, nb.down_right))
+
+
 def slopes_stable(heights: np.ndarray, config: ModelConfig) -> bool:
     """True if every slope h - h_nb is below sigma_c (sinks read 0)."""
-    nb = build_neighbours(config)
-    h = heights.reshape(-1, config.sites).astype(np.int64)
-    padded = np.concatenate([h, np.zeros((h.shape[0], 1), np.int64)], axis=1)  # index -1 -> 0
-    worst = 0
-    for down in (nb.down_left, nb.down_right):
-        idx = np.where(down < 0, config.sites, down)
-        worst = max(worst, int((h - padded[:, idx]).max(initial=0)))
+    h = np.asarray(heights).astype(np.int64)
+    worst = max(int((h - nb).max(initial=0)) for nb in down_heights(h, config))
     return worst < config.sigma_c

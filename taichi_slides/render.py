@@ -601,12 +601,10 @@ def _render_criterion(a, model, run) -> int:
 def local_slope(heights: np.ndarray, model) -> np.ndarray:
     """max(h - h_down) over each site's two downward neighbours (sinks read 0): what rule
     (ii) compares with sigma_c; from the lattice's neighbour tables (open or periodic)."""
-    from .lattice import build_neighbours
-    nb = build_neighbours(model)
-    h = np.asarray(heights).reshape(-1, model.sites).astype(np.int64)
-    padded = np.concatenate([h, np.zeros((h.shape[0], 1), np.int64)], axis=1)  # a sink reads 0
-    slope = np.maximum(*[h - padded[:, np.where(d < 0, model.sites, d)] for d in (nb.down_left, nb.down_right)])
-    return slope.reshape(np.shape(heights))
+    from .lattice import down_heights
+    h = np.asarray(heights).astype(np.int64)
+    left, right = down_heights(h, model)
+    return np.maximum(h - left, h - right)
 
 
 def _render_pile(a, model, run) -> int:

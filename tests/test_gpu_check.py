@@ -36,14 +36,17 @@ def test_check_compares_bit_for_bit_and_benchmarks(gpu_check, capsys):
 
 
 def test_differences_names_what_differs(gpu_check):
-    cfg = gpu_check.ModelConfig(L=8, mu0=0.6)
-    a = gpu_check.run_once("cpu", 1, 50, cfg, 2, 100, 3)
-    b = gpu_check.run_once("cpu", 2, 100, cfg, 2, 100, 3)
+    rng = np.random.default_rng(0)
+    a = {"records": {"size": rng.integers(0, 9, (2, 50)), "mass": rng.integers(0, 9, (2, 50))},
+         "heights": rng.integers(0, 3, (2, 4, 4)), "grains": np.array([50, 50]),
+         "totals": {"topplings": np.array([7, 9])}}
+    b = {"records": {k: v.copy() for k, v in a["records"].items()}, "heights": a["heights"].copy(),
+         "grains": a["grains"].copy(), "totals": {"topplings": a["totals"]["topplings"].copy()}}
     assert gpu_check.differences(a, b) == []
-    b["records"]["size"] = b["records"]["size"].copy()
-    b["records"]["size"][1, 7] += 1
-    b["heights"] = b["heights"] + 1
-    assert gpu_check.differences(a, b) == ["records/size", "heights"]
+    b["records"]["mass"][1, 7] += 1
+    b["heights"][0, 0, 0] += 1
+    b["totals"]["topplings"][1] += 1
+    assert gpu_check.differences(a, b) == ["records/mass", "heights", "totals/topplings"]
 
 
 @pytest.mark.skipif(ctypes.util.find_library("cuda") is not None, reason="a CUDA driver is present")
