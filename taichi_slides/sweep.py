@@ -56,7 +56,7 @@ POINTS_DIR = ".points"    # the TOML settings of each spec point, read by its si
 # Run keys that say how a run is carried out, never what it computes (README, "Reproducibility").
 EXECUTION_KEYS = ("threads", "arch", "engine", "batch")
 # Flags the sweep sets itself, per point.
-OWN_FLAGS = ("--out", "--force", "--resume", "--config", "--list-scenes")
+OWN_FLAGS = ("--out", "--force", "--resume", "--list-scenes")
 SPEC_KEYS = ("scene", "base", "grid")
 
 
@@ -210,6 +210,8 @@ def make_points(directory: str, scene: str, extra: list[str], settings: list[str
         raise SweepError(f"{bad[0].split('=', 1)[0]} is set by the sweep for each point; drop it")
     points = []
     threads_flag = "threads" in _flag_names(extra)
+    if spec is not None and "config" in _flag_names(extra):
+        raise SweepError("--config: a spec's [base] is its configuration; give one or the other")
     if spec is not None:
         spec_scene, base, grid = read_spec(spec)
         scene = scene or spec_scene or "default"

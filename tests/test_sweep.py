@@ -74,6 +74,7 @@ def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys):
         (["--set", "mu0=1", "--out", "x.h5", "--dir", d], "--out is set by the sweep"),
         (["--set", "mu0", "--dir", d], "KEY=V1,V2"),
         ([str(tmp_path / "none.toml"), "--dir", d], "does not exist"),
+        ([spec, "--config", spec, "--dir", d], "give one or the other"),
         (["--dir", d], "spec file"),
     ]
     for argv, message in cases:
