@@ -17,7 +17,8 @@ finish.  A point whose file exists is
 
 - skipped when the file is complete and holds exactly the requested
   configuration (so changing --grains or L makes new files, never reuses old ones);
-- continued with `simulate --resume` when the file was interrupted;
+- continued with `simulate --resume` when the file was interrupted, or when only
+  a FILE.partial-PID of a dead process is there (renamed to FILE first);
 - reported as failed, and left untouched, when the file is damaged or holds
   another configuration.
 
@@ -268,6 +269,34 @@ def resolve(point: Point, directory: str) -> None:
     point.file = os.path.join(directory, f"{point.label}_{config_hash(point.config)}.h5")
 
 
+def adopt_partial(point: Point) -> str | None:
+    """A point killed without a chance to clean up (SIGKILL, power loss) leaves
+    FILE.partial-PID; when its process is gone, rename the newest such file to FILE
+    so that it is continued (the README's manual recipe).  Only for runs on this
+    host: a PID says nothing about another machine's processes."""
+    folder, base = os.path.split(point.file)
+    found = []
+    for name in os.listdir(folder or "."):
+        m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)", name)
+        if m and not _alive(int(m.group(1))):
+            found.append(os.path.join(folder, name))
+    if not found or os.path.lexists(point.file):
+        return None
+    newest = max(found, key=os.path.getmtime)
+    os.rename(newest, point.file)
+    return newest
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
 def probe(point: Point) -> None:
     """Look at the point's file: done, to continue, to run, or failed (left untouched)."""
     path = point.file
@@ -299,7 +328,7 @@ def probe(point: Point) -> None:
         point.status, point.error = "done", None
         point.wall_seconds = float(d.summary.get("wall_seconds", 0.0))
         point.host = legs[-1].get("host") if legs else None
-    elif d.status == "interrupted" and recorded <= grains:
+    elif d.status in ("interrupted", "running") and recorded <= grains:  # running: an adopted partial
         point.status, point.resume_grains = "pending", grains - recorded
     else:
         point.status = "failed"
@@ -412,7 +441,10 @@ def run_sweep(points: list[Point], directory: str, header: dict, scheduler: str 
     for p in points:
         resolve(p, directory)
         if p.config is not None:
+            adopted = adopt_partial(p) if scheduler is None else None
             probe(p)
+            if adopted and p.status == "pending":
+                p.note = f"continued from {os.path.basename(adopted)}, left by a killed run"
     index = _Index(directory, header, points)
     todo = [p for p in points if p.status == "pending"]
     index.write()

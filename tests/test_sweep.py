@@ -191,3 +191,31 @@ def test_success_is_judged_by_the_file_not_only_the_exit_status(tmp_path):
         runtime.init("cpu", threads=THREADS)
     sw.judge(p, {"returncode": -11, "log": "Segmentation fault", "wall": 1.0, "host": "h"})
     assert p.status == "done" and p.note == "exit status -11 after writing a complete file"
+
+
+def test_a_partial_file_left_by_a_killed_point_is_adopted_and_continued(tmp_path):
+    """SIGKILL leaves FILE.partial-PID (status running); the next sweep renames it and resumes."""
+    import h5py
+    d = tmp_path / "s"
+    extra = ["--L", "10", "--grains", "300", "--transient", "0", "--replicas", "1", "--batch", "100"]
+    [p] = sw.make_points(str(d), "fig6", extra, ["mu0=0.6"])
+    os.makedirs(d)
+    sw.resolve(p, str(d))
+    cut = tmp_path / "cut.h5"
+    try:
+        assert simulate.main([*p.argv, "--out", str(cut), "--quiet", "--stop-after-batches", "1"]) == 130
+    finally:
+        runtime.init("cpu", threads=THREADS)
+    with h5py.File(cut, "r+") as f:
+        f.attrs["status"] = "running"  # as a killed run leaves it
+    dead = 2**22 + 12345  # above Linux's largest PID
+    os.rename(cut, p.file + f".partial-{dead}")
+    assert sw.main(["--scene", "fig6", "--set", "mu0=0.6", "--dir", str(d), "--workers", "0",
+                    "--no-progress", *extra]) == 0
+    assert not os.path.exists(p.file + f".partial-{dead}")
+    got = read_run(p.file)
+    assert got.status == "complete" and len(json.loads(got.attrs["legs"])) == 2
+    direct = direct_run(tmp_path, [*p.argv])
+    for k in direct.records:
+        assert np.array_equal(got.records[k], direct.records[k]), k
+    assert np.array_equal(got.state["heights"], direct.state["heights"])
