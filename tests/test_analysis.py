@@ -1,22 +1,45 @@
-"""Fits and transforms of the analysis layer, on data with known answers."""
+"""The analysis library on data with known answers: estimators, errors, windows, moments, collapse."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
+from taichi_slides import analysis as A
 from taichi_slides.analysis import (conditional_mean, cumulative, fit_cumulative, fit_power_law,
                                     fit_scaling, log_binned_density, multifractal_spectrum)
+from taichi_slides.config import ModelConfig
+from taichi_slides.lattice import build_neighbours
 
 
-def pareto_integers(tau, n, seed=0):
+# --- exact samplers -------------------------------------------------------------------
+
+def pareto_integers(tau, n, rng, cap=1e15):
     """Integers with P(X >= k) = k^(1 - tau) exactly (a floored Pareto variable, no cutoff)."""
-    u = 1.0 - np.random.default_rng(seed).random(n)
-    return np.floor(np.minimum(u ** (-1.0 / (tau - 1.0)), 1e15)).astype(np.int64)
+    u = 1.0 - rng.random(n)
+    return np.floor(np.minimum(u ** (-1.0 / (tau - 1.0)), cap)).astype(np.int64)
 
 
-def power_law_sample(tau, n, seed=0, xmax=10**6):
-    """Integers with P(X = k) proportional to k^-tau on 1 .. xmax, exactly."""
-    cdf = np.cumsum(np.arange(1, xmax + 1, dtype=float) ** -tau)
-    return 1 + np.searchsorted(cdf / cdf[-1], np.random.default_rng(seed).random(n))
+_CDF = {}
 
+
+def power_law_sample(tau, n, rng, xmax=10**5, xmin=1):
+    """Integers with P(X = k) proportional to k^-tau on xmin .. xmax, exactly."""
+    key = (tau, xmin, xmax)
+    if key not in _CDF:
+        c = np.cumsum(np.arange(xmin, xmax + 1, dtype=float) ** -tau)
+        _CDF[key] = c / c[-1]
+    return xmin + np.searchsorted(_CDF[key], rng.random(n))
+
+
+def within_68(hits, n):
+    """The fraction inside +-1 sigma is 68.27 % within 3 binomial standard deviations."""
+    p = 0.6827
+    frac = np.mean(hits)
+    return abs(frac - p) <= 3 * np.sqrt(p * (1 - p) / n), frac
+
+
+# --- the first analysis layer (kept: the figure scripts use it) ----------------------
 
 def test_cumulative_is_the_fraction_at_or_above():
     x, P = cumulative(np.array([1, 1, 2, 5]))
@@ -25,10 +48,10 @@ def test_cumulative_is_the_fraction_at_or_above():
 
 @pytest.mark.parametrize("tau", [1.25, 1.5, 2.0])
 def test_fits_recover_a_known_exponent_within_their_error(tau):
-    v = power_law_sample(tau, 200_000, seed=int(tau * 100))
-    mle = fit_power_law(v, 5, 500)
+    rng = np.random.default_rng(int(tau * 100))
+    mle = fit_power_law(power_law_sample(tau, 200_000, rng), 5, 500)
     assert abs(mle.tau - tau) < 4 * mle.error and mle.error < 0.02
-    cum = fit_cumulative(pareto_integers(tau, 200_000, seed=1), 5, 200)
+    cum = fit_cumulative(pareto_integers(tau, 200_000, np.random.default_rng(1)), 5, 200)
     assert abs(cum.tau - tau) < max(4 * cum.error, 0.02) and cum.error < 0.03
 
 
@@ -57,3 +80,293 @@ def test_multifractal_transform_inverts_the_scaling_form():
     p = (L / L0) ** phi
     a, f = multifractal_spectrum(x, p, L, L0, X0)
     assert np.allclose(a, alpha) and np.allclose(f, phi)
+
+
+# --- estimators --------------------------------------------------------------------
+
+def test_mle_solves_the_likelihood_equation_exactly():
+    # E_tau[log x] on [lo, hi] computed by brute force equals the mean log it was solved for
+    for lo, hi, tau in [(1, 10, 0.7), (3, 5000, 1.4), (20, 300, 2.6), (1, 10**6, 1.2)]:
+        k = np.arange(lo, hi + 1, dtype=float)
+        w = k ** -tau
+        m = (w * np.log(k)).sum() / w.sum()
+        assert A.mle_tau(np.array([m]), np.array([lo]), np.array([hi]))[0] == pytest.approx(tau, abs=2e-4)
+
+
+def test_binned_mle_equals_the_exact_mle_on_single_integer_bins_and_ignores_parity():
+    rng = np.random.default_rng(3)
+    v = power_law_sample(1.6, 20_000, rng, xmax=40)
+    edges = np.arange(1, 42)
+    counts = np.bincount(v, minlength=42)[1:41].astype(float)
+    exact = A.mle_tau(np.array([np.log(v).mean()]), np.array([1]), np.array([40]))
+    binned = A.binned_mle_tau(counts[None], edges, np.array([0]), np.array([40]), exact)
+    assert binned[0] == pytest.approx(exact[0], abs=1e-8)
+    # only even values (as outflows at mu0 = 1): 2 X has the exponent of X; the fit on even
+    # bin edges reads it, the unbinned MLE over all integers does not
+    v = 2 * power_law_sample(1.5, 200_000, rng, xmax=10**4)
+    fit = A.window_estimate(v, (10, 2000))
+    assert abs(fit.estimators["mle"] - 1.5) < 4 * fit.estimators["mle_stat"] + 0.01
+    unbinned = A.mle_tau(np.array([np.log(v[(v >= 10) & (v <= 2000)]).mean()]), np.array([10]), np.array([2000]))
+    assert abs(unbinned[0] - 1.5) > 5 * fit.estimators["mle_stat"]
+
+
+def _coverage(draw, window, n_samples, estimator, seed):
+    rng = np.random.default_rng(seed)
+    hits = []
+    for _ in range(n_samples):
+        tau, v = draw(rng)
+        f = A.window_estimate(v, window, replicates=100, seed=int(rng.integers(1 << 30)))
+        est, err = f.estimators[estimator], f.estimators[estimator + "_stat"]
+        hits.append(abs(est - tau) <= err)
+    return hits
+
+
+def test_coverage_of_the_mle_error_on_exact_truncated_and_two_scale_power_laws():
+    # 1200 samples of 2000 events: P(x) ~ x^-tau exactly on 1 .. 10^5 or truncated at 300, or
+    # a two-scale mixture whose steep part (tau = 2.5) lives below the window only.
+    def draw(rng):
+        kind = rng.integers(3)
+        tau = float(rng.choice([1.3, 1.6, 2.0]))
+        if kind == 0:
+            return tau, power_law_sample(tau, 2000, rng)
+        if kind == 1:
+            return tau, power_law_sample(tau, 2000, rng, xmax=300)
+        steep = power_law_sample(2.5, 1000, rng, xmax=7)
+        return tau, np.concatenate([steep, power_law_sample(tau, 1000, rng)])[rng.permutation(2000)]
+    hits = _coverage(draw, (8, 300), 1200, "mle", seed=11)
+    ok, frac = within_68(hits, len(hits))
+    assert ok, frac
+
+
+def test_coverage_of_the_cumulative_error_on_exact_and_two_scale_power_laws():
+    # P(X >= x) = x^(1 - tau) exactly (floored Pareto), alone or mixed with a steep part
+    # confined below the window (above it the cumulative stays an exact power law).
+    def draw(rng):
+        tau = float(rng.choice([1.3, 1.6, 2.0]))
+        v = pareto_integers(tau, 2000, rng)
+        if rng.integers(2):
+            v[:1000] = power_law_sample(2.5, 1000, rng, xmax=7)
+            v = v[rng.permutation(2000)]
+        return tau, v
+    hits = _coverage(draw, (8, 100), 1200, "cumulative", seed=12)
+    ok, frac = within_68(hits, len(hits))
+    assert ok, frac
+
+
+def test_block_bootstrap_covers_correlated_samples_where_independent_errors_do_not():
+    # Each draw repeated 20 times in a row (successive avalanches are correlated): the block
+    # bootstrap still covers 68 %, the Fisher error of independent events covers far less.
+    rng = np.random.default_rng(13)
+    hits, naive = [], []
+    for _ in range(1000):
+        v = np.repeat(power_law_sample(1.5, 150, rng), 20)
+        f = A.window_estimate(v, (4, 300), replicates=100, seed=int(rng.integers(1 << 30)))
+        hits.append(abs(f.estimators["mle"] - 1.5) <= f.estimators["mle_stat"])
+        naive.append(abs(f.estimators["mle"] - 1.5) <= fit_power_law(v, 4, 300).error)
+    ok, frac = within_68(hits, len(hits))
+    assert ok, frac
+    assert np.mean(naive) < 0.4
+
+
+def test_systematic_ignores_deviations_within_their_noise():
+    boot = np.random.default_rng(0).normal(size=(300, 3)) * [0.01, 0.01, 0.01]
+    assert A.systematic(np.array([1.0, 1.001, 0.999]), boot) == 0.0
+    assert A.systematic(np.array([1.0, 1.1, 1.0]), boot) == pytest.approx(np.sqrt(0.1 ** 2 - np.std(
+        boot[:, 1] - boot[:, 0], ddof=1) ** 2), rel=1e-9)
+
+
+# --- windows -------------------------------------------------------------------------
+
+def test_rule_on_a_pure_power_law_finds_one_plateau_and_no_crossover():
+    v = pareto_integers(1.5, 200_000, np.random.default_rng(4), cap=10**7)
+    f = A.fit_exponent(v, name="x")
+    assert f.crossover is None and f.small is None and f.plateau
+    assert abs(f.tau - 1.5) <= 3 * f.error and f.error < 0.05
+    assert f.xmin >= A.LARGE_XMIN and f.xmax / f.xmin >= 4
+
+
+def test_rule_on_a_two_scale_law_reports_the_crossover_and_both_exponents():
+    # steep (tau = 2.2) up to x ~ 20, flat (tau = 1.3) above: P(X >= x) = x^-1.2 below 20 and
+    # 20^-1.2 (x / 20)^-0.3 above, exactly (a floored broken Pareto variable)
+    rng = np.random.default_rng(5)
+    u = 1.0 - rng.random(300_000)
+    xc = 20.0
+    x = np.where(u > xc ** -1.2, u ** (-1 / 1.2), xc * (u / xc ** -1.2) ** (-1 / 0.3))
+    v = np.floor(np.minimum(x, 1e9)).astype(np.int64)
+    f = A.fit_exponent(v, name="x")
+    assert f.crossover is not None and 8 < f.crossover < 50
+    assert abs(f.tau - 1.3) <= 3 * f.error
+    assert f.small is not None and f.small.xmax <= f.crossover
+    assert abs(f.small.tau - 2.2) <= 3 * f.small.error
+    # a given window overrides the rule, and its family stays around it
+    g = A.fit_exponent(v, window=(100, 10_000), name="x")
+    assert (g.xmin, g.xmax) == (100, 10_000) and not g.auto and abs(g.tau - 1.3) <= 3 * g.error
+    with pytest.raises(A.AnalysisError, match="outside the data"):
+        A.fit_exponent(v, window=(10, 10**12), name="x")
+
+
+def test_effective_exponents_of_an_exact_cumulative_are_flat():
+    v = pareto_integers(1.7, 100_000, np.random.default_rng(6), cap=10**9)
+    eff = A.effective_exponents(A.block_histogram([v]))
+    assert np.all(np.abs(eff.value - 1.7) <= np.maximum(4 * eff.stat, 0.02))
+
+
+# --- geometry ------------------------------------------------------------------------
+
+def test_conditional_scaling_recovers_the_exponent_and_its_relation_enters_sys():
+    rng = np.random.default_rng(7)
+    length = pareto_integers(1.5, 200_000, rng, cap=400)
+    length = length[length < 400]
+    y = np.maximum(1, np.round(length ** 1.5 * rng.lognormal(0, 0.3, length.size))).astype(np.int64)
+    g = A.fit_conditional([length], [y], x_limit=399)
+    assert abs(g.estimate.value - 1.5) <= 3 * g.estimate.error and g.estimate.error < 0.05
+    reps = g.boot.size
+    h = A.fit_conditional([length], [y], x_limit=399, relation=(1.7, np.full(reps, 1.7)))
+    assert h.estimate.sys >= 0.15   # a scaling relation that disagrees by 0.2 is a systematic
+
+
+# --- outflow and state ---------------------------------------------------------------
+
+def test_mean_interval_and_current_by_hand():
+    J = np.zeros(100, np.int64)
+    J[[3, 7, 17, 47]] = [1, 2, 1, 4]            # intervals 4, 10, 30
+    e = A.mean_interval([J], blocks=1)
+    assert e.value == pytest.approx(44 / 3)
+    ramp = [1.0 + 1e-4 * np.arange(50_000), 2.0 + 1e-4 * np.arange(50_000)]
+    s = A.current_series(ramp, window=1000)
+    assert s.slope.value == pytest.approx(1e-4, rel=1e-9)
+    assert s.mean.value == pytest.approx(np.mean(np.concatenate(ramp)), rel=1e-12)
+    assert s.J.size == 100 and s.t[0] == 500
+
+
+@pytest.mark.parametrize("boundary,W", [("open", 7), ("periodic", 7), ("periodic", 1), ("open", 1)])
+def test_downward_tables_are_the_lattice_tables(boundary, W):
+    nb = build_neighbours(ModelConfig(L=6, W=W, mu0=0.5, boundary=boundary))
+    left, right = A._downward_tables(6, W, boundary == "periodic")
+    assert np.array_equal(left, np.where(nb.down_left < 0, -1, nb.down_left))
+    assert np.array_equal(right, np.where(nb.down_right < 0, -1, nb.down_right))
+
+
+def test_state_means_by_hand():
+    # 2 x 2, open: row 0 even: neighbours (1, j-1), (1, j); row 1 drains into the bottom sink.
+    h = np.array([[[3, 1], [2, 0]]])
+    height, slope = A.state_means(h, periodic=False)
+    assert height.value == pytest.approx(1.5)
+    # site (0,0): (3 - side 0) + (3 - 2); (0,1): (1 - 2) + (1 - 0); (1,0): 2 + 2; (1,1): 0 + 0
+    assert slope.value == pytest.approx((3 + 1 - 1 + 1 + 4 + 0) / 8)
+    height, slope = A.state_means(h, periodic=True)
+    # periodic: (0,0) -> (1,1), (1,0): (3 - 0) + (3 - 2)
+    assert slope.value == pytest.approx((3 + 1 - 1 + 1 + 4 + 0) / 8)
+
+
+# --- moments and collapse ------------------------------------------------------------
+
+def fss_sample(tau, D, L, n, rng):
+    """Integers with P(k) = a k^-tau G(k / L^D) exactly for k >= 2, a independent of L.
+
+    Continuous s >= 1 from s^-tau exp(-s / L^D) (thinning a Pareto sample), floored; its
+    normalisation N_L on s >= 1 grows with L towards 1 / (tau - 1), so a fraction
+    1 - N_L (tau - 1) of the events is put at k = 1, which keeps a = tau - 1 for every L
+    (the lower cutoff absorbs the normalisation, as in real finite-size scaling).
+    """
+    from scipy.integrate import quad
+    N_L = quad(lambda s: s ** -tau * np.exp(-s / L ** D), 1, np.inf, limit=200)[0]
+    spike = rng.random(n) < 1 - N_L * (tau - 1)
+    out = []
+    while sum(map(len, out)) < n:
+        s = (1.0 - rng.random(4 * n)) ** (-1.0 / (tau - 1.0))
+        out.append(s[rng.random(s.size) < np.exp(-s / L ** D)])
+    v = np.floor(np.concatenate(out)[:n]).astype(np.int64)
+    v[spike] = 1
+    return v
+
+
+def test_moment_analysis_recovers_tau_and_D_of_exact_fss_and_calls_it_linear():
+    rng = np.random.default_rng(8)
+    tau, D = 1.4, 1.5
+    data = {L: [fss_sample(tau, D, L, 100_000, rng)] for L in (16, 32, 64, 128)}
+    m = A.moment_analysis(data)
+    assert abs(m.D.value - D) <= 3 * m.D.error + 0.02
+    assert abs(m.tau.value - tau) <= 3 * m.tau.error + 0.02
+    assert m.linear, m.curvature
+    q = m.q >= A.LINEAR_Q_MIN
+    assert np.all(np.abs(m.sigma[q] - D * (m.q[q] + 1 - tau)) <= 3 * m.sigma_stat[q] + 0.03)
+
+
+def test_moment_analysis_reports_curvature_of_data_without_simple_scaling():
+    # a log-normal cascade, ln X = ln L (mu + sqrt(v / ln L) Z): <X^q> = L^(mu q + v q^2 / 2)
+    # exactly, a sigma(q) with curvature v / 2 that no simple scaling form has
+    rng = np.random.default_rng(9)
+    mu, v = 0.5, 0.1
+    data = {L: [np.exp(np.log(L) * mu + np.sqrt(v * np.log(L)) * rng.standard_normal(200_000))]
+            for L in (16, 32, 64, 128, 256)}
+    m = A.moment_analysis(data, q=np.arange(0.5, 2.51, 0.25))
+    assert not m.linear and abs(m.curvature.value - v / 2) < 4 * m.curvature.stat + 0.005
+
+
+def test_collapse_of_exact_fss_data():
+    # P(X, L) = a X^-tau G(X / L^D): the FSS collapse finds beta = tau D and D and beats the
+    # multifractal form; the multifractal transform gives phi(alpha) with slope -tau for
+    # alpha < D (plus log(a) / log(L / L0)), as the theory of the transform predicts.
+    rng = np.random.default_rng(10)
+    tau, D = 1.4, 1.2
+    data = {L: fss_sample(tau, D, L, 400_000, rng) for L in (32, 64, 128, 256)}
+    c = A.collapse({L: v[v >= 2] for L, v in data.items()}, beta0=1.5, D0=1.0)
+    assert abs(c.D - D) < 0.05 and abs(c.beta - tau * D) < 0.08, (c.beta, c.D)
+    assert c.fss < c.multifractal / 3
+    for L, (x, p) in c.curves.items():
+        a, f = multifractal_spectrum(x, p, L)
+        sel = (a > 0.35) & (a < 0.7 * D)
+        slope = np.polyfit(a[sel], f[sel], 1)[0]
+        assert abs(slope + tau) < 0.1, (L, slope)
+
+
+# --- pools, mu0*, and the Taichi-free import --------------------------------------------
+
+class FakeRun:
+    def __init__(self, path, seed, L=8, mu0=0.5, grains=100):
+        self.path, self.model, self.run = path, ModelConfig(L=L, mu0=mu0), {"seed": seed}
+        rng = np.random.default_rng(seed)
+        self.records = {"size": rng.integers(0, 5, (2, grains)), "length": rng.integers(0, 3, (2, grains))}
+        self.state = {"heights": rng.integers(0, 2, (2, L, L))}
+
+
+def test_pools_keep_chains_apart_and_refuse_mixtures():
+    p = A.pool_runs([FakeRun("a", 1), FakeRun("b", 2)])
+    assert len(p.chains) == 4 and p.sources == ("a", "a", "b", "b") and p.heights.shape == (4, 8, 8)
+    assert np.array_equal(p.values("size")[2], FakeRun("b", 2).records["size"][0][FakeRun("b", 2).records["size"][0] > 0])
+    with pytest.raises(A.AnalysisError, match="mu0"):
+        A.pool_runs([FakeRun("a", 1), FakeRun("b", 2, mu0=0.6)])
+    with pytest.raises(A.AnalysisError, match="same seed"):
+        A.pool_runs([FakeRun("a", 1), FakeRun("b", 1)])
+    groups = A.group_runs([FakeRun("a", 1), FakeRun("b", 2, L=16), FakeRun("c", 3)])
+    assert sorted(groups) == [8, 16] and len(groups[8].chains) == 4
+    with pytest.raises(A.AnalysisError, match="only L may differ"):
+        A.group_runs([FakeRun("a", 1), FakeRun("b", 2, L=16, mu0=0.7)])
+
+
+def test_mu0_star_signatures_on_constructed_curves():
+    mu = [1.0, 0.8, 0.6, 0.5, 0.4, 0.3]
+    plateau = [1.35, 1.30, 1.25, 1.20, 1.04, 0.9]        # falls to 1.05 between 0.5 and 0.4
+    spanning = [0.1, 0.09, 0.08, 0.07, 0.02, 0.015]      # jumps between 0.5 and 0.4
+    interval = np.exp([2.0, 2.2, 2.4, 2.5, 3.0, 4.0])    # slope 1 per unit, then 5 between 0.5 and 0.4
+    out = A.mu0_star(mu, plateau, spanning, interval)
+    for k in ("plateau", "spanning", "interval"):
+        assert out[k]["value"] == pytest.approx(0.45) and out[k]["error"] == pytest.approx(0.05), k
+        assert out[k]["criterion"]
+    with pytest.raises(A.AnalysisError, match="three or more"):
+        A.mu0_star([1.0, 0.5], [1.3, 1.2])
+
+
+def _imports_taichi(module):
+    code = f"import sys, {module}; print('taichi' in sys.modules)"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "True"
+
+
+def test_the_analysis_imports_no_taichi():
+    assert not _imports_taichi("taichi_slides.analysis")
+    if _imports_taichi("taichi_slides.analyze") and _imports_taichi("taichi_slides.recorder"):
+        pytest.xfail("taichi_slides.recorder imports Taichi (through state -> runtime); the "
+                     "command reads files only through it, so it loads Taichi until recorder stops")
+    assert not _imports_taichi("taichi_slides.analyze")
