@@ -753,17 +753,19 @@ def fit_exponent(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, i
 
 
 def window_estimate(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, int],
-                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED) -> ExponentFit:
-    """Both estimators on one given window with their bootstrap errors, and no family
-    (sys = 0): the statistical core of `fit_exponent`, for coverage tests and sweeps."""
+                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
+                    mle: bool = True) -> ExponentFit:
+    """Both estimators (the MLE only if `mle`) on one given window with their bootstrap
+    errors, and no family (sys = 0): the statistical core of `fit_exponent`."""
     chains = _as_chains(chains)
     a, b = int(window[0]), int(window[1])
     if not 1 <= a < b:
         raise AnalysisError(f"need a window 1 <= xmin < xmax, got [{a}, {b}]")
+    # values above the window matter only through their number: one bin [b + 1, ...) keeps it;
     # the bins reach b, so that the MLE is truncated to the window even where the data end below it
-    hist = block_histogram(chains, blocks, (a, b + 1), top=b)
+    hist = block_histogram([np.minimum(c, b + 1) for c in chains], blocks, (a, b + 1), top=b)
     W = bootstrap_weights(hist.counts.shape[0], replicates, seed)
-    return _fit_on(hist, W, [(a, b)], False, None)
+    return _fit_on(hist, W, [(a, b)], False, None, mle=mle)
 
 
 def _family(window: tuple[int, int], upper: tuple[int, int] | None, vmax: int) -> list[tuple[int, int]]:
@@ -792,7 +794,7 @@ def systematic(values: np.ndarray, boot: np.ndarray) -> float:
 
 
 def _fit_on(hist: BlockHistogram, W: np.ndarray, windows: list[tuple[int, int]], auto: bool,
-            eff: Effective | None) -> ExponentFit:
+            eff: Effective | None, mle: bool = True) -> ExponentFit:
     """Both estimators on every window of a family (the first is the quoted one)."""
     edges = hist.edges
     total = hist.counts.sum(axis=0)
@@ -814,11 +816,14 @@ def _fit_on(hist: BlockHistogram, W: np.ndarray, windows: list[tuple[int, int]],
     lsum = np.concatenate([np.zeros((R1, 1)), np.cumsum(sumlog, axis=1)], axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_log = (lsum[:, fj] - lsum[:, fi]) / (csum[:, fj] - csum[:, fi])   # (1 + R, F)
-    # Newton for every replicate starts from the unbinned MLE of the full data on that window
-    start = np.broadcast_to(mle_tau(mean_log[0], edges[fi], edges[fj] - 1), (R1, F))
-    rows = np.repeat(np.arange(R1), F)
-    mle = binned_mle_tau(counts[rows], edges, np.tile(fi, R1), np.tile(fj, R1),
-                         start.ravel()).reshape(R1, F)
+    if mle:
+        # Newton for every replicate starts from the unbinned MLE of the full data on that window
+        start = np.broadcast_to(mle_tau(mean_log[0], edges[fi], edges[fj] - 1), (R1, F))
+        rows = np.repeat(np.arange(R1), F)
+        mle = binned_mle_tau(counts[rows], edges, np.tile(fi, R1), np.tile(fj, R1),
+                             start.ravel()).reshape(R1, F)
+    else:
+        mle = np.full((R1, F), np.nan)
     tails_all = _tails(counts)
     cum = np.stack([_cumulative_tau(tails_all, edges, i, j) for i, j in zip(fi, fj)], axis=1)  # (1 + R, F)
     # The quoted tau is the cumulative slope: the form of MODEL.md and of the paper, and the

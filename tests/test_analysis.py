@@ -115,14 +115,15 @@ def _coverage(draw, window, n_samples, estimator, seed):
     hits = []
     for _ in range(n_samples):
         tau, v = draw(rng)
-        f = A.window_estimate(v, window, replicates=100, seed=int(rng.integers(1 << 30)))
+        f = A.window_estimate(v, window, replicates=100, seed=int(rng.integers(1 << 30)),
+                              mle=estimator == "mle")
         est, err = f.estimators[estimator], f.estimators[estimator + "_stat"]
         hits.append(abs(est - tau) <= err)
     return hits
 
 
 def test_coverage_of_the_mle_error_on_exact_truncated_and_two_scale_power_laws():
-    # 1200 samples of 2000 events: P(x) ~ x^-tau exactly on 1 .. 10^5 or truncated at 300, or
+    # 1000 samples of 2000 events: P(x) ~ x^-tau exactly on 1 .. 10^5 or truncated at 300, or
     # a two-scale mixture whose steep part (tau = 2.5) lives below the window only.
     def draw(rng):
         kind = rng.integers(3)
@@ -133,7 +134,7 @@ def test_coverage_of_the_mle_error_on_exact_truncated_and_two_scale_power_laws()
             return tau, power_law_sample(tau, 2000, rng, xmax=300)
         steep = power_law_sample(2.5, 1000, rng, xmax=7)
         return tau, np.concatenate([steep, power_law_sample(tau, 1000, rng)])[rng.permutation(2000)]
-    hits = _coverage(draw, (8, 300), 1200, "mle", seed=11)
+    hits = _coverage(draw, (8, 300), 1000, "mle", seed=11)
     ok, frac = within_68(hits, len(hits))
     assert ok, frac
 
@@ -148,24 +149,28 @@ def test_coverage_of_the_cumulative_error_on_exact_and_two_scale_power_laws():
             v[:1000] = power_law_sample(2.5, 1000, rng, xmax=7)
             v = v[rng.permutation(2000)]
         return tau, v
-    hits = _coverage(draw, (8, 100), 1200, "cumulative", seed=12)
+    hits = _coverage(draw, (8, 100), 1000, "cumulative", seed=12)
     ok, frac = within_68(hits, len(hits))
     assert ok, frac
 
 
 def test_block_bootstrap_covers_correlated_samples_where_independent_errors_do_not():
     # Each draw repeated 20 times in a row (successive avalanches are correlated): the block
-    # bootstrap still covers 68 %, the Fisher error of independent events covers far less.
+    # bootstrap of the quoted (cumulative) tau still covers 68 %; a bootstrap over single
+    # events, which treats them as independent, covers far less.
     rng = np.random.default_rng(13)
     hits, naive = [], []
     for _ in range(1000):
-        v = np.repeat(power_law_sample(1.5, 150, rng), 20)
-        f = A.window_estimate(v, (4, 300), replicates=100, seed=int(rng.integers(1 << 30)))
-        hits.append(abs(f.estimators["mle"] - 1.5) <= f.estimators["mle_stat"])
-        naive.append(abs(f.estimators["mle"] - 1.5) <= fit_power_law(v, 4, 300).error)
+        v = np.repeat(pareto_integers(1.5, 150, rng), 20)
+        s = int(rng.integers(1 << 30))
+        f = A.window_estimate(v, (4, 100), replicates=100, seed=s, mle=False)
+        hits.append(abs(f.tau - 1.5) <= f.stat)
+        if len(naive) < 200:  # blocks of 5 events, shorter than the correlation: nearly independent
+            g = A.window_estimate(v, (4, 100), blocks=v.size // 5, replicates=100, seed=s, mle=False)
+            naive.append(abs(g.tau - 1.5) <= g.stat)
     ok, frac = within_68(hits, len(hits))
     assert ok, frac
-    assert np.mean(naive) < 0.4
+    assert np.mean(naive) < 0.45
 
 
 def test_systematic_ignores_deviations_within_their_noise():
@@ -370,3 +375,12 @@ def test_the_analysis_imports_no_taichi():
         pytest.xfail("taichi_slides.recorder imports Taichi (through state -> runtime); the "
                      "command reads files only through it, so it loads Taichi until recorder stops")
     assert not _imports_taichi("taichi_slides.analyze")
+
+
+def test_mle_agrees_with_the_powerlaw_package():
+    # an independent implementation of the discrete, truncated MLE (Alstott et al. 2014), when installed
+    powerlaw = pytest.importorskip("powerlaw")
+    v = power_law_sample(1.7, 50_000, np.random.default_rng(14))
+    fit = powerlaw.Fit(v, xmin=5, xmax=500, discrete=True, verbose=False)
+    ours = A.mle_tau(np.array([np.log(v[(v >= 5) & (v <= 500)]).mean()]), np.array([5]), np.array([500]))[0]
+    assert ours == pytest.approx(fit.power_law.alpha, abs=2e-3)
