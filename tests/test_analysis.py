@@ -363,18 +363,12 @@ def test_mu0_star_signatures_on_constructed_curves():
         A.mu0_star([1.0, 0.5], [1.3, 1.2])
 
 
-def _imports_taichi(module):
-    code = f"import sys, {module}; print('taichi' in sys.modules)"
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True).stdout.strip() == "True"
-
-
 def test_the_analysis_imports_no_taichi():
-    assert not _imports_taichi("taichi_slides.analysis")
-    if _imports_taichi("taichi_slides.analyze") and _imports_taichi("taichi_slides.recorder"):
-        pytest.xfail("taichi_slides.recorder imports Taichi (through state -> runtime); the "
-                     "command reads files only through it, so it loads Taichi until recorder stops")
-    assert not _imports_taichi("taichi_slides.analyze")
+    # a fresh interpreter: the library and the command load NumPy, SciPy and h5py only
+    code = ("import sys, taichi_slides.analysis, taichi_slides.analyze; "
+            "print('taichi' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_mle_agrees_with_the_powerlaw_package():

@@ -16,7 +16,7 @@ import pytest
 from taichi_slides import analyze
 from taichi_slides.config import ModelConfig, RunConfig
 from taichi_slides.recorder import RunWriter
-from taichi_slides.state import RECORD_FIELDS, TOTAL_FIELDS
+from taichi_slides.schema import RECORD_FIELDS, TOTAL_FIELDS
 
 TAU_S = 1.4   # P(size >= s) = s^(1 - TAU_S) exactly, floored Pareto
 
