@@ -520,6 +520,29 @@ def summary_line(points: list[Point], directory: str) -> str:
     return head + f", {len(failed)} failed: " + "; ".join(f"{p.label}: {p.error}" for p in failed)
 
 
+def seed_groups(directory: str) -> list[tuple[dict, list[str]]]:
+    """The done points of DIR/index.json grouped by configuration apart from the seed:
+    [(configuration without the seed, [their files])], in the index's order."""
+    with open(os.path.join(directory, INDEX_NAME), encoding="utf-8") as fh:
+        points = json.load(fh)["points"]
+    groups: dict[str, tuple[dict, list[str]]] = {}
+    for p in points:
+        if p["status"] != "done":
+            continue
+        cfg = {"model": p["config"]["model"],
+               "run": {k: v for k, v in p["config"]["run"].items() if k != "seed"}}
+        key = json.dumps(cfg, sort_keys=True)
+        groups.setdefault(key, (cfg, []))[1].append(os.path.join(directory, p["file"]))
+    return list(groups.values())
+
+
+def pools(directory: str) -> list[tuple[dict, Any]]:
+    """One `analysis.Pool` per configuration of a finished sweep: its seeds and replicas
+    pooled, each chain kept apart for the errors (see `analysis.pool_runs`)."""
+    from .analysis import pool_runs
+    return [(cfg, pool_runs([read_run(f) for f in files])) for cfg, files in seed_groups(directory)]
+
+
 def sweep(scene: str | None, settings: list[str] | None, directory: str, extra: list[str] | None = None,
           scheduler: str | None = None, workers: int = 2, spec: str | None = None,
           progress: bool = True) -> list[str]:

@@ -48,6 +48,18 @@ def test_grid_is_the_cartesian_product_and_names_are_readable_and_unique():
     assert sw._unique(["a", "b", "a"]) == ["a-1", "b", "a-2"]
 
 
+def test_seed_groups_pool_the_seeds_of_one_configuration(tmp_path):
+    def point(mu0, seed, status="done"):
+        return {"status": status, "file": f"mu{mu0}_seed{seed}.h5",
+                "config": {"model": {"L": 8, "mu0": mu0}, "run": {"grains": 10, "seed": seed}}}
+    pts = [point(0.5, 1), point(0.9, 1), point(0.5, 2), point(0.9, 2, "failed"), point(0.9, 3)]
+    (tmp_path / "index.json").write_text(json.dumps({"sweep": {}, "points": pts}))
+    groups = sw.seed_groups(str(tmp_path))
+    assert [(cfg["model"]["mu0"], [os.path.basename(f) for f in files]) for cfg, files in groups] == \
+        [(0.5, ["mu0.5_seed1.h5", "mu0.5_seed2.h5"]), (0.9, ["mu0.9_seed1.h5", "mu0.9_seed3.h5"])]
+    assert all("seed" not in cfg["run"] for cfg, _ in groups)
+
+
 def test_names_hash_the_resolved_configuration(tmp_path):
     """Another --grains or L gives another file; threads, batch or engine do not."""
     def point_file(*extra):
@@ -114,6 +126,13 @@ def test_spec_on_a_local_cluster_runs_the_valid_points_and_reruns_nothing(tmp_pa
     a = read_run(str(d / idx["points"][0]["file"]))
     for k in direct.records:
         assert np.array_equal(a.records[k], direct.records[k])
+    # the analysis pools each configuration's seeds and replicas, one chain per replica
+    pooled = sw.pools(str(d))
+    assert [cfg["model"]["mu0"] for cfg, _ in pooled] == [0.4, 1.0]
+    for (cfg, pool), p in zip(pooled, (idx["points"][0], idx["points"][2])):
+        assert len(pool.chains) == 1 and pool.sources == (str(d / p["file"]),)
+        assert np.array_equal(pool.chains[0]["outflow_bottom"],
+                              read_run(str(d / p["file"])).records["outflow_bottom"][0])
     # a re-run rewrites nothing: same bytes, same mtimes, index included
     before = snapshot(d)
     assert sw.main([spec, "--dir", str(d), "--workers", "2", "--no-progress"]) == 1
