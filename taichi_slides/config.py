@@ -22,25 +22,35 @@ INF = "inf"
 # overflow.
 HEIGHT_LIMIT = 2**30
 MAX_SITES = 2**26  # site indices are packed into 32 bits of the RNG counter
+MAX_SIDE = 65536   # L and W, each
+# The one source of the run limits and defaults (engines, command line and
+# README read them from here).  What fits in memory is estimated separately,
+# per run (`taichi_slides.memory`), so these bound only what the code handles.
+MAX_REPLICAS = 1 << 20
+MAX_BATCH = 1 << 20
+DEFAULT_BATCH = 8192
+MAX_THREADS = 1024
 
 
 class ConfigError(ValueError):
     """A parameter is out of range; the message is one line and names it."""
 
 
-def _integer(name: str, value: Any) -> int:
-    if isinstance(value, bool):
-        raise ConfigError(f"{name} must be an integer, got {value!r}")
-    if isinstance(value, float) and value.is_integer():
-        value = int(value)
-    if isinstance(value, str):
+def _integer(name: str, value: Any, text: bool = False) -> int:
+    """An integer, strictly: one rule for flags, config files and Python alike.
+
+    Floats (1e3, 1000.0) and booleans are refused, as the command line refuses
+    `--grains 1e3`.  `text=True` also takes an integer literal in a string, for
+    the values that share a flag with a word (`--memory 5|inf`, `--transient N|auto`).
+    """
+    if text and isinstance(value, str):
         try:
-            value = int(value)
+            value = int(value.strip())
         except ValueError:
             raise ConfigError(f"{name} must be an integer, got {value!r}") from None
-    if not isinstance(value, int):
+    if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(f"{name} must be an integer, got {value!r}")
-    return value
+    return int(value)
 
 
 def _in_range(name: str, value: int, low: int, high: int | None = None) -> int:
@@ -63,7 +73,7 @@ def parse_memory(value: Any) -> int | str:
     if isinstance(value, float) and math.isinf(value) and value > 0:
         return INF
     try:
-        return _in_range("memory", _integer("memory", value), 1)
+        return _in_range("memory", _integer("memory", value, text=True), 1)
     except ConfigError:
         raise ConfigError(f"memory must be an integer >= 1 or inf, got {value!r}") from None
 
@@ -83,15 +93,15 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        set_("L", _in_range("L", _integer("L", self.L), 1, 65536))
+        set_("L", _in_range("L", _integer("L", self.L), 1, MAX_SIDE))
         width = self.L if self.W is None else self.W
-        set_("W", _in_range("W", _integer("W", width), 1, 65536))
+        set_("W", _in_range("W", _integer("W", width), 1, MAX_SIDE))
         if self.L * self.W > MAX_SITES:
             raise ConfigError(f"L*W must be <= {MAX_SITES}, got {self.L * self.W}")
-        try:
-            mu0 = float(self.mu0)
-        except (TypeError, ValueError):
-            raise ConfigError(f"mu0 must be a number in [0, 1], got {self.mu0!r}") from None
+        # a number, strictly: `mu0 = true` or `mu0 = "0.5"` in a config file is refused
+        if isinstance(self.mu0, bool) or not isinstance(self.mu0, (int, float)):
+            raise ConfigError(f"mu0 must be a number in [0, 1], got {self.mu0!r}")
+        mu0 = float(self.mu0)
         if not (0.0 <= mu0 <= 1.0):  # also refuses NaN
             raise ConfigError(f"mu0 must be in [0, 1], got {self.mu0!r}")
         set_("mu0", mu0)
@@ -152,7 +162,7 @@ def parse_transient(value: Any) -> int | str:
     if isinstance(value, str) and value.strip().lower() == "auto":
         return "auto"
     try:
-        return _in_range("transient", _integer("transient", value), 0)
+        return _in_range("transient", _integer("transient", value, text=True), 0)
     except ConfigError:
         raise ConfigError(f"transient must be 'auto' or an integer >= 0, got {value!r}") from None
 
@@ -185,7 +195,7 @@ class RunConfig:
     threads: int | None = None    # None: all cores
     arch: str = "cpu"
     engine: str = "fast"
-    batch: int = 8192             # grains per replica per kernel call, at most
+    batch: int = DEFAULT_BATCH    # grains per replica per kernel call, at most
     record: tuple[str, ...] | None = None  # observables to store; None = all, () = none
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
     movie: bool = False           # replay the largest of `grains` grains step by step (frames)
@@ -199,13 +209,13 @@ class RunConfig:
         for name in ("arch", "engine"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
-        set_("replicas", _in_range("replicas", _integer("replicas", self.replicas), 1, 1 << 16))
+        set_("replicas", _in_range("replicas", _integer("replicas", self.replicas), 1, MAX_REPLICAS))
         set_("seed", _in_range("seed", _integer("seed", self.seed), 0, 2**64 - 1))
         if self.threads is not None:
-            set_("threads", _in_range("threads", _integer("threads", self.threads), 1, 1024))
+            set_("threads", _in_range("threads", _integer("threads", self.threads), 1, MAX_THREADS))
         set_("arch", _choice("arch", self.arch, ARCH_CHOICES))
         set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
-        set_("batch", _in_range("batch", _integer("batch", self.batch), 1, 1 << 20))
+        set_("batch", _in_range("batch", _integer("batch", self.batch), 1, MAX_BATCH))
         set_("record", _parse_record(self.record))
         for name in ("maps", "movie"):
             if not isinstance(getattr(self, name), bool):

@@ -1,6 +1,6 @@
-"""The one HDF5 writer and the one reader of run files.
+"""The one HDF5 writer and the one reader of run files, and the claim on an output name.
 
-Layout (format 1; also in README.md):
+Layout (format 2; also in README.md, "The HDF5 file"):
 
     /                attrs: model="tadic-landslide", format, taichi_slides_version,
                      config (resolved configuration of the first leg, JSON), scene,
@@ -14,26 +14,42 @@ Layout (format 1; also in README.md):
     /state/height    (replicas, L, W) int32 after the last recorded grain
     /state/grains    (replicas,) int64 grains driven so far (the RNG counter)
     /state/totals/N  (replicas,) int64 running totals (topplings, outflow, ...)
-    /state           attrs: recorded (grains recorded per replica), transient_done
+    /state/start_totals/N  (replicas,) int64 the totals when recording began
+                     (absent while the transient runs)
+    /state           attrs: recorded (grains recorded per replica), target (grains
+                     per replica the run aims at), transient_done, sha256 (of all
+                     of the above)
     /transient       mean_height, mean_outflow per block; attrs policy, block, grains, settled
     /maps            count (replicas, L, W), size, grain: largest avalanche per replica
     /frames          count, toppling (steps, L, W); attrs replica, grain, record (movie runs)
-    /summary         attrs: grains_recorded, avalanches, mean_outflow, mean_height,
-                     wall_seconds, topplings_per_second, ...
+    /summary         attrs (scalars only): grains_recorded, avalanches, mean_outflow,
+                     mean_height, wall_seconds, topplings_per_second, ...
+
+Nothing per replica is kept in an attribute (HDF5 limits those to 64 KiB).
+Every dataset carries HDF5's Fletcher-32 checksum and the metadata its own
+(file format v110), and the state its SHA-256: the reader refuses a file whose
+bytes changed.
 
 A run never writes into an existing file in place: it writes a sibling
 `NAME.partial-PID` (a copy of the old file, for a resume) and renames it over
 NAME only when the run completes or is interrupted cleanly.  A run that fails
-leaves NAME as it was.
+leaves NAME as it was.  While it runs it holds `NAME.lock` (an flock, which
+the kernel drops when the process dies), so a second run on NAME is refused.
 """
 from __future__ import annotations
 
 import datetime
+import errno as errno_codes
+import fcntl
+import functools
+import hashlib
 import importlib.metadata
 import json
 import os
 import platform
+import re
 import shutil
+import stat
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,15 +58,135 @@ import numpy as np
 
 from . import __version__
 from .config import ConfigError, ModelConfig
-from .schema import RECORD_DTYPES, TOTAL_FIELDS
+from .schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 
 MODEL_NAME = "tadic-landslide"
-FORMAT = 1
+FORMAT = 2  # 2: checksums, start totals as datasets, target; format 1 files are still read
+LIBVER = ("v110", "v110")  # checksummed metadata, no 64 KiB limit on attributes; HDF5 >= 1.10 reads it
 CHUNK_VALUES = 1 << 21  # values per chunk (16 MiB of int64): far below HDF5's 4 GiB chunk limit
+STATE_CHUNK_BYTES = 1 << 22
+CLAIM_SUFFIX = ".lock"
 
 
 class RunFileError(ConfigError):
-    """A run file is missing, unreadable or incompatible (a one-line message)."""
+    """A run file is missing, unreadable, damaged or incompatible (a one-line message)."""
+
+
+class RunWriteError(Exception):
+    """Writing a run file failed (disk full, file size limit, I/O error); the old file is unchanged."""
+
+
+def reason(exc: BaseException) -> str:
+    """One line saying why an OS or HDF5 call failed ("No space left on device", ...)."""
+    code = getattr(exc, "errno", None)
+    text = str(exc)
+    if code is None:
+        found = re.search(r"errno = (\d+)", text)
+        code = int(found.group(1)) if found else None
+    if code:
+        return os.strerror(code)
+    lines = text.strip().strip("'\"").splitlines()
+    return (lines[0][:200] if lines else "") or exc.__class__.__name__
+
+
+# --- output names -------------------------------------------------------------
+
+def check_output(path: str, force: bool = False, resume: bool = False) -> str:
+    """Validate an --out path; returns the path to write (a symlink's regular target).
+
+    Whatever --force says, only a regular file is ever replaced: a directory,
+    device, FIFO or socket (or a link to one, or a dangling link) is refused.
+    """
+    if os.path.islink(path):
+        if not os.path.exists(path):
+            raise RunFileError(f"--out: {path} is a symlink to nothing ({os.readlink(path)})")
+        target = os.path.realpath(path)
+    else:
+        target = path
+    if os.path.exists(target):
+        mode = os.stat(target).st_mode
+        if stat.S_ISDIR(mode):
+            raise RunFileError(f"--out: {path} is a directory; name a file")
+        if not stat.S_ISREG(mode):
+            raise RunFileError(f"--out: {path} is not a regular file (a device, FIFO or socket); "
+                               "name a file")
+        if not (force or resume):
+            raise RunFileError(f"--out: {path} exists; use --force to overwrite it or --resume to "
+                               "continue it")
+    elif resume:
+        raise RunFileError(f"--resume: run file {path} does not exist")
+    parent = os.path.dirname(os.path.abspath(target))
+    if not os.path.isdir(parent):
+        raise RunFileError(f"--out: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise RunFileError(f"--out: directory {parent} is not writable")
+    return target
+
+
+class OutputClaim:
+    """Holds `NAME.lock` while a run writes NAME, so that a second run on NAME is refused.
+
+    The claim is an flock on the lock file: the kernel drops it when its process
+    ends in any way, so the stale file of a killed run is simply claimed again.
+    """
+
+    def __init__(self, path: str):
+        self.path, self.lock_path, self.fd = path, path + CLAIM_SUFFIX, None
+
+    def __enter__(self) -> "OutputClaim":
+        while True:
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                raise RunFileError(f"--out: cannot create the claim {self.lock_path} ({reason(exc)})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                holder = os.read(fd, 200).decode(errors="replace").split()
+                os.close(fd)
+                if exc.errno in (errno_codes.EWOULDBLOCK, errno_codes.EAGAIN):
+                    who = f"pid {holder[0]}" if holder else "another process"
+                    raise RunFileError(f"--out: {self.path} is being written by another run ({who}, "
+                                       f"claim {self.lock_path}); wait for it to end") from None
+                raise RunFileError(f"--out: cannot lock {self.lock_path} ({reason(exc)})") from None
+            # The previous holder removes the file when it ends: if that happened between
+            # our open and our lock, we hold a lock on a removed file; claim again.
+            try:
+                ours = os.stat(self.lock_path, follow_symlinks=False)
+                mine = os.fstat(fd)
+                if (ours.st_ino, ours.st_dev) == (mine.st_ino, mine.st_dev):
+                    break
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {platform.node()}\n".encode())
+        except OSError:
+            pass  # the pid is only a courtesy for the message of a refused run
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            os.unlink(self.lock_path)  # while still locked: nobody else holds this file
+        except OSError:
+            pass
+        os.close(self.fd)
+        self.fd = None
+
+
+def _new_temp(path: str) -> str:
+    """A fresh sibling `NAME.partial-PID`, created exclusively: the file of a killed run
+    that had the same pid is never overwritten."""
+    for k in range(1000):
+        temp = f"{path}.partial-{os.getpid()}" + (f".{k}" if k else "")
+        try:
+            os.close(os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+            return temp
+        except FileExistsError:
+            continue
+    raise RunWriteError(f"cannot create a temporary file beside {path}")
 
 
 def library_versions() -> dict[str, str]:
@@ -62,7 +198,12 @@ def library_versions() -> dict[str, str]:
 
 @dataclass
 class RunData:
-    """Everything in a run file, as NumPy arrays and plain dicts."""
+    """Everything in a run file, as NumPy arrays and plain dicts.
+
+    state: heights (replicas, L, W) int32, grains (replicas,) int64, totals and
+    start_totals (None before recording began) as dicts of (replicas,) int64,
+    recorded, target (grains per replica), transient_done.
+    """
 
     path: str
     model: ModelConfig
@@ -82,40 +223,105 @@ def _attrs(obj) -> dict[str, Any]:
     return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in obj.attrs.items()}
 
 
+def state_digest(state: dict[str, Any]) -> str:
+    """SHA-256 of everything a resume continues from (fixed dtypes and order)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(state["heights"], "<i4").tobytes())
+    h.update(np.ascontiguousarray(state["grains"], "<i8").tobytes())
+    for group in ("totals", "start_totals"):
+        for name in TOTAL_FIELDS if state[group] is not None else ():
+            h.update(np.ascontiguousarray(state[group][name], "<i8").tobytes())
+    h.update(json.dumps([int(state["recorded"]), int(state["target"]), bool(state["transient_done"]),
+                         state["start_totals"] is not None]).encode())
+    return h.hexdigest()
+
+
 def read_run(path: str, records: bool = True) -> RunData:
-    """Read a run file (records optional: state-only reads are cheap)."""
+    """Read a run file (records optional: state-only reads are cheap).
+
+    A missing, unreadable, damaged, inconsistent or foreign file raises
+    RunFileError with a one-line message, whatever HDF5 made of it.
+    """
     try:
-        f = h5py.File(path, "r")
+        mode = os.stat(path).st_mode
     except FileNotFoundError:
         raise RunFileError(f"run file {path} does not exist") from None
     except OSError as exc:
-        raise RunFileError(f"run file {path} is not a readable HDF5 file ({exc.__class__.__name__})") from None
-    with f:
-        if f.attrs.get("model") != MODEL_NAME:
-            raise RunFileError(f"{path} is not a taichi_slides run file (no model={MODEL_NAME!r} attribute)")
-        try:
-            config = json.loads(f.attrs["config"])
-            model = ModelConfig.from_dict(config["model"])
-            data = RunData(path=path, model=model, run=config["run"], scene=config.get("scene", ""),
-                           status=str(f.attrs.get("status", "")), attrs=_attrs(f))
-            st = f["state"]
-            data.state = {"heights": st["height"][()], "grains": st["grains"][()],
-                          "totals": {n: st["totals"][n][()] for n in TOTAL_FIELDS},
-                          **_attrs(st)}
-            if "transient" in f:
-                data.transient = {**_attrs(f["transient"]),
-                                  **{k: f["transient"][k][()] for k in f["transient"]}}
-            if "summary" in f:
-                data.summary = _attrs(f["summary"])
-            if "maps" in f:
-                data.maps = {k: f["maps"][k][()] for k in f["maps"]}
-            if "frames" in f:
-                data.frames = {**_attrs(f["frames"]), **{k: f["frames"][k][()] for k in f["frames"]}}
-                data.frames["record"] = json.loads(data.frames["record"])
-            if records and "records" in f:
-                data.records = {k: f["records"][k][()] for k in f["records"]}
-        except (KeyError, ValueError, TypeError, OSError) as exc:
-            raise RunFileError(f"{path} is incomplete, damaged or of another format ({exc})") from None
+        raise RunFileError(f"run file {path} cannot be read ({reason(exc)})") from None
+    if not stat.S_ISREG(mode):  # h5py would block on a FIFO
+        raise RunFileError(f"run file {path} is not a regular file")
+    try:
+        f = h5py.File(path, "r")
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (h5py: OSError, and others on damage)
+        raise RunFileError(f"run file {path} is not a readable HDF5 file ({reason(exc)})") from None
+    try:
+        with f:
+            return _read(f, path, records)
+    except (RunFileError, MemoryError):
+        raise
+    except Exception as exc:  # noqa: BLE001 (damage shows as OSError, KeyError, RuntimeError, ...)
+        raise RunFileError(f"{path} is damaged or of another format ({reason(exc)})") from None
+
+
+def _read(f: h5py.File, path: str, records: bool) -> RunData:
+    if f.attrs.get("model") != MODEL_NAME:
+        raise RunFileError(f"{path} is not a taichi_slides run file (no model={MODEL_NAME!r} attribute)")
+    fmt = int(f.attrs.get("format", 0))
+    if not 1 <= fmt <= FORMAT:
+        raise RunFileError(f"{path} has format {fmt}; this taichi_slides ({__version__}) reads 1 .. {FORMAT}")
+    config = json.loads(f.attrs["config"])
+    model = ModelConfig.from_dict(config["model"])
+    run = config["run"]
+    data = RunData(path=path, model=model, run=run, scene=config.get("scene", ""),
+                   status=str(f.attrs.get("status", "")), attrs=_attrs(f))
+    R = int(run["replicas"])
+    st = f["state"]
+    state = {"heights": st["height"][()], "grains": st["grains"][()],
+             "totals": {n: st["totals"][n][()] for n in TOTAL_FIELDS}, **_attrs(st)}
+    state["recorded"] = int(state["recorded"])
+    state["transient_done"] = bool(state["transient_done"])
+    state["target"] = int(state.get("target", run["grains"]))
+    summary = _attrs(f["summary"]) if "summary" in f else {}
+    if "start_totals" in st:
+        state["start_totals"] = {n: st["start_totals"][n][()] for n in TOTAL_FIELDS}
+    elif fmt == 1 and "start_grains" in summary:  # format 1 kept them as /summary attributes
+        state["start_totals"] = {n: np.asarray(summary[f"start_{n}"], np.int64) for n in TOTAL_FIELDS}
+    else:
+        state["start_totals"] = None
+    summary = {k: v for k, v in summary.items() if not k.startswith("start_")}
+    shapes = {"height": (state["heights"].shape, (R, model.L, model.W)),
+              "grains": (state["grains"].shape, (R,)),
+              **{f"totals/{n}": (v.shape, (R,)) for n, v in state["totals"].items()},
+              **{f"start_totals/{n}": (v.shape, (R,)) for n, v in (state["start_totals"] or {}).items()}}
+    for name, (got, want) in shapes.items():
+        if got != want:
+            raise RunFileError(f"{path} is damaged: /state/{name} is shaped {got}, not {want}")
+    if fmt >= 2 and state.pop("sha256", None) != state_digest(state):
+        raise RunFileError(f"{path} is damaged: its state does not match its SHA-256 checksum")
+    wanted = RECORD_FIELDS if run.get("record") is None else tuple(run["record"])
+    stored = tuple(f["records"]) if "records" in f else ()
+    if sorted(stored) != sorted(wanted):
+        raise RunFileError(f"{path} is damaged: it holds the records {', '.join(sorted(stored)) or 'none'}, "
+                           f"its configuration names {', '.join(sorted(wanted)) or 'none'}")
+    for name in stored:
+        ds = f["records"][name]
+        if ds.ndim != 2 or ds.shape[0] != R or ds.shape[1] < state["recorded"] \
+                or ds.dtype != RECORD_DTYPES[name]:
+            raise RunFileError(f"{path} is damaged: /records/{name} is {ds.shape} {ds.dtype}, not "
+                               f"({R}, >= {state['recorded']}) {np.dtype(RECORD_DTYPES[name])}")
+    data.state = state
+    data.summary = summary
+    if "transient" in f:
+        data.transient = {**_attrs(f["transient"]), **{k: f["transient"][k][()] for k in f["transient"]}}
+    if "maps" in f:
+        data.maps = {k: f["maps"][k][()] for k in f["maps"]}
+    if "frames" in f:
+        data.frames = {**_attrs(f["frames"]), **{k: f["frames"][k][()] for k in f["frames"]}}
+        data.frames["record"] = json.loads(data.frames["record"])
+    if records:
+        data.records = {k: f["records"][k][()] for k in stored}
     return data
 
 
@@ -126,22 +332,47 @@ def _leg(run: dict[str, Any], resume: bool) -> dict[str, Any]:
             **{k: run[k] for k in ("grains", "threads", "arch", "engine", "batch")}}
 
 
-class RunWriter:
-    """Writes one run file through a private sibling, renamed into place by `commit`."""
+def _writing(method):
+    """Turns any failure of a write (disk full, size limit, I/O error) into one RunWriteError."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except (RunWriteError, RunFileError, MemoryError):
+            raise
+        except Exception as exc:  # noqa: BLE001 (h5py raises OSError, RuntimeError, ...)
+            raise RunWriteError(f"writing {self.temp_path} failed ({reason(exc)}); "
+                                f"{self.final_path} is unchanged") from None
+    return wrapper
 
-    def __init__(self, final_path: str, temp_path: str, h5: h5py.File):
+
+def _dataset(group, name: str, **kwargs):
+    """Every dataset carries HDF5's Fletcher-32 checksum, verified on every read."""
+    return group.create_dataset(name, fletcher32=True, **kwargs)
+
+
+class RunWriter:
+    """Writes one run file through a private sibling, renamed into place by `commit`.
+
+    Every method that writes raises RunWriteError on failure; the caller then
+    calls `abandon`, which removes the sibling and leaves the old file alone.
+    """
+
+    def __init__(self, final_path: str, temp_path: str, h5: h5py.File | None = None):
         self.final_path, self.temp_path, self.h5 = final_path, temp_path, h5
 
     # --- opening --------------------------------------------------------------
-    @staticmethod
-    def _temp_for(path: str) -> str:
-        return f"{path}.partial-{os.getpid()}"
-
     @classmethod
     def create(cls, path: str, model: ModelConfig, run: dict[str, Any], scene: str,
                record_fields: tuple[str, ...], maps: bool) -> "RunWriter":
-        temp = cls._temp_for(path)
-        h5 = h5py.File(temp, "w")
+        writer = cls(path, _new_temp(path))
+        writer._create(model, run, scene, record_fields, maps)
+        return writer
+
+    @_writing
+    def _create(self, model: ModelConfig, run: dict[str, Any], scene: str,
+                record_fields: tuple[str, ...], maps: bool) -> None:
+        self.h5 = h5 = h5py.File(self.temp_path, "w", libver=LIBVER)
         h5.attrs["model"] = MODEL_NAME
         h5.attrs["format"] = FORMAT
         h5.attrs["taichi_slides_version"] = __version__
@@ -155,53 +386,78 @@ class RunWriter:
         R = run["replicas"]
         rec = h5.create_group("records")
         for name in record_fields:
-            rec.create_dataset(name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
-                               chunks=(R, max(1, min(16384, CHUNK_VALUES // R))),
-                               compression="gzip", compression_opts=4, shuffle=True)
+            _dataset(rec, name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
+                     chunks=(R, max(1, min(16384, CHUNK_VALUES // R))),
+                     compression="gzip", compression_opts=4, shuffle=True)
         st = h5.create_group("state")
-        st.create_dataset("height", shape=(R, model.L, model.W), dtype=np.int32)
-        st.create_dataset("grains", shape=(R,), dtype=np.int64)
+        rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))
+        _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=(rows, model.L, model.W))
+        _dataset(st, "grains", shape=(R,), dtype=np.int64)
         tot = st.create_group("totals")
         for name in TOTAL_FIELDS:
-            tot.create_dataset(name, shape=(R,), dtype=np.int64)
-        st.attrs["recorded"] = 0
-        st.attrs["transient_done"] = False
+            _dataset(tot, name, shape=(R,), dtype=np.int64)
         h5.create_group("summary")
         if maps:
             g = h5.create_group("maps")
-            g.create_dataset("count", shape=(R, model.L, model.W), dtype=np.int32,
-                             compression="gzip", compression_opts=4)
-            g.create_dataset("size", data=np.zeros(R, np.int64))
-            g.create_dataset("grain", data=np.full(R, -1, np.int64))
-        return cls(path, temp, h5)
+            _dataset(g, "count", shape=(R, model.L, model.W), dtype=np.int32,
+                     chunks=(rows, model.L, model.W), compression="gzip", compression_opts=4)
+            _dataset(g, "size", data=np.zeros(R, np.int64))
+            _dataset(g, "grain", data=np.full(R, -1, np.int64))
 
     @classmethod
-    def reopen(cls, path: str, run: dict[str, Any]) -> "RunWriter":
+    def reopen(cls, path: str, run: dict[str, Any], recorded: int) -> "RunWriter":
         """Continue an existing run file (for --resume), through a copy.
 
         Records beyond the saved state (a run killed between writing a batch's
         records and its state) are dropped, so the file continues exactly.
+        Every recorded chunk is read once, so damage is found before any work.
         """
-        temp = cls._temp_for(path)
-        shutil.copy2(path, temp)
-        h5 = h5py.File(temp, "r+")
+        writer = cls(path, _new_temp(path))
         try:
-            h5.attrs["status"] = "running"
-            recorded = int(h5["state"].attrs["recorded"])
-            for name, ds in h5["records"].items():
-                if ds.shape[1] > recorded:
-                    ds.resize(recorded, axis=1)
-                for start in range(0, recorded, 1 << 20):  # every chunk must still decompress
-                    ds[:, start:start + (1 << 20)]
-        except (OSError, KeyError) as exc:
-            h5.close()
-            os.remove(temp)
-            raise RunFileError(f"{path} is damaged (cut off while writing?): {exc}") from None
+            writer._copy_and_open(run)
+            damage = writer._verify_records(recorded)
+        except BaseException:
+            writer.abandon()
+            raise
+        if damage:
+            writer.abandon()
+            raise RunFileError(f"{path} is damaged (cut off while writing?): {damage}")
+        try:
+            writer._trim_records(recorded)
+        except BaseException:
+            writer.abandon()
+            raise
+        return writer
+
+    @_writing
+    def _copy_and_open(self, run: dict[str, Any]) -> None:
+        with open(self.final_path, "rb") as src, open(self.temp_path, "wb") as dst:
+            shutil.copyfileobj(src, dst, 16 << 20)
+        self.h5 = h5 = h5py.File(self.temp_path, "r+", libver=LIBVER)
+        h5.attrs["status"] = "running"
+        h5.attrs["format"] = FORMAT  # the first checkpoint writes what format 2 adds
+        for k in [k for k in h5["summary"].attrs if k.startswith("start_")]:
+            del h5["summary"].attrs[k]  # format 1 kept the start totals there
         legs = json.loads(h5.attrs.get("legs", "[]"))
         h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True)])
-        return cls(path, temp, h5)
+
+    def _verify_records(self, recorded: int) -> str | None:
+        try:
+            for ds in self.h5["records"].values():
+                for start in range(0, recorded, 1 << 20):  # every chunk must decompress and check out
+                    ds[:, start:start + (1 << 20)]
+        except Exception as exc:  # noqa: BLE001
+            return reason(exc)
+        return None
+
+    @_writing
+    def _trim_records(self, recorded: int) -> None:
+        for ds in self.h5["records"].values():
+            if ds.shape[1] > recorded:
+                ds.resize(recorded, axis=1)
 
     # --- writing --------------------------------------------------------------
+    @_writing
     def append_records(self, records: dict[str, np.ndarray]) -> None:
         for name, ds in self.h5["records"].items():
             block = records[name]
@@ -209,26 +465,47 @@ class RunWriter:
             ds.resize(start + block.shape[1], axis=1)
             ds[:, start:] = block
 
-    def write_state(self, heights: np.ndarray, grains: np.ndarray, totals: dict[str, np.ndarray],
-                    recorded: int, transient_done: bool) -> None:
+    @_writing
+    def checkpoint(self, state: dict[str, Any], summary: dict[str, Any],
+                   transient: dict[str, Any] | None = None) -> None:
+        """Save where the run stands, in one go, and flush: the state (heights, grains,
+        totals, start_totals, recorded, target, transient_done) with its checksum, the
+        summary and, when given, the transient trace.  A file cut off after this is
+        consistent up to here."""
+        if transient is not None:
+            self._write_transient(transient)
         st = self.h5["state"]
-        st["height"][...] = heights
-        st["grains"][...] = grains
+        st["height"][...] = state["heights"]
+        st["grains"][...] = state["grains"]
         for name in TOTAL_FIELDS:
-            st["totals"][name][...] = totals[name]
-        st.attrs["recorded"] = int(recorded)
-        st.attrs["transient_done"] = bool(transient_done)
+            st["totals"][name][...] = state["totals"][name]
+        if state["start_totals"] is not None:
+            if "start_totals" not in st:
+                g = st.create_group("start_totals")
+                for name in TOTAL_FIELDS:
+                    _dataset(g, name, data=np.asarray(state["start_totals"][name], np.int64))
+        elif "start_totals" in st:
+            del st["start_totals"]
+        st.attrs["recorded"] = int(state["recorded"])
+        st.attrs["target"] = int(state["target"])
+        st.attrs["transient_done"] = bool(state["transient_done"])
+        st.attrs["sha256"] = state_digest(state)
+        g = self.h5["summary"]
+        for k, v in summary.items():
+            g.attrs[k] = v
+        self.h5.flush()
 
-    def write_transient(self, info: dict[str, Any]) -> None:
+    def _write_transient(self, info: dict[str, Any]) -> None:
         if "transient" in self.h5:
             del self.h5["transient"]
         g = self.h5.create_group("transient")
         for k, v in info.items():
             if isinstance(v, (list, np.ndarray)):
-                g.create_dataset(k, data=np.asarray(v))
+                _dataset(g, k, data=np.asarray(v, np.float64), maxshape=(None,))
             else:
                 g.attrs[k] = v
 
+    @_writing
     def update_maps(self, maps: np.ndarray, sizes: np.ndarray, grains: np.ndarray) -> None:
         """Keep, per replica, the larger of the stored and the new largest avalanche."""
         g = self.h5["maps"]
@@ -240,23 +517,18 @@ class RunWriter:
             g["size"][...] = np.where(better, sizes, g["size"][()])
             g["grain"][...] = np.where(better, grains, g["grain"][()])
 
+    @_writing
     def write_frames(self, frames, record: dict[str, int], replica: int, grain: int) -> None:
         """One avalanche, step by step: counts so far and the sites toppling in each step."""
         g = self.h5.create_group("frames")
         count = np.stack([c for c, _ in frames]).astype(np.int32)
         toppling = np.stack([a for _, a in frames]).astype(np.uint8)
-        g.create_dataset("count", data=count, compression="gzip", compression_opts=4)
-        g.create_dataset("toppling", data=toppling, compression="gzip", compression_opts=4)
+        _dataset(g, "count", data=count, compression="gzip", compression_opts=4)
+        _dataset(g, "toppling", data=toppling, compression="gzip", compression_opts=4)
         g.attrs.update(replica=replica, grain=grain, record=json.dumps(record))
 
-    def write_summary(self, summary: dict[str, Any]) -> None:
-        for k, v in summary.items():
-            self.h5["summary"].attrs[k] = v
-
-    def flush(self) -> None:
-        self.h5.flush()
-
     # --- finishing ------------------------------------------------------------
+    @_writing
     def commit(self, status: str) -> None:
         """Close the file with `status` and move it into place (atomic rename)."""
         self.h5.attrs["status"] = status
@@ -264,9 +536,32 @@ class RunWriter:
         os.replace(self.temp_path, self.final_path)
 
     def abandon(self) -> None:
-        """Drop the private copy; the file at the final path is untouched."""
+        """Drop the private copy; the file at the final path is untouched.
+
+        After a failed write HDF5 cannot close the file (it still has metadata
+        to flush), and a file left open crashes the interpreter at exit; so
+        its descriptor is pointed at /dev/null first, where every write succeeds.
+        """
+        h5, self.h5 = self.h5, None
         try:
-            self.h5.close()
+            if h5 is not None and h5.id.valid:
+                try:
+                    fd = h5.id.get_vfd_handle()
+                except Exception:  # noqa: BLE001
+                    fd = None
+                try:
+                    h5.close()
+                except Exception:  # noqa: BLE001
+                    if fd is not None:
+                        null = os.open(os.devnull, os.O_RDWR)
+                        os.dup2(null, fd)
+                        os.close(null)
+                    try:
+                        h5.close()
+                    except Exception:  # noqa: BLE001
+                        pass
         finally:
-            if os.path.exists(self.temp_path):
+            try:
                 os.remove(self.temp_path)
+            except OSError:
+                pass

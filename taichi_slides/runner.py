@@ -1,4 +1,4 @@
-"""Carries out a validated run: engine, transient, recording, progress, interruption.
+"""Carries out a validated run: claim, engine, transient, recording, progress, interruption.
 
 Compute happens in the engine and all file I/O in `recorder`; this module only
 sequences them.  Everything it needs was validated before (see `simulate.plan`).
@@ -15,13 +15,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from . import runtime
-from .config import ModelConfig, RunConfig
+from . import memory, runtime
+from .config import ConfigError, ModelConfig, RunConfig
 from .dense import DenseEngine
 from .engine import FastEngine
-from .recorder import RunWriter, read_run
+from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS
+from .state import check_heights
 
 # Automatic transient (documented in README, "Transient"): blocks of
 # max(1000, L*W/4) grains per replica, the mean height taken after each block.
@@ -41,13 +42,52 @@ TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 
 @dataclass(frozen=True)
 class Plan:
+    """A validated run (see `simulate.plan`).  `out` is the path to write (a link's target)."""
+
     model: ModelConfig
     run: RunConfig
     out: str
     scene: str = "default"
     resume: bool = False
+    force: bool = False
     quiet: bool = False
+    init_state: tuple[np.ndarray, np.ndarray] | None = None  # (heights, grains) from --init PATH
+    more: int | None = None  # --resume: grains per replica to add; None finishes the file's target
     stop_after_batches: int | None = None  # tests: behave as if interrupted after K batches
+
+
+@dataclass
+class Progress:
+    """Where a run stands: built once, for a fresh run or from the file of a resume,
+    and saved whole by every checkpoint (the file's /state and /transient)."""
+
+    target: int                     # grains per replica to record in all
+    transient: dict[str, Any]       # policy, grains, settled, mean_height, mean_outflow, ...
+    recorded: int = 0               # grains recorded per replica so far
+    transient_done: bool = False
+    start_totals: dict[str, np.ndarray] | None = None  # totals when recording began
+    wall_before: float = 0.0        # seconds of the earlier legs
+    record_seconds_before: float = 0.0
+
+    @classmethod
+    def fresh(cls, plan: Plan) -> "Progress":
+        return cls(target=plan.run.grains,
+                   transient={"policy": str(plan.run.transient), "grains": 0, "settled": False,
+                              "mean_height": [], "mean_outflow": []})
+
+    @classmethod
+    def from_file(cls, data: RunData, more: int | None) -> "Progress":
+        st = data.state
+        recorded = int(st["recorded"])
+        return cls(target=int(st["target"]) if more is None else recorded + int(more),
+                   transient=dict(data.transient), recorded=recorded,
+                   transient_done=bool(st["transient_done"]), start_totals=st["start_totals"],
+                   wall_before=float(data.summary.get("wall_seconds", 0.0)),
+                   record_seconds_before=float(data.summary.get("record_seconds", 0.0)))
+
+    def saved(self) -> dict[str, Any]:
+        return {"recorded": self.recorded, "target": self.target,
+                "transient_done": self.transient_done, "start_totals": self.start_totals}
 
 
 class _Stop:
@@ -95,223 +135,235 @@ def transient_settled(mean_height: list[float], mean_outflow: list[float]) -> bo
 
 def _engine_for(plan: Plan):
     cls = FastEngine if plan.run.engine == "fast" else DenseEngine
-    return cls(plan.model, replicas=plan.run.replicas, seed=plan.run.seed, batch=plan.run.batch,
-               capture_largest=plan.run.maps)
+    return cls(plan.model, replicas=plan.run.replicas, seed=plan.run.seed,
+               batch=memory.engine_batch(plan.run), capture_largest=plan.run.maps)
 
 
 def _bar(plan: Plan, total, desc: str, initial: int = 0):
-    return tqdm(total=total, initial=initial, desc=desc, unit=" grains", unit_scale=True,
-                disable=plan.quiet, file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+    # grains per replica, as the summary and --grains count them
+    return tqdm(total=total, initial=initial, desc=f"{desc}, per replica", unit=" grains",
+                unit_scale=True, disable=plan.quiet, file=sys.stderr, dynamic_ncols=True,
+                smoothing=0.1)
 
 
 def execute(plan: Plan) -> dict[str, Any]:
-    """Run `plan`; returns the summary.  The output file is complete or cleanly interrupted."""
-    runtime.init(plan.run.arch, plan.run.threads)
-    wall0 = time.perf_counter()
-    eng = _engine_for(plan)
-    R = plan.run.replicas
-    if plan.resume:
-        old = read_run(plan.out, records=False)
-        st = old.state
-        eng.set_state(st["heights"], st["grains"], st["totals"])
-        recorded = int(st["recorded"])
-        transient_done = bool(st["transient_done"])
-        transient = dict(old.transient)
-        # totals when recording began; absent while the transient is not over
-        start_totals = ({n: np.asarray(old.summary[f"start_{n}"], np.int64) for n in TOTAL_FIELDS}
-                        if transient_done and "start_grains" in old.summary else None)
-        wall_before = float(old.summary.get("wall_seconds", 0.0))
-        record_seconds_before = float(old.summary.get("record_seconds", 0.0))
-        writer = RunWriter.reopen(plan.out, plan.run.to_dict())
-    else:
-        start_engine(eng, plan.run)
-        recorded, transient_done, wall_before, record_seconds_before = 0, False, 0.0, 0.0
-        transient = {"policy": str(plan.run.transient), "grains": 0, "settled": False,
-                     "mean_height": [], "mean_outflow": []}
-        start_totals = None
-        writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
-                                  plan.run.recorded_fields, plan.run.maps)
-        writer.write_transient(transient)  # a consistent file from the start, should it be cut off
-        writer.write_state(eng.heights(), eng.grains(), eng.totals(), 0, False)
-        writer.flush()
-    stop_now = _Stop(plan.stop_after_batches)
+    """Run `plan`; returns the summary.  The output file is complete or cleanly interrupted.
 
-    try:
-        with _interruptible(stop_now):
-            # --- transient: driven, not recorded --------------------------------
-            if not transient_done:
-                def checkpoint(done: bool) -> None:  # after every transient block
-                    writer.write_transient(transient)
-                    writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, done)
-                    writer.flush()
-                transient_done = _run_transient(plan, eng, transient, stop_now, checkpoint)
-            if transient_done and start_totals is None:
-                start_totals = eng.totals()
-                writer.write_summary(_summary(eng, recorded, start_totals, 0.0, 0.0,
-                                              eng.compile_seconds, transient))
-            if plan.run.maps:
-                eng.reset_largest()  # maps are of recorded grains, not of the transient
-            # --- recording ---------------------------------------------------------
-            target = recorded + (plan.run.grains if transient_done else 0)
-            record_start = time.perf_counter()
-            if plan.run.movie and transient_done and not stop_now():
-                with _bar(plan, target * R, "searching") as bar:
-                    frames, record, replica, grain = replay_largest(
-                        eng, plan.run.grains, progress=lambda n: bar.update(n * R),
-                        should_stop=stop_now)
-                writer.write_frames(frames, record, replica, grain)
-                recorded = target
-                writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
-            elif transient_done:
-                recorded = _record(plan, eng, writer, recorded, target, stop_now,
-                                   lambda rec, secs: _summary(eng, rec, start_totals,
-                                                              wall_before + time.perf_counter() - wall0,
-                                                              record_seconds_before + secs,
-                                                              eng.compile_seconds, transient))
-            record_seconds = record_seconds_before + time.perf_counter() - record_start
-            finished = transient_done and recorded >= target
-            summary = _summary(eng, recorded, start_totals, wall_before + time.perf_counter() - wall0,
-                               record_seconds, eng.compile_seconds, transient)
-            writer.write_summary(summary)
-            writer.commit("complete" if finished else "interrupted")
-    except BaseException:
-        writer.abandon()
-        raise
-    finally:
-        eng.close()
-    summary.update(status="complete" if finished else "interrupted", out=plan.out,
-                   signal=stop_now.signal)
-    return summary
-
-
-def _record(plan: Plan, eng, writer: RunWriter, recorded: int, target: int, stop_now: _Stop,
-            summary_now) -> int:
-    """Record grains in batches until `target` per replica (or a stop); returns the count.
-
-    State and summary are written with every batch, so a file cut off without
-    a chance to clean up is still consistent up to its last flushed batch.
+    The output name is claimed first and checked again under the claim, so a
+    second run on it is refused and the file read for a resume is the one continued.
     """
-    R = plan.run.replicas
-    chunk = min(plan.run.batch, 1024)
-    started = time.perf_counter()
-    with _bar(plan, target * R, "recording", recorded * R) as bar:
-        while recorded < target and not stop_now():
-            n = int(min(chunk, target - recorded))
-            t0 = time.perf_counter()
-            recs = eng.run(n)
-            # batches of about TARGET_CALL_SECONDS keep Ctrl-C responsive; records do not
-            # depend on the batch size
-            chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
-                                64, plan.run.batch))
-            writer.append_records(recs)
-            recorded += n
-            if plan.run.maps:
-                writer.update_maps(*eng.largest_map())
-                eng.reset_largest()
-            writer.write_state(eng.heights(), eng.grains(), eng.totals(), recorded, True)
-            writer.write_summary(summary_now(recorded, time.perf_counter() - started))
-            writer.flush()
-            stop_now.batches += 1
-            bar.update(n * R)
-    return recorded
-
-
-def _run_transient(plan: Plan, eng, transient: dict, stop_now, checkpoint) -> bool:
-    """Drive the transient (continuing `transient`); True once it is over, False if interrupted.
-
-    `checkpoint(over)` saves `transient` and the engine state after every block.
-    """
-    policy = plan.run.transient
-    R = plan.run.replicas
-    heights = [float(v) for v in transient["mean_height"]]
-    outflow = [float(v) for v in transient["mean_outflow"]]
-    done = int(transient["grains"])
-    if policy == "auto":
-        block, total = auto_block(plan.model), None
-    else:
-        block, total = max(1, min(int(policy), plan.run.batch)), int(policy)
-    transient["block"] = block
-    transient["criterion"] = (f"auto: >= {MIN_BLOCKS} blocks; last-half quarters' mean heights equal "
-                              f"within {SETTLE_SIGMAS} s.e. (floor {HEIGHT_FLOOR} relative) and mean "
-                              f"outflow 1 within {SETTLE_SIGMAS} s.e. (floor {OUTFLOW_FLOOR})"
-                              if policy == "auto" else f"fixed: {total} grains")
-    if policy == "auto" and plan.run.init == "empty" and done == 0:
-        tqdm.write("warning: from an empty lattice the pile can fill too slowly for any finite-time "
-                   "test to see (MODEL.md: at mu0=1, L=128 the mean height is still 0.44 after 10^6 "
-                   "grains); prefer --init random or the state of an earlier run", file=sys.stderr)
-    over = False
-    with _bar(plan, None if total is None else total * R, "transient", done * R) as bar:
-        while not over:
-            if policy == "auto" and transient_settled(heights, outflow):
-                transient["settled"] = over = True
-            elif policy == "auto" and len(heights) >= MAX_TRANSIENT_BLOCKS:
-                over = True
-                tqdm.write(f"warning: the automatic transient did not settle within "
-                           f"{MAX_TRANSIENT_BLOCKS} blocks ({done} grains); recording anyway",
-                           file=sys.stderr)
-            elif policy != "auto" and done >= total:
-                transient["settled"] = over = True
-            elif stop_now():
-                break
+    with OutputClaim(plan.out):
+        check_output(plan.out, force=plan.force, resume=plan.resume)
+        if plan.resume:
+            old = read_run(plan.out, records=False)
+            if old.model != plan.model or old.run["replicas"] != plan.run.replicas \
+                    or old.run["seed"] != plan.run.seed:
+                raise RunFileError(f"--resume: {plan.out} was replaced while this run started; try again")
+            progress = Progress.from_file(old, plan.more)
+        else:
+            progress = Progress.fresh(plan)
+        runtime.init(plan.run.arch, plan.run.threads)
+        eng = _engine_for(plan)
+        try:
+            if plan.resume:
+                st = old.state
+                eng.set_state(st["heights"], st["grains"], st["totals"])
+                writer = RunWriter.reopen(plan.out, plan.run.to_dict(), progress.recorded)
             else:
-                n = block if total is None else min(block, total - done)
-                recs = eng.run(n)
-                done += n
-                heights.append(float(eng.heights().mean()))
-                outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
-                transient.update(grains=done, mean_height=heights, mean_outflow=outflow)
-                checkpoint(False)
-                bar.update(n * R)
-    transient.update(grains=done, mean_height=heights, mean_outflow=outflow)
-    checkpoint(over)
-    return over
+                start_engine(eng, plan.run, plan.init_state)
+                writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
+                                          plan.run.recorded_fields, plan.run.maps)
+            return _Run(plan, eng, writer, progress).go()
+        finally:
+            eng.close()
 
 
-def _summary(eng, recorded: int, start_totals, wall: float, record_seconds: float,
-             compile_seconds: float, transient: dict) -> dict[str, Any]:
-    now = eng.totals()
-    R = eng.replicas
-    start = start_totals if start_totals is not None else now
-    d = {n: int((now[n] - start[n]).sum()) for n in TOTAL_FIELDS}
-    grains = max(d["grains"], 1)
-    out = {
-        "grains_recorded": int(recorded * R),
-        "grains_per_replica": int(recorded),
-        "replicas": int(R),
-        "avalanches": d["avalanches"],
-        "mean_outflow": (d["outflow_bottom"] + d["outflow_side"]) / grains,
-        "mean_mass": d["topplings"] / grains,
-        "mean_height": float(eng.heights().mean()),
-        "transient_grains": int(transient.get("grains", 0)),
-        "transient_settled": bool(transient.get("settled", False)),
-        "wall_seconds": float(wall),
-        "record_seconds": float(record_seconds),
-        "compile_seconds": float(compile_seconds),
-        "grains_per_second": d["grains"] / max(record_seconds, 1e-9),
-        "topplings_per_second": d["topplings"] / max(record_seconds, 1e-9),
-    }
-    if start_totals is not None:  # only once recording has begun
-        for n in TOTAL_FIELDS:
-            out[f"start_{n}"] = np.asarray(start_totals[n], np.int64)
-    return out
+def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The one reader of `--init PATH`: its final heights and RNG counters, as `run.replicas`
+    copies, validated for `model` (RunFileError, in one line, if they do not fit)."""
+    path, replicas = run.init, run.replicas
+    state = read_run(path, records=False).state
+    h = state["heights"]
+    if h.shape[1:] != (model.L, model.W):
+        raise RunFileError(f"--init: {path} holds a {h.shape[1]}x{h.shape[2]} lattice, "
+                           f"not {model.L}x{model.W}")
+    if h.shape[0] not in (1, replicas):
+        raise RunFileError(f"--init: {path} holds {h.shape[0]} replicas; use --replicas {h.shape[0]} or 1")
+    try:
+        heights = check_heights(np.repeat(h, replicas // h.shape[0], axis=0), model, replicas)
+    except ConfigError as exc:
+        raise RunFileError(f"--init: {path}: {exc}") from None
+    return heights, np.resize(np.asarray(state["grains"], np.int64), replicas)  # continue its RNG counter
 
 
-def start_engine(eng, run: RunConfig) -> None:
-    """Put `eng` in `run`'s initial state: empty, random, or an earlier run's final state."""
+def start_engine(eng, run: RunConfig, init_state: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    """Put `eng` in `run`'s initial state: empty, random, or an earlier run's final state
+    (`init_state`, as `initial_state` returns it; read here when not given)."""
     if run.init_is_file:
-        src = read_run(run.init, records=False).state
-        heights = src["heights"]
-        if heights.shape[0] == 1 and run.replicas > 1:
-            heights = np.repeat(heights, run.replicas, axis=0)
-        eng.set_state(heights, grains=np.resize(src["grains"], run.replicas))  # continue its RNG counter
+        eng.set_state(*(init_state if init_state is not None else initial_state(run, eng.config)))
     else:
         eng.initialize(run.init)
 
 
 def drive_transient(plan: Plan, eng) -> bool:
     """Drive `plan`'s transient on `eng`, writing nothing (render); False if interrupted."""
-    transient = {"policy": str(plan.run.transient), "grains": 0, "settled": False,
-                 "mean_height": [], "mean_outflow": []}
     stop = _Stop(None)
+    run = _Run(plan, eng, None, Progress.fresh(plan))
     with _interruptible(stop):
-        return _run_transient(plan, eng, transient, stop, lambda over: None)
+        run.stop = stop
+        run.transient()
+    return run.progress.transient_done
+
+
+class _Run:
+    """One invocation: the engine, the writer and the progress, and the steps between them."""
+
+    def __init__(self, plan: Plan, eng, writer: RunWriter, progress: Progress):
+        self.plan, self.eng, self.writer, self.progress = plan, eng, writer, progress
+        self.batch = memory.engine_batch(plan.run)
+        self.stop = _Stop(plan.stop_after_batches)
+        self.wall0 = time.perf_counter()
+        self.record_started: float | None = None
+
+    def go(self) -> dict[str, Any]:
+        p = self.progress
+        try:
+            self.checkpoint(transient=True)  # a consistent file from the start, should it be cut off
+            with _interruptible(self.stop):
+                if not p.transient_done:
+                    self.transient()
+                if p.transient_done:
+                    if p.start_totals is None:  # a format 1 file cut off right after its transient
+                        p.start_totals = self.eng.totals()
+                    if self.plan.run.maps:
+                        self.eng.reset_largest()  # maps are of recorded grains, not of the transient
+                    self.record_started = time.perf_counter()
+                    if self.plan.run.movie:
+                        if not self.stop():
+                            self.movie()
+                    else:
+                        self.record()
+                finished = p.transient_done and p.recorded >= p.target
+                summary = self.checkpoint()
+                self.writer.commit("complete" if finished else "interrupted")
+        except BaseException:
+            self.writer.abandon()
+            raise
+        summary.update(status="complete" if finished else "interrupted", out=self.plan.out,
+                       signal=self.stop.signal)
+        return summary
+
+    def checkpoint(self, transient: bool = False) -> dict[str, Any]:
+        """Save state, progress, summary (and the transient trace): the one write of a step."""
+        if self.writer is None:  # a transient driven for render: nothing is written
+            return {}
+        state = {**self.eng.state(), **self.progress.saved()}
+        summary = self.summary(state)
+        self.writer.checkpoint(state, summary, self.progress.transient if transient else None)
+        return summary
+
+    def record(self) -> None:
+        """Record grains in batches until the target (or a stop), checkpointing each batch."""
+        p, plan, eng = self.progress, self.plan, self.eng
+        chunk = min(self.batch, 1024)
+        with _bar(plan, p.target, "recording", p.recorded) as bar:
+            while p.recorded < p.target and not self.stop():
+                n = int(min(chunk, p.target - p.recorded))
+                t0 = time.perf_counter()
+                recs = eng.run(n)
+                # batches of about TARGET_CALL_SECONDS keep Ctrl-C responsive; records do not
+                # depend on the batch size
+                chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
+                                    64, self.batch))
+                self.writer.append_records(recs)
+                p.recorded += n
+                if plan.run.maps:
+                    self.writer.update_maps(*eng.largest_map())
+                    eng.reset_largest()
+                self.checkpoint()
+                self.stop.batches += 1
+                bar.update(n)
+
+    def movie(self) -> None:
+        p = self.progress
+        with _bar(self.plan, p.target, "searching") as bar:
+            frames, record, replica, grain = replay_largest(
+                self.eng, p.target - p.recorded, progress=bar.update, should_stop=self.stop)
+        self.writer.write_frames(frames, record, replica, grain)
+        p.recorded = p.target
+
+    def transient(self) -> None:
+        """Drive the transient (continuing the saved trace), checkpointing every block."""
+        plan, eng, p = self.plan, self.eng, self.progress
+        tr = p.transient
+        policy = plan.run.transient
+        heights = [float(v) for v in tr["mean_height"]]
+        outflow = [float(v) for v in tr["mean_outflow"]]
+        done = int(tr["grains"])
+        if policy == "auto":
+            block, total = auto_block(plan.model), None
+        else:
+            block, total = max(1, min(int(policy), plan.run.batch)), int(policy)
+        tr["block"] = block
+        tr["criterion"] = (f"auto: >= {MIN_BLOCKS} blocks; last-half quarters' mean heights equal "
+                           f"within {SETTLE_SIGMAS} s.e. (floor {HEIGHT_FLOOR} relative) and mean "
+                           f"outflow 1 within {SETTLE_SIGMAS} s.e. (floor {OUTFLOW_FLOOR})"
+                           if policy == "auto" else f"fixed: {total} grains")
+        if policy == "auto" and plan.run.init == "empty" and done == 0:
+            tqdm.write("warning: from an empty lattice the pile can fill too slowly for any finite-time "
+                       "test to see (MODEL.md: at mu0=1, L=128 the mean height is still 0.44 after 10^6 "
+                       "grains); prefer --init random or the state of an earlier run", file=sys.stderr)
+        over = False
+        with _bar(plan, total, "transient", done) as bar:
+            while not over:
+                if policy == "auto" and transient_settled(heights, outflow):
+                    tr["settled"] = over = True
+                elif policy == "auto" and len(heights) >= MAX_TRANSIENT_BLOCKS:
+                    over = True
+                    tqdm.write(f"warning: the automatic transient did not settle within "
+                               f"{MAX_TRANSIENT_BLOCKS} blocks ({done} grains); recording anyway",
+                               file=sys.stderr)
+                elif policy != "auto" and done >= total:
+                    tr["settled"] = over = True
+                elif self.stop():
+                    break
+                else:
+                    n = block if total is None else min(block, total - done)
+                    recs = eng.run(n)
+                    done += n
+                    heights.append(float(eng.heights().mean()))
+                    outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
+                    tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
+                    self.checkpoint(transient=True)
+                    bar.update(n)
+        tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
+        if over:
+            p.transient_done = True
+            p.start_totals = eng.totals()
+        self.checkpoint(transient=True)
+
+    def summary(self, state: dict[str, Any]) -> dict[str, Any]:
+        p, now = self.progress, state["totals"]
+        R = self.eng.replicas
+        start = p.start_totals if p.start_totals is not None else now
+        d = {n: int((now[n] - start[n]).sum()) for n in TOTAL_FIELDS}
+        grains = max(d["grains"], 1)
+        record_seconds = p.record_seconds_before + (
+            0.0 if self.record_started is None else time.perf_counter() - self.record_started)
+        return {
+            "grains_recorded": int(p.recorded * R),
+            "grains_per_replica": int(p.recorded),
+            "target_per_replica": int(p.target),
+            "replicas": int(R),
+            "avalanches": d["avalanches"],
+            "mean_outflow": (d["outflow_bottom"] + d["outflow_side"]) / grains,
+            "mean_mass": d["topplings"] / grains,
+            "mean_height": float(state["heights"].mean()),
+            "transient_grains": int(p.transient.get("grains", 0)),
+            "transient_settled": bool(p.transient.get("settled", False)),
+            "wall_seconds": float(p.wall_before + time.perf_counter() - self.wall0),
+            "record_seconds": float(record_seconds),
+            "compile_seconds": float(self.eng.compile_seconds),
+            "grains_per_second": d["grains"] / max(record_seconds, 1e-9),
+            "topplings_per_second": d["topplings"] / max(record_seconds, 1e-9),
+        }

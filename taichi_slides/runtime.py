@@ -4,7 +4,8 @@
 point, from scripts and from one pytest fixture, never at import time.  The
 requested arch is passed explicitly; if Taichi starts on another arch (it
 falls back to the CPU when no GPU is found) we refuse instead of running
-silently on the wrong device.
+silently on the wrong device.  Taichi's offline cache of compiled kernels is
+put in a folder that can be written (see `offline_cache_folder`).
 """
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import contextlib
 import ctypes.util
 import io
 import os
+import sys
+import tempfile
 import time
 
 import taichi as ti
@@ -24,6 +27,53 @@ class RuntimeSetupError(RuntimeError):
 
 
 _state = {"arch": None, "threads": None, "generation": 0, "init_seconds": 0.0}
+_cache: dict[str, str | None] = {}
+
+
+def _writable_folder(path: str) -> str | None:
+    """None if `path` is (or can be made) a folder we can write into, else why not."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".probe-")
+        os.close(fd)
+        os.remove(probe)
+        return None
+    except OSError as exc:
+        return exc.strerror or exc.__class__.__name__
+
+
+def offline_cache_folder() -> str | None:
+    """A writable folder for Taichi's offline cache, or None to run without one.
+
+    Taichi's default folder is under HOME; where it cannot be written (a
+    read-only HOME) Taichi crashes at exit while saving the cache.  Then a
+    private folder in the temporary directory is used instead, and the run
+    says so once.
+    """
+    if "folder" in _cache:
+        return _cache["folder"]
+    default = os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") or \
+        ti.lang.impl.default_cfg().offline_cache_file_path
+    why = _writable_folder(default)
+    folder = default
+    if why is not None:
+        folder = os.path.join(tempfile.gettempdir(), f"taichi_slides-ticache-{os.getuid()}")
+        try:  # shared /tmp: only a folder of our own, not a link planted by someone else
+            os.makedirs(folder, mode=0o700, exist_ok=True)
+            info = os.lstat(folder)
+            ours = os.path.isdir(folder) and not os.path.islink(folder) and info.st_uid == os.getuid()
+        except OSError:
+            ours = False
+        if not ours or _writable_folder(folder) is not None:
+            try:
+                folder = tempfile.mkdtemp(prefix="taichi_slides-ticache-")
+            except OSError:
+                folder = None
+        print(f"note: Taichi's kernel cache {default} is not writable ({why}); "
+              + (f"using {folder} instead" if folder else "running without a kernel cache"),
+              file=sys.stderr)
+    _cache["folder"] = folder
+    return folder
 
 
 def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> None:
@@ -39,6 +89,11 @@ def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> 
               "default_ip": ti.i32, "default_fp": ti.f64, "random_seed": 0}
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
+    folder = offline_cache_folder()
+    if folder is None:
+        kwargs["offline_cache"] = False
+    else:
+        kwargs["offline_cache_file_path"] = folder
     if arch in ("gpu", "cuda") and ctypes.util.find_library("cuda") is None:
         raise RuntimeSetupError(f"arch {arch!r} needs an NVIDIA driver (libcuda), and none is installed here")
     start = time.perf_counter()

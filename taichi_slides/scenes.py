@@ -2,6 +2,8 @@
 
 A scene is a set of settings in the same keys as a config file.  Layering, as
 in pyro2: built-in defaults < scene < `--config FILE.toml` < command-line flags.
+The built-in defaults are the `default` scene's settings (`DEFAULTS`) over the
+defaults of `ModelConfig` and `RunConfig`; each value is set in one place.
 Each scene records only what it needs: the statistics scenes store no maps, the
 map scenes (Fig. 1) and the movie scene no record tables at all, the outflow
 scenes only the outflow.
@@ -24,9 +26,9 @@ class Scene:
 
 
 _SCENES = [
+    # open sides, random start, auto transient, 2 replicas: RunConfig's and ModelConfig's defaults
     Scene("default", "L=64, mu0=0.7, open sides, random start, auto transient: a first distribution",
-          dict(L=64, mu0=0.7, boundary="open", init="random", transient="auto",
-               grains=250_000, replicas=2, out="slides.h5")),
+          dict(L=64, mu0=0.7, grains=250_000, out="slides.h5")),
     Scene("dhar-ramaswamy", "mu0=1 check: the exact directed model (tau_t=3/2, tau_s=4/3), L=128 periodic",
           dict(L=128, mu0=1.0, boundary="periodic", init="random", transient=0, grains=500_000,
                replicas=2, out="dhar_ramaswamy.h5")),
@@ -53,6 +55,7 @@ _SCENES = [
                grains=1_000_000, replicas=1, record=OUTFLOW, out="fig8_current.h5")),
 ]
 SCENES = {s.name: s for s in _SCENES}
+DEFAULTS = SCENES["default"].settings  # under every scene: L, mu0, grains and out
 
 
 def get_scene(name: str) -> Scene:

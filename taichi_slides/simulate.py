@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import stat
 import sys
 try:
     import tomllib
@@ -15,15 +16,15 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 from typing import Any
 
-import numpy as np
 
-from .config import ConfigError, ModelConfig, RunConfig
-from .recorder import RunFileError, read_run
+from . import memory
+from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, ConfigError,
+                     ModelConfig, RunConfig)
+from .recorder import RunFileError, RunWriteError, check_output, read_run, reason
 from .replay import NothingToReplay, SearchInterrupted
-from .runner import Plan, execute
+from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
-from .scenes import SCENES, get_scene
-from .state import check_heights
+from .scenes import DEFAULTS, SCENES, get_scene
 
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
@@ -32,6 +33,7 @@ OTHER_KEYS = ("out",)
 # What --resume may change: how the run is carried out, never what it computes.
 RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch")
 EXIT_BAD_INPUT = 2
+EXIT_WRITE_FAILED = 1  # the run started and could not write its file (disk full, ...)
 
 
 class UsageError(Exception):
@@ -46,14 +48,15 @@ class _Parser(argparse.ArgumentParser):
 def add_model_flags(p: argparse.ArgumentParser):
     """The model flags (MODEL.md); simulate and render share them."""
     m = p.add_argument_group("model (MODEL.md)")
-    m.add_argument("--L", type=int, help="rows (default 64)")
+    m.add_argument("--L", type=int, help=f"rows (default {DEFAULTS['L']})")
     m.add_argument("--width", type=int, help="columns W (default L)")
-    m.add_argument("--mu0", type=float, help="toppling threshold, 0 <= mu0 <= 1")
-    m.add_argument("--hc", type=int, help="critical height of rule (i), >= 2 (default 2)")
-    m.add_argument("--sigma-c", dest="sigma_c", type=int, help="critical slope of rule (ii), >= 1 (default 8)")
-    m.add_argument("--boundary", choices=["open", "periodic"], help="transverse boundary (default open)")
-    m.add_argument("--memory", help="correlation time t_c: an integer >= 1 or inf (default inf)")
-    m.add_argument("--disorder", choices=["site", "global"], help="random numbers per site or per step")
+    m.add_argument("--mu0", type=float, help=f"toppling threshold, 0 <= mu0 <= 1 (default {DEFAULTS['mu0']})")
+    m.add_argument("--hc", type=int, help=f"critical height of rule (i), >= 2 (default {ModelConfig.hc})")
+    m.add_argument("--sigma-c", dest="sigma_c", type=int,
+                   help=f"critical slope of rule (ii), >= 1 (default {ModelConfig.sigma_c})")
+    m.add_argument("--boundary", choices=BOUNDARIES, help=f"transverse boundary (default {ModelConfig.boundary})")
+    m.add_argument("--memory", help=f"correlation time t_c: an integer >= 1 or inf (default {ModelConfig.memory})")
+    m.add_argument("--disorder", choices=DISORDERS, help="random numbers per site or per step")
     return m
 
 
@@ -66,7 +69,7 @@ def add_start_flags(p: argparse.ArgumentParser):
     r.add_argument("--init", help="empty, random, or PATH.h5 (the final state of an earlier run)")
     r.add_argument("--seed", type=int, help="seed of the counter-based random numbers")
     r.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
-    r.add_argument("--arch", choices=["cpu", "gpu"], help="Taichi backend (default cpu; gpu = CUDA)")
+    r.add_argument("--arch", choices=ARCH_CHOICES, help=f"Taichi backend (default {RunConfig.arch}; gpu = CUDA)")
     return r
 
 
@@ -78,14 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
     r = add_start_flags(p)
     r.add_argument("--grains", type=int, help="recorded grains per replica")
     r.add_argument("--replicas", type=int, help="independent lattices run side by side")
-    r.add_argument("--engine", choices=["fast", "dense"], help="candidate-list engine or the dense reference")
-    r.add_argument("--batch", type=int, help="grains per replica per kernel call, at most (default 8192)")
+    r.add_argument("--engine", choices=ENGINE_CHOICES, help="candidate-list engine or the dense reference")
+    r.add_argument("--batch", type=int, help=f"grains per replica per kernel call, at most (default {DEFAULT_BATCH})")
     r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
     r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
     r.add_argument("--movie", action="store_true",
                    help="replay the largest of --grains grains step by step and store its frames")
-    r.add_argument("--out", help="output HDF5 file (default slides.h5)")
-    r.add_argument("--resume", action="store_true", help="continue the run in --out for --grains more grains")
+    r.add_argument("--out", help=f"output HDF5 file (default {DEFAULTS['out']})")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the run in --out: for --grains more grains, or to its target")
     r.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--list-scenes", action="store_true", help="list the scenes and exit")
@@ -103,37 +107,48 @@ def resolve_start(args: dict[str, Any], replicas: int = 1, defaults: dict[str, A
     scene = get_scene(args.pop("scene", "default"))
     explicit = _read_toml(args.pop("config")) if "config" in args else {}
     explicit.update(args)
-    settings = {**scene.settings, **(defaults or {}), **explicit, "replicas": replicas}
+    settings = {**DEFAULTS, **scene.settings, **(defaults or {}), **explicit, "replicas": replicas}
     for key in ("record", "maps", "movie", "out"):
         settings.pop(key, None)
     model, run = _model_from(settings), _run_from(settings)
     if run.init_is_file:
-        _check_init_file(run.init, model, run.replicas)
+        initial_state(run, model)  # refused here, in one line, if it does not fit
     return scene.name, model, run
 
 
 def _read_toml(path: str) -> dict[str, Any]:
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or device would block or never end
+            raise UsageError(f"--config: {path} is not a regular file")
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            text = fh.read().decode("utf-8")
+        data = tomllib.loads(text)
     except FileNotFoundError:
         raise UsageError(f"--config: file {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, OSError) as exc:
+    except UnicodeDecodeError:
+        raise UsageError(f"--config: {path} is not a text file (not UTF-8)") from None
+    except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"--config: {path} is not valid TOML ({exc})") from None
-    data = {k.replace("-", "_"): v for k, v in data.items()}
+    except OSError as exc:
+        raise UsageError(f"--config: cannot read {path} ({reason(exc)})") from None
+    settings: dict[str, Any] = {}
+    spelled: dict[str, str] = {}
+    for key, value in data.items():
+        name = key.replace("-", "_")  # sigma-c is sigma_c, as on the command line
+        if name in settings:
+            raise UsageError(f"--config: {path} sets {name} twice ({spelled[name]!r} and {key!r})")
+        settings[name], spelled[name] = value, key
     known = set(MODEL_KEYS + RUN_KEYS + OTHER_KEYS)
-    unknown = sorted(set(data) - known)
+    unknown = sorted(set(settings) - known)
     if unknown:
         raise UsageError(f"--config: unknown key {unknown[0]!r} in {path}; known keys: {', '.join(sorted(known))}")
-    return data
+    return settings
 
 
 def _model_from(settings: dict[str, Any]) -> ModelConfig:
     kw = {k: settings[k] for k in MODEL_KEYS if k in settings}
     if "width" in kw:
         kw["W"] = kw.pop("width")
-    kw.setdefault("L", 64)
-    kw.setdefault("mu0", 0.7)
     return ModelConfig(**kw)
 
 
@@ -159,25 +174,29 @@ def plan_from_args(argv: list[str] | None = None):
     explicit.update(args)  # flags override the config file
     if resume:
         return _resume_plan(explicit, quiet, stop_after)
-    settings = {**scene.settings, **explicit}
+    settings = {**DEFAULTS, **scene.settings, **explicit}
     model, run = _model_from(settings), _run_from(settings)
-    out = settings.get("out", "slides.h5")
+    out = settings["out"]
     if not isinstance(out, str) or not out:
         raise UsageError(f"out must be a file path, got {out!r}")
-    _check_output(out, force)
-    if run.init_is_file:
-        _check_init_file(run.init, model, run.replicas)
-    return Plan(model=model, run=run, out=out, scene=scene.name, quiet=quiet,
-                stop_after_batches=stop_after)
+    out = check_output(out, force=force)
+    init_state = initial_state(run, model) if run.init_is_file else None
+    memory.check(model, run)
+    return Plan(model=model, run=run, out=out, scene=scene.name, force=force, quiet=quiet,
+                init_state=init_state, stop_after_batches=stop_after)
 
 
 def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
-    out = explicit.get("out", "slides.h5")
-    if not isinstance(out, str) or not os.path.exists(out):
-        stale = [n for n in os.listdir(os.path.dirname(os.path.abspath(str(out))) or ".")
-                 if n.startswith(os.path.basename(str(out)) + ".partial-")] if isinstance(out, str) else []
+    out = explicit.get("out", DEFAULTS["out"])
+    if not isinstance(out, str) or not out:
+        raise UsageError(f"out must be a file path, got {out!r}")
+    if not os.path.lexists(out):
+        folder = os.path.dirname(os.path.abspath(out))
+        stale = sorted(n for n in (os.listdir(folder) if os.path.isdir(folder) else [])
+                       if n.startswith(os.path.basename(out) + ".partial-"))
         hint = f" ({stale[0]} is left from a killed run: rename it to {out} to resume it)" if stale else ""
         raise UsageError(f"--resume: run file {out} does not exist{hint}")
+    out = check_output(out, resume=True)
     old = read_run(out, records=False)
     if old.run.get("movie"):
         raise UsageError(f"--resume: {out} is a movie run; movies are made in one go")
@@ -192,37 +211,18 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
         if not same:
             raise UsageError(f"--resume: {out} was made with {key}={file_settings.get(key)!r}, "
                              f"not {value!r}; only {', '.join(RESUME_FREE_KEYS)} may change")
-    run = _run_from({**file_settings, **{k: explicit[k] for k in RESUME_FREE_KEYS if k in explicit}})
-    if "grains" not in explicit:
-        raise UsageError("--resume needs --grains: how many more grains per replica to record")
+    st = old.state
+    more = explicit.get("grains")
+    if more is None and st["transient_done"] and st["recorded"] >= st["target"]:
+        raise UsageError(f"--resume: {out} already holds its {st['target']:,} grains per replica; "
+                         "give --grains N to record N more")
+    # this leg's grains: what it adds, given or what is left of the target
+    leg_grains = more if more is not None else st["target"] - (st["recorded"] if st["transient_done"] else 0)
+    run = _run_from({**file_settings, **{k: explicit[k] for k in RESUME_FREE_KEYS if k in explicit},
+                     "grains": leg_grains})
+    memory.check(old.model, run)
     return Plan(model=old.model, run=run, out=out, scene=old.scene, resume=True, quiet=quiet,
-                stop_after_batches=stop_after)
-
-
-def _check_output(out: str, force: bool) -> None:
-    if os.path.isdir(out):
-        raise UsageError(f"--out: {out} is a directory; name a file")
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        raise UsageError(f"--out: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"--out: directory {parent} is not writable")
-    if os.path.exists(out) and not force:
-        raise UsageError(f"--out: {out} exists; use --force to overwrite it or --resume to continue it")
-
-
-def _check_init_file(path: str, model: ModelConfig, replicas: int) -> None:
-    state = read_run(path, records=False).state
-    h = state["heights"]
-    if h.shape[1:] != (model.L, model.W):
-        raise UsageError(f"--init: {path} holds a {h.shape[1]}x{h.shape[2]} lattice, "
-                         f"not {model.L}x{model.W}")
-    if h.shape[0] not in (1, replicas):
-        raise UsageError(f"--init: {path} holds {h.shape[0]} replicas; use --replicas {h.shape[0]} or 1")
-    try:
-        check_heights(np.repeat(h, replicas // h.shape[0], axis=0), model, replicas)
-    except ConfigError as exc:
-        raise UsageError(f"--init: {path}: {exc}") from None
+                more=None if more is None else run.grains, stop_after_batches=stop_after)
 
 
 def _print_summary(s: dict[str, Any]) -> None:
@@ -253,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ConfigError, RunFileError, RuntimeSetupError, NothingToReplay) as exc:
         print(f"simulate: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RunWriteError as exc:
+        print(f"simulate: error: {exc}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     except SearchInterrupted as exc:  # movies are made in one go: nothing was written
         print(f"simulate: interrupted: the movie search {exc}; no file written", file=sys.stderr)
         return 130

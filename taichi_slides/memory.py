@@ -1,0 +1,137 @@
+"""What a run needs in memory, and what the machine has: checked before anything is allocated.
+
+A run that cannot fit is refused in one line naming the estimate, instead of
+growing for minutes and ending in a MemoryError (or the kernel's OOM killer).
+The estimate is an upper bound built from what the run allocates; the
+per-site constants below were measured (peak resident size, README
+"Memory"), and the engine part is checked against the engines' real fields
+by the tests.  Only the standard library is used: the check runs before
+Taichi starts.
+"""
+from __future__ import annotations
+
+import os
+
+from .config import ConfigError, ModelConfig, RunConfig
+
+MiB, GiB = 1 << 20, 1 << 30
+BASE_BYTES = 300 * MiB       # Python, NumPy, h5py, Taichi and LLVM with compiled kernels
+LATTICE_SITE_BYTES = 160     # per site: neighbour tables (built with int64 temporaries) and their fields
+HOST_SITE_BYTES = 40         # per site and replica: the start state (hash draws, slope check in int64)
+MAPS_SITE_BYTES = 12         # ... and with --maps, the map read back each batch
+# Taichi fields per site and replica: heights, counts, stamps (all engines);
+# active lists, topplers and net changes (fast) or moves and changes (dense);
+# the largest-avalanche map when maps are kept.
+ENGINE_SITE_BYTES = {"fast": 44, "dense": 28}
+CAPTURE_SITE_BYTES = 4
+RAW_RECORD_BYTES = 8 * 8     # one record in the kernels' buffer: 8 int64 per grain and replica
+HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # on the host: the buffer's copy, the named arrays, their join
+# The record buffer holds `batch` grains of every replica.  With many replicas
+# it is capped to this size (down to MIN_ENGINE_BATCH grains): a smaller batch
+# never changes a record, and the runner's calls stay short anyway.
+RECORD_BUFFER_BYTES = 256 * MiB
+MIN_ENGINE_BATCH = 64
+
+
+def engine_batch(run: RunConfig) -> int:
+    """The batch the engine is built with: `run.batch`, capped for many replicas."""
+    cap = max(MIN_ENGINE_BATCH, RECORD_BUFFER_BYTES // (run.replicas * RAW_RECORD_BYTES))
+    return int(min(run.batch, cap))
+
+
+def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
+    """Bytes of the engine's Taichi fields (an upper bound; the tests check it)."""
+    per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0)
+    return (run.replicas * model.sites * per_site + model.sites * 20
+            + run.replicas * engine_batch(run) * RAW_RECORD_BYTES + run.replicas * 256)
+
+
+def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:
+    """Peak memory of the whole run, about (an upper estimate)."""
+    R, n, batch = run.replicas, model.sites, engine_batch(run)
+    host_site = HOST_SITE_BYTES + (MAPS_SITE_BYTES if run.maps else 0)
+    return (BASE_BYTES + engine_bytes(model, run) + n * LATTICE_SITE_BYTES + R * n * host_site
+            + R * batch * HOST_RECORD_BYTES)
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path) as fh:
+            text = fh.read().strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None
+
+
+def _meminfo_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _cgroup_available() -> int | None:
+    """Room left under this process's cgroup memory limits (containers, CI), if any.
+
+    Page cache counts as usage there but is reclaimed under pressure, so the
+    inactive file pages are added back.
+    """
+    try:
+        with open("/proc/self/cgroup") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return None
+    room = []
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        if controllers == "":  # cgroup v2: the limits of every ancestor apply
+            parts = [p for p in path.split("/") if p]
+            for k in range(len(parts), -1, -1):
+                base = os.path.join("/sys/fs/cgroup", *parts[:k])
+                limit, used = _read_int(f"{base}/memory.max"), _read_int(f"{base}/memory.current")
+                if limit is not None and used is not None:
+                    room.append(limit - used + _stat_inactive_file(f"{base}/memory.stat"))
+        elif "memory" in controllers.split(","):  # cgroup v1
+            base = "/sys/fs/cgroup/memory" + path
+            for b in (base, "/sys/fs/cgroup/memory"):
+                limit = _read_int(f"{b}/memory.limit_in_bytes")
+                used = _read_int(f"{b}/memory.usage_in_bytes")
+                if limit is not None and used is not None and limit < 1 << 60:
+                    room.append(limit - used + _stat_inactive_file(f"{b}/memory.stat",
+                                                                   "total_inactive_file"))
+    return min(room) if room else None
+
+
+def _stat_inactive_file(path: str, key: str = "inactive_file") -> int:
+    try:
+        with open(path) as fh:
+            for line in fh:
+                name, _, value = line.partition(" ")
+                if name == key:
+                    return int(value)
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def available_bytes() -> int | None:
+    """Memory this process can still use without swapping: the smaller of the
+    kernel's MemAvailable and the room under its cgroup limits.  None where
+    neither is known (then nothing is refused).  Swap is not counted: a run
+    that swaps does not finish."""
+    known = [v for v in (_meminfo_available(), _cgroup_available()) if v is not None]
+    return max(0, min(known)) if known else None
+
+
+def check(model: ModelConfig, run: RunConfig) -> None:
+    """Refuse, in one line naming the estimate, a run that will not fit in memory."""
+    need, have = estimate_bytes(model, run), available_bytes()
+    if have is not None and need > have:
+        raise ConfigError(
+            f"memory: this run needs about {need / GiB:.1f} GiB ({run.replicas} replicas of "
+            f"{model.L}x{model.W} sites, {run.engine} engine, batch {engine_batch(run)}), but only "
+            f"{have / GiB:.1f} GiB is available; use fewer --replicas or a smaller lattice")
