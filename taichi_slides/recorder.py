@@ -50,6 +50,7 @@ import platform
 import re
 import shutil
 import stat
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -336,13 +337,19 @@ def _writing(method):
     """Turns any failure of a write (disk full, size limit, I/O error) into one RunWriteError."""
     @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
+        _watch_h5py_deallocs()
         try:
-            return method(self, *args, **kwargs)
+            result = method(self, *args, **kwargs)
+            if not _DEALLOC_FAILURES:
+                return result
+            message = _DEALLOC_FAILURES[0]
         except (RunWriteError, RunFileError, MemoryError):
             raise
         except Exception as exc:  # noqa: BLE001 (h5py raises OSError, RuntimeError, ...)
-            raise RunWriteError(f"writing {self.temp_path} failed ({reason(exc)}); "
-                                f"{self.final_path} is unchanged") from None
+            message = reason(exc)
+        self._detach()  # before the traceback's HDF5 objects are freed (each flushes)
+        # raised outside the handler: no traceback keeps HDF5 objects of the failed file alive
+        raise RunWriteError(f"writing {self.temp_path} failed ({message}); {self.final_path} is unchanged")
     return wrapper
 
 
@@ -535,33 +542,80 @@ class RunWriter:
         self.h5.close()
         os.replace(self.temp_path, self.final_path)
 
-    def abandon(self) -> None:
-        """Drop the private copy; the file at the final path is untouched.
+    def _detach(self) -> None:
+        """Point the failed file's descriptor at a scratch file in memory.
 
-        After a failed write HDF5 cannot close the file (it still has metadata
-        to flush), and a file left open crashes the interpreter at exit; so
-        its descriptor is pointed at /dev/null first, where every write succeeds.
+        After a failed write HDF5 still has data to flush: each later flush
+        fails again (on closing, on freeing an object), and a file it cannot
+        close crashes the interpreter at exit.  The copy is dropped anyway, so
+        its last writes go to memory, where they succeed unless a file size
+        limit (`ulimit -f`) refuses them too; then `unclosed_files` says so.
         """
+        try:
+            if self.h5 is not None and self.h5.id.valid:
+                scratch = os.memfd_create("taichi_slides-abandoned") if hasattr(os, "memfd_create") \
+                    else os.open(os.devnull, os.O_RDWR)
+                os.dup2(scratch, self.h5.id.get_vfd_handle())
+                os.close(scratch)
+        except Exception:  # noqa: BLE001 (no descriptor to redirect: close as it is)
+            pass
+
+    def abandon(self) -> None:
+        """Drop the private copy; the file at the final path is untouched."""
+        self._detach()
         h5, self.h5 = self.h5, None
         try:
             if h5 is not None and h5.id.valid:
                 try:
-                    fd = h5.id.get_vfd_handle()
-                except Exception:  # noqa: BLE001
-                    fd = None
-                try:
                     h5.close()
                 except Exception:  # noqa: BLE001
-                    if fd is not None:
-                        null = os.open(os.devnull, os.O_RDWR)
-                        os.dup2(null, fd)
-                        os.close(null)
-                    try:
-                        h5.close()
-                    except Exception:  # noqa: BLE001
-                        pass
+                    _UNCLOSED.append(self.temp_path)
         finally:
             try:
                 os.remove(self.temp_path)
             except OSError:
                 pass
+
+
+_UNCLOSED: list[str] = []
+
+
+def unclosed_files() -> list[str]:
+    """Files HDF5 could not close after a failed write (their data is dropped).
+
+    HDF5 would try again when the interpreter exits, and crash; a program
+    that sees any should end with `os._exit` once it has said what failed.
+    """
+    return list(_UNCLOSED)
+
+
+_DEALLOC_FAILURES: list[str] = []
+
+
+def _watch_h5py_deallocs() -> None:
+    """Catch the writes that fail while h5py frees an object (a dataset's cached chunks
+    are flushed then).  h5py can only print those, with a traceback through both hooks;
+    here they are noted instead, and the writer's next call reports the first one in
+    one line (`_writing`)."""
+    if getattr(sys.unraisablehook, "taichi_slides", False):
+        return
+
+    def noted(exc_type, exc, tb) -> bool:
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        if exc_type is RuntimeError and tb is not None and "h5py" in tb.tb_frame.f_code.co_filename:
+            _DEALLOC_FAILURES.append(reason(exc) if exc is not None else "HDF5 write failed")
+            return True
+        return False
+
+    old_unraisable, old_except = sys.unraisablehook, sys.excepthook
+
+    def unraisable(info):
+        if not noted(info.exc_type, info.exc_value, info.exc_traceback):
+            old_unraisable(info)
+
+    def excepthook(exc_type, exc, tb):
+        if not noted(exc_type, exc, tb):
+            old_except(exc_type, exc, tb)
+    unraisable.taichi_slides = True
+    sys.unraisablehook, sys.excepthook = unraisable, excepthook

@@ -20,7 +20,7 @@ from typing import Any
 from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, ConfigError,
                      ModelConfig, RunConfig)
-from .recorder import RunFileError, RunWriteError, check_output, read_run, reason
+from .recorder import RunFileError, RunWriteError, check_output, read_run, reason, unclosed_files
 from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
@@ -269,4 +269,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if unclosed_files():  # HDF5 would crash at exit retrying a write that failed
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
