@@ -177,6 +177,22 @@ class OutputClaim:
         self.fd = None
 
 
+def claimed_by(path: str) -> str | None:
+    """The pid of a live run that holds the claim on `path`, or None."""
+    try:
+        fd = os.open(path + CLAIM_SUFFIX, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return None
+    except OSError:
+        words = os.read(fd, 200).decode(errors="replace").split()
+        return words[0] if words else "?"
+    finally:
+        os.close(fd)
+
+
 def _new_temp(path: str) -> str:
     """A fresh sibling `NAME.partial-PID`, created exclusively: the file of a killed run
     that had the same pid is never overwritten."""

@@ -152,7 +152,9 @@ def execute(plan: Plan) -> dict[str, Any]:
     The output name is claimed first and checked again under the claim, so a
     second run on it is refused and the file read for a resume is the one continued.
     """
-    with OutputClaim(plan.out):
+    stop = _Stop(plan.stop_after_batches)
+    # signals are taken from here on: a SIGTERM while the run sets up still ends it cleanly
+    with _interruptible(stop), OutputClaim(plan.out):
         check_output(plan.out, force=plan.force, resume=plan.resume)
         if plan.resume:
             old = read_run(plan.out, records=False)
@@ -173,7 +175,7 @@ def execute(plan: Plan) -> dict[str, Any]:
                 start_engine(eng, plan.run, plan.init_state)
                 writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
                                           plan.run.recorded_fields, plan.run.maps)
-            return _Run(plan, eng, writer, progress).go()
+            return _Run(plan, eng, writer, progress, stop).go()
         finally:
             eng.close()
 
@@ -218,10 +220,9 @@ def drive_transient(plan: Plan, eng) -> bool:
 class _Run:
     """One invocation: the engine, the writer and the progress, and the steps between them."""
 
-    def __init__(self, plan: Plan, eng, writer: RunWriter, progress: Progress):
-        self.plan, self.eng, self.writer, self.progress = plan, eng, writer, progress
+    def __init__(self, plan: Plan, eng, writer: RunWriter, progress: Progress, stop: _Stop):
+        self.plan, self.eng, self.writer, self.progress, self.stop = plan, eng, writer, progress, stop
         self.batch = memory.engine_batch(plan.run)
-        self.stop = _Stop(plan.stop_after_batches)
         self.wall0 = time.perf_counter()
         self.record_started: float | None = None
 
@@ -229,23 +230,22 @@ class _Run:
         p = self.progress
         try:
             self.checkpoint(transient=True)  # a consistent file from the start, should it be cut off
-            with _interruptible(self.stop):
-                if not p.transient_done:
-                    self.transient()
-                if p.transient_done:
-                    if p.start_totals is None:  # a format 1 file cut off right after its transient
-                        p.start_totals = self.eng.totals()
-                    if self.plan.run.maps:
-                        self.eng.reset_largest()  # maps are of recorded grains, not of the transient
-                    self.record_started = time.perf_counter()
-                    if self.plan.run.movie:
-                        if not self.stop():
-                            self.movie()
-                    else:
-                        self.record()
-                finished = p.transient_done and p.recorded >= p.target
-                summary = self.checkpoint()
-                self.writer.commit("complete" if finished else "interrupted")
+            if not p.transient_done:
+                self.transient()
+            if p.transient_done:
+                if p.start_totals is None:  # a format 1 file cut off right after its transient
+                    p.start_totals = self.eng.totals()
+                if self.plan.run.maps:
+                    self.eng.reset_largest()  # maps are of recorded grains, not of the transient
+                self.record_started = time.perf_counter()
+                if self.plan.run.movie:
+                    if not self.stop():
+                        self.movie()
+                else:
+                    self.record()
+            finished = p.transient_done and p.recorded >= p.target
+            summary = self.checkpoint()
+            self.writer.commit("complete" if finished else "interrupted")
         except BaseException:
             self.writer.abandon()
             raise

@@ -20,7 +20,8 @@ from typing import Any
 from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, ConfigError,
                      ModelConfig, RunConfig)
-from .recorder import RunFileError, RunWriteError, check_output, read_run, reason, unclosed_files
+from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
+                       unclosed_files)
 from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
@@ -190,6 +191,10 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
     out = explicit.get("out", DEFAULTS["out"])
     if not isinstance(out, str) or not out:
         raise UsageError(f"out must be a file path, got {out!r}")
+    holder = claimed_by(out)
+    if holder is not None:
+        raise UsageError(f"--resume: {out} is being written by another run (pid {holder}); "
+                         "wait for it to end")
     if not os.path.lexists(out):
         folder = os.path.dirname(os.path.abspath(out))
         stale = sorted(n for n in (os.listdir(folder) if os.path.isdir(folder) else [])

@@ -1,0 +1,311 @@
+"""Nothing lost, nothing clobbered: hostile input and faults on the run files (issue 11).
+
+Each test checks the exit status, that the message is one line, and that no
+earlier file changed (byte digest).  Runs are tiny; the few that need their
+own process (a file size limit, an unwritable HOME, a concurrent run) say why.
+"""
+import hashlib
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from taichi_slides import memory, recorder, runtime, simulate
+from taichi_slides.config import ModelConfig, RunConfig
+from taichi_slides.recorder import read_run
+from taichi_slides.schema import TOTAL_FIELDS
+
+from .conftest import THREADS
+
+TINY = ["--L", "8", "--width", "6", "--mu0", "0.6", "--transient", "50", "--quiet", "--batch", "64"]
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(autouse=True)
+def restore_runtime():
+    yield
+    runtime.init("cpu", threads=THREADS)  # main() re-inits Taichi; give later tests theirs back
+
+
+def run_cli(*args):
+    return simulate.main([str(a) for a in args])
+
+
+def digest(path):
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def digests(folder):
+    return {p: digest(os.path.join(folder, p)) for p in sorted(os.listdir(folder))
+            if os.path.isfile(os.path.join(folder, p)) and not os.path.islink(os.path.join(folder, p))}
+
+
+def refused(capsys, code, args, word, status=2):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == status, (args, err)
+    assert len(err) == 1 and word in err[0] and "Traceback" not in err[0], (args, err)
+
+
+def subprocess_env(**extra):
+    return {**os.environ, "PYTHONPATH": REPO, **extra}
+
+
+@pytest.fixture
+def good(tmp_path):
+    """A finished tiny run, 2 x 300 grains."""
+    path = tmp_path / "good.h5"
+    assert run_cli(*TINY, "--grains", 300, "--out", path) == 0
+    return path
+
+
+# --- outputs ------------------------------------------------------------------
+
+def test_only_a_regular_file_is_ever_replaced(tmp_path, capsys):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    (tmp_path / "to_fifo").symlink_to(fifo)
+    (tmp_path / "dangling").symlink_to(tmp_path / "nothing_here")
+    (tmp_path / "folder").mkdir()
+    targets = {"fifo": "not a regular file", "to_fifo": "not a regular file",
+               "dangling": "symlink to nothing", "folder": "directory"}
+    try:  # a device node of our own (a twin of /dev/null), where we may create one
+        os.mknod(tmp_path / "device", stat.S_IFCHR | 0o600, os.makedev(1, 3))
+        targets["device"] = "not a regular file"
+    except (PermissionError, OSError):
+        pass
+    before = {name: os.lstat(tmp_path / name) for name in targets}
+    for name, word in targets.items():
+        for force in ([], ["--force"]):
+            code = run_cli(*TINY, "--grains", 10, "--out", tmp_path / name, *force)
+            refused(capsys, code, (name, force), word)
+    for name, st in before.items():
+        now = os.lstat(tmp_path / name)
+        assert (now.st_mode, now.st_ino) == (st.st_mode, st.st_ino), name
+    assert not [n for n in os.listdir(tmp_path) if ".partial-" in n or n.endswith(".lock")]
+
+
+def test_force_through_a_symlink_replaces_its_target_and_keeps_the_link(tmp_path, good):
+    link = tmp_path / "link.h5"
+    link.symlink_to(good)
+    assert run_cli(*TINY, "--grains", 40, "--out", link, "--force") == 0
+    assert link.is_symlink() and read_run(str(good)).records["size"].shape == (2, 40)
+
+
+def test_a_second_run_on_the_same_out_is_refused_while_the_first_runs(tmp_path, capsys):
+    out = tmp_path / "busy.h5"
+    first = subprocess.Popen(  # its own process: the claim is per process
+        [sys.executable, "-m", "taichi_slides.simulate", *TINY, "--grains", "100000000", "--out", str(out)],
+        env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not any(".partial-" in n for n in os.listdir(tmp_path)):
+            time.sleep(0.1)
+        lock = tmp_path / "busy.h5.lock"
+        assert lock.exists() and lock.read_text().split()[0] == str(first.pid)
+        for force in ([], ["--force"]):
+            code = run_cli(*TINY, "--grains", 10, "--out", out, *force)
+            refused(capsys, code, force, f"being written by another run (pid {first.pid}")
+        code = run_cli("--resume", "--out", out, "--grains", 10, "--quiet")
+        refused(capsys, code, "resume", f"being written by another run (pid {first.pid}")
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.communicate(timeout=120)
+    assert first.returncode == 128 + signal.SIGTERM
+    assert read_run(str(out)).status == "interrupted" and not lock.exists()
+    before = digest(out)
+    refused(capsys, run_cli(*TINY, "--grains", 10, "--out", out), "after", "exists")
+    assert digest(out) == before
+
+
+def test_the_stale_claim_of_a_killed_run_is_taken_over(tmp_path):
+    out = tmp_path / "s.h5"
+    (tmp_path / "s.h5.lock").write_text("999999999 elsewhere\n")  # no process holds its lock
+    assert run_cli(*TINY, "--grains", 20, "--out", out) == 0
+    assert read_run(str(out)).status == "complete" and os.listdir(tmp_path) == ["s.h5"]
+
+
+# --- checksums and damage -------------------------------------------------------
+
+def _chunk_span(path, name):
+    with h5py.File(path, "r") as f:
+        info = f[name].id.get_chunk_info(0)
+        return info.byte_offset, info.size
+
+
+def test_flipped_bytes_in_the_state_are_refused_on_resume_and_init(tmp_path, capsys, good):
+    offset, size = _chunk_span(good, "state/height")
+    raw = bytearray(good.read_bytes())
+    for k in range(offset, offset + min(size, 16)):
+        raw[k] ^= 0x5A
+    good.write_bytes(bytes(raw))
+    before = digests(tmp_path)
+    refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "resume", "damaged")
+    refused(capsys, run_cli(*TINY, "--init", good, "--grains", 10, "--out", tmp_path / "n.h5"), "init",
+            "damaged")
+    assert digests(tmp_path) == before
+
+
+def test_a_consistently_rewritten_state_fails_its_sha256(tmp_path, capsys, good):
+    with h5py.File(good, "r+") as f:  # HDF5's own checksums are recomputed: only the state's catches it
+        h = f["state/height"][()]
+        h[0, 0, 0] += 1
+        f["state/height"][...] = h
+    before = digests(tmp_path)
+    refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "resume", "SHA-256")
+    refused(capsys, run_cli(*TINY, "--init", good, "--grains", 10, "--out", tmp_path / "n.h5"), "init",
+            "SHA-256")
+    assert digests(tmp_path) == before
+
+
+def test_damaged_metadata_and_renamed_records_are_refused(tmp_path, capsys, good):
+    renamed = tmp_path / "renamed.h5"
+    renamed.write_bytes(good.read_bytes())
+    with h5py.File(renamed, "r+") as f:
+        f.move("records/size", "records/sizes")
+    meta = tmp_path / "meta.h5"
+    raw = bytearray(good.read_bytes())
+    k = raw.find(b'"model"')  # inside the config attribute: a checksummed object header
+    raw[k + 2] ^= 0x01
+    meta.write_bytes(bytes(raw))
+    before = digests(tmp_path)
+    for path, word in ((renamed, "records"), (meta, "damaged")):
+        refused(capsys, run_cli("--resume", "--out", path, "--grains", 10, "--quiet"), path, word)
+        refused(capsys, run_cli(*TINY, "--init", path, "--grains", 10, "--out", tmp_path / "n.h5"),
+                path, word)
+        with pytest.raises(recorder.RunFileError):
+            read_run(str(path))
+    assert digests(tmp_path) == before
+
+
+# --- write failures -------------------------------------------------------------
+
+def test_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path, good):
+    before = digest(good)
+    # a file size limit makes every write past it fail (EFBIG), as a full disk does
+    cmd = (f"ulimit -f 64; exec {sys.executable} -m taichi_slides.simulate {' '.join(TINY)} "
+           f"--grains 200000 --out {good} --force")
+    proc = subprocess.run(["bash", "-c", cmd], env=subprocess_env(), capture_output=True, text=True,
+                          timeout=300)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == simulate.EXIT_WRITE_FAILED, proc.stderr
+    assert len(err) == 1 and "File too large" in err[0] and "unchanged" in err[0], err
+    assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
+
+
+def test_a_resume_that_cannot_copy_its_file_keeps_it(tmp_path, capsys, good, monkeypatch):
+    before = digest(good)
+
+    def no_space(*a, **k):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(recorder.shutil, "copyfileobj", no_space)
+    refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "copy",
+            "No space left on device", status=simulate.EXIT_WRITE_FAILED)
+    assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
+
+
+def test_an_unwritable_home_moves_the_kernel_cache_and_says_so_once(tmp_path):
+    home = tmp_path / "home"
+    home.write_text("a file, so nothing can be made under it (root ignores permission bits)")
+    out = tmp_path / "h.h5"
+    env = subprocess_env(HOME=str(home))
+    env.pop("TI_OFFLINE_CACHE_FILE_PATH", None)
+    proc = subprocess.run([sys.executable, "-m", "taichi_slides.simulate", *TINY, "--grains", "20",
+                           "--out", str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr  # it used to crash (SIGSEGV) at exit
+    notes = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(notes) == 1 and "kernel cache" in notes[0] and "not writable" in notes[0], notes
+    assert read_run(str(out)).status == "complete"
+
+
+# --- input ----------------------------------------------------------------------
+
+TOML_CASES = {
+    "bool_mu0": ("mu0 = true\n", "mu0"),
+    "both_spellings": ("sigma_c = 4\nsigma-c = 5\n", "twice"),
+    "float_grains": ("grains = 1e3\n", "grains must be an integer"),
+    "integral_float": ("L = 8.0\n", "L must be an integer"),
+    "string_L": ('L = "8"\n', "L must be an integer"),
+    "binary": (None, "not a text file"),
+}
+
+
+@pytest.mark.parametrize("name", list(TOML_CASES))
+def test_config_files_follow_the_flags_rules(tmp_path, capsys, name):
+    text, word = TOML_CASES[name]
+    (tmp_path / "earlier.h5").write_bytes(b"an earlier file that must not change")
+    cfg = tmp_path / "c.toml"
+    if text is None:
+        cfg.write_bytes(bytes(range(256)))
+    else:
+        cfg.write_text(text)
+    before = digests(tmp_path)
+    refused(capsys, run_cli("--config", cfg, "--out", tmp_path / "new.h5", "--quiet"), name, word)
+    assert digests(tmp_path) == before
+
+
+def test_integers_are_integers_on_the_command_line_too(tmp_path, capsys):
+    refused(capsys, run_cli(*TINY, "--grains", "1e3", "--out", tmp_path / "n.h5"), "flag", "invalid int")
+    with pytest.raises(ValueError, match="grains must be an integer"):
+        RunConfig(grains=1000.0)
+    with pytest.raises(ValueError, match="mu0 must be a number"):
+        ModelConfig(L=8, mu0=True)
+    assert not os.listdir(tmp_path)
+
+
+def test_a_run_that_cannot_fit_in_memory_is_refused_naming_the_estimate(tmp_path, capsys, monkeypatch):
+    refused(capsys, run_cli("--L", 8192, "--replicas", 65536, "--out", tmp_path / "n.h5", "--quiet"),
+            "huge", "memory: this run needs about")
+    model, run = ModelConfig(L=64, mu0=0.7), RunConfig(replicas=65536)
+    need = memory.estimate_bytes(model, run)
+    assert 16 * memory.GiB < need < 32 * memory.GiB  # 65536 x 64 x 64 sites: tens of GiB
+    assert memory.engine_batch(run) == memory.MIN_ENGINE_BATCH  # the record buffer stays small
+    monkeypatch.setattr(memory, "available_bytes", lambda: need - 1)
+    with pytest.raises(ValueError, match=f"{need / memory.GiB:.1f} GiB"):
+        memory.check(model, run)
+    monkeypatch.setattr(memory, "available_bytes", lambda: need)
+    memory.check(model, run)  # fits exactly
+    assert not os.listdir(tmp_path)
+
+
+# --- large replica counts, progress, resume ------------------------------------------
+
+def test_ten_thousand_replicas_complete_and_resume(tmp_path):
+    out = tmp_path / "many.h5"
+    args = ["--L", 4, "--mu0", 0.6, "--transient", 20, "--replicas", 10_000, "--quiet"]
+    assert run_cli(*args, "--grains", 15, "--out", out) == 0
+    assert run_cli("--resume", "--out", out, "--grains", 5, "--quiet") == 0
+    d = read_run(str(out))
+    assert d.records["size"].shape == (10_000, 20) and d.status == "complete"
+    st = d.state
+    for name in TOTAL_FIELDS:  # per-replica data are datasets, not attributes
+        assert st["start_totals"][name].shape == (10_000,)
+    assert (st["start_totals"]["grains"] == 20).all() and (st["totals"]["grains"] == 40).all()
+    assert all(np.ndim(v) == 0 for v in d.summary.values())
+    assert d.summary["grains_recorded"] == 200_000
+    assert d.summary["avalanches"] == int((d.records["size"] > 0).sum())
+
+
+def test_resume_without_grains_finishes_the_original_target(tmp_path, capsys):
+    one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
+    assert run_cli(*TINY, "--grains", 600, "--out", one) == 0
+    assert run_cli(*TINY, "--grains", 600, "--out", cut, "--stop-after-batches", 2) == 130
+    assert 0 < read_run(str(cut)).state["recorded"] < 600
+    capsys.readouterr()
+    assert run_cli("--resume", "--out", cut) == 0  # with a progress bar
+    err = capsys.readouterr().err  # it counts what --grains counts: grains per replica, not 2 x 600
+    assert "recording, per replica" in err and "600/600" in err and "1.20k" not in err
+    a, b = read_run(str(one)), read_run(str(cut))
+    for k in a.records:
+        assert np.array_equal(a.records[k], b.records[k]), k
+    assert np.array_equal(a.state["heights"], b.state["heights"])
+    assert b.status == "complete" and b.state["target"] == 600
+    before = digest(cut)
+    refused(capsys, run_cli("--resume", "--out", cut, "--quiet"), "again", "already holds")
+    assert digest(cut) == before
