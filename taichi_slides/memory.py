@@ -42,8 +42,10 @@ def engine_batch(run: RunConfig) -> int:
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Bytes of the engine's Taichi fields (an upper bound; the tests check it)."""
     per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0)
+    # + per replica: padded scalars and totals (256 bytes), list slack, per-row and
+    # per-avalanche scratch
     return (run.replicas * model.sites * per_site + model.sites * 20
-            + run.replicas * engine_batch(run) * RAW_RECORD_BYTES + run.replicas * 256)
+            + run.replicas * engine_batch(run) * RAW_RECORD_BYTES + run.replicas * (512 + 8 * model.L))
 
 
 def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:

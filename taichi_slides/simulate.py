@@ -2,7 +2,8 @@
 
 Settings are layered: built-in defaults < scene < --config FILE.toml < flags.
 Every check happens before any work starts; bad input prints one line and
-exits with status 2.  See `--help` and README.md.
+exits with status 2.  A run that cannot write its file prints one line and
+exits with status 1, its earlier file untouched.  See `--help` and README.md.
 """
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help=f"output HDF5 file (default {DEFAULTS['out']})")
     r.add_argument("--resume", action="store_true",
                    help="continue the run in --out: for --grains more grains, or to its target")
-    r.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    r.add_argument("--force", action="store_true", help="replace an existing --out file (a regular file only)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--list-scenes", action="store_true", help="list the scenes and exit")
     r.add_argument("--stop-after-batches", type=int, help=argparse.SUPPRESS)  # tests: simulated Ctrl-C

@@ -309,3 +309,28 @@ def test_resume_without_grains_finishes_the_original_target(tmp_path, capsys):
     before = digest(cut)
     refused(capsys, run_cli("--resume", "--out", cut, "--quiet"), "again", "already holds")
     assert digest(cut) == before
+
+
+def _field_bytes(obj, seen=None) -> int:
+    """Bytes of every Taichi field held by `obj` or by the objects it holds (one level)."""
+    import taichi as ti
+    from taichi.lang.util import to_numpy_type
+    total = 0
+    for value in vars(obj).values():
+        if isinstance(value, ti.Field):
+            total += int(np.prod(value.shape)) * np.dtype(to_numpy_type(value.dtype)).itemsize
+        elif hasattr(value, "__dict__") and seen is None and not isinstance(value, type):
+            total += _field_bytes(value, seen=True)
+    return total
+
+
+@pytest.mark.parametrize("engine", ["fast", "dense"])
+def test_the_memory_estimate_counts_the_engines_fields(engine):
+    from taichi_slides.dense import DenseEngine
+    from taichi_slides.engine import FastEngine
+    model = ModelConfig(L=32, W=24, mu0=0.5)
+    run = RunConfig(replicas=5, batch=300, engine=engine, maps=True)
+    cls = FastEngine if engine == "fast" else DenseEngine
+    with cls(model, replicas=5, seed=0, batch=memory.engine_batch(run), capture_largest=True) as eng:
+        got = _field_bytes(eng)
+    assert 0 < got <= memory.engine_bytes(model, run) <= 1.1 * got
