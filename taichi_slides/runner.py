@@ -210,9 +210,8 @@ def start_engine(eng, run: RunConfig, init_state: tuple[np.ndarray, np.ndarray] 
 def drive_transient(plan: Plan, eng) -> bool:
     """Drive `plan`'s transient on `eng`, writing nothing (render); False if interrupted."""
     stop = _Stop(None)
-    run = _Run(plan, eng, None, Progress.fresh(plan))
+    run = _Run(plan, eng, None, Progress.fresh(plan), stop)
     with _interruptible(stop):
-        run.stop = stop
         run.transient()
     return run.progress.transient_done
 
