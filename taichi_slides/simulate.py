@@ -17,7 +17,6 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 from typing import Any
 
-
 from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, ConfigError,
                      ModelConfig, RunConfig)

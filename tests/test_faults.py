@@ -5,7 +5,6 @@ earlier file changed (byte digest).  Runs are tiny; the few that need their
 own process (a file size limit, an unwritable HOME, a concurrent run) say why.
 """
 import hashlib
-import json
 import os
 import signal
 import stat
