@@ -333,3 +333,24 @@ def test_the_memory_estimate_counts_the_engines_fields(engine):
     with cls(model, replicas=5, seed=0, batch=memory.engine_batch(run), capture_largest=True) as eng:
         got = _field_bytes(eng)
     assert 0 < got <= memory.engine_bytes(model, run) <= 1.1 * got
+
+
+def test_a_format_1_file_is_read_and_resumed(tmp_path):
+    # format 1 (before checksums) kept the start totals as /summary attributes and had no
+    # target or sha256: such a file, cut, resumes to the same result as a run in one go
+    one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
+    assert run_cli(*TINY, "--grains", 300, "--out", one) == 0
+    assert run_cli(*TINY, "--grains", 300, "--out", cut, "--stop-after-batches", 1) == 130
+    with h5py.File(cut, "r+") as f:
+        f.attrs["format"] = 1
+        st = f["state"]
+        for name in TOTAL_FIELDS:
+            f["summary"].attrs[f"start_{name}"] = st["start_totals"][name][()]
+        del st["start_totals"]
+        del st.attrs["target"], st.attrs["sha256"]
+    assert run_cli("--resume", "--out", cut, "--quiet") == 0  # to the configured 300 grains
+    a, b = read_run(str(one)), read_run(str(cut))
+    assert b.attrs["format"] == recorder.FORMAT and b.state["target"] == 300
+    for k in a.records:
+        assert np.array_equal(a.records[k], b.records[k]), k
+    assert a.summary["avalanches"] == b.summary["avalanches"]
