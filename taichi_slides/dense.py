@@ -1,30 +1,31 @@
-"""The dense reference stepper: deliberately plain, for tests and movies.
+"""The dense reference stepper: every site decides in every synchronous step.
 
-One kernel call is one synchronous step over the whole lattice:
-`decide` tests every site (non-candidates excluded), `apply` computes each
-new height by *gathering* what its upward neighbours sent (the fast engine
-scatters), and `affect` marks a site affected when its own height or a
-downward neighbour's height changed -- MODEL.md's wording, read literally.
-Python loops over steps.  Its records must equal the fast engine's bit for bit.
+One kernel call per step and per phase, MODEL.md read literally: each site
+that is a candidate (affected within the memory window) decides from the
+heights at time t, all moves are applied at once by each site *gathering*
+what its upward neighbours sent (the fast engine scatters), and `affect_all`
+marks a site affected when its own height or a downward neighbour's height
+changed.  Python loops over steps.  Its records must equal the fast engine's
+bit for bit.
 """
 
 import numpy as np
 import taichi as ti
 
 from . import rng
-from .engine import Avalanche, Engine, SharedFields
+from .base import EngineBase
 from .lattice import BOTTOM_SINK, SIDE_SINK
 from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, records_from_raw
+from .workspace import AVALANCHE_TYPES, Avalanche, Workspace, run_params_struct
 
-# Column of each per-avalanche sum in `acc` (names of schema.AVALANCHE_FIELDS).
-A = AVALANCHE_INDEX  # constant subscripts, resolved when the kernels compile
+A = AVALANCHE_INDEX  # column of each per-avalanche sum in `acc` (constant subscripts)
 N_SUMS = len(AVALANCHE_FIELDS)
 
 
 @ti.data_oriented
-class DenseWorkspace(SharedFields):
+class DenseWorkspace(Workspace):
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
-        self.allocate_shared(replicas, L, W, batch, capture, check)
+        super().__init__(replicas, L, W, batch, capture, check)
         n = self.N
         self.to_left = ti.field(ti.i32, shape=(replicas, n))   # grains each site sends left this step
         self.to_right = ti.field(ti.i32, shape=(replicas, n))  # ... and right
@@ -39,14 +40,17 @@ class DenseWorkspace(SharedFields):
         self.row_count = ti.field(ti.i32, shape=(replicas, L))  # toppled sites per row
 
     def reset(self) -> None:
-        self.reset_stamps()
+        super().reset()
         self.running.fill(0)
 
     @ti.kernel
-    def drive(self, seed: ti.u64, column: ti.i32):
+    def drive(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
+              column: ti.i32):
+        """Drop the next grain on every replica (the arguments: `RunParams`)."""
+        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
         for r in range(self.R):
-            self.grain_k[r] = rng.grain_key(seed, r, self.grain_index[r])
-            landing = column
+            self.grain_k[r] = rng.grain_key(p.seed, r, self.grain_index[r])
+            landing = p.column
             if landing < 0:
                 landing = rng.drive_column(self.grain_k[r], self.W)
             self.h[r, landing] += 1
@@ -60,7 +64,10 @@ class DenseWorkspace(SharedFields):
             self.count[r, s] = 0
 
     @ti.kernel
-    def decide_all(self, thr: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64, disorder: ti.i32):
+    def decide_all(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
+                   column: ti.i32, disorder: ti.template()):
+        """Every candidate decides from the heights at time t (the arguments: `RunParams`)."""
+        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
         for r in range(self.R):
             self.toppled_any[r] = 0
         for r, s in self.h:
@@ -69,9 +76,9 @@ class DenseWorkspace(SharedFields):
             if self.running[r]:
                 now = self.start[r] + self.steps[r]
                 a = self.last_affected[r, s]
-                if a >= self.start[r] and now - a < memory:  # a candidate
+                if a >= self.start[r] and now - a < p.memory:  # a candidate
                     step_k = rng.step_key(self.grain_k[r], self.steps[r])
-                    to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
+                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder)
                     self.to_left[r, s] = to_left
                     self.to_right[r, s] = to_right
                     if to_left + to_right > 0:
@@ -143,33 +150,42 @@ class DenseWorkspace(SharedFields):
             self.acc[r, A["duration"]] = self.steps[r]
             av = Avalanche(0)
             for name in ti.static(AVALANCHE_FIELDS):
-                av[name] = self.acc[r, A[name]]
+                av[name] = ti.cast(self.acc[r, A[name]], AVALANCHE_TYPES[name])
             self.capture_if_largest(r, av.size)
             self.finish_record(r, g, av)
 
 
-class DenseEngine(Engine):
-    """Same interface as `FastEngine`; one Python-level loop iteration per step."""
+class DenseEngine(EngineBase):
+    """The interface of `FastEngine`, stepping one synchronous update per kernel call.
+
+    Besides `run`, it steps through one avalanche from Python (`begin_grain`,
+    `step`, `avalanche_frames`), for movies."""
 
     name = "dense"
     workspace_class = DenseWorkspace
 
-    def _run_chunk(self, n: int, column: int) -> None:
+    def _compile(self) -> None:
+        # Every kernel runs once: one grain on the (empty) lattice and its record.
+        self._run_batch(1, 0)
+
+    def _run_batch(self, n: int, column: int) -> None:
         for g in range(n):
-            self.begin_grain(column)
+            self._drive(column)
             while self.step():
                 pass
             self._ws.finish(g)
 
+    def _drive(self, column: int) -> None:
+        self._ws.drive(*self._params(column))
+
     def begin_grain(self, column: int = -1) -> None:
         """Drop the next grain (for step-by-step use, e.g. movies)."""
-        self._ws.drive(self.seed, column)
+        self._drive(column)
 
     def step(self) -> bool:
         """One synchronous step of every running replica; False once all have stopped."""
-        seed, thr, hc, sigma_c, memory, disorder, _ = self._kernel_args(-1)
         ws = self._ws
-        ws.decide_all(thr, hc, sigma_c, memory, disorder)
+        ws.decide_all(*self._params(-1), self.config.disorder)
         ws.apply_all()
         ws.affect_all()
         return bool(np.any(ws.running.to_numpy()))

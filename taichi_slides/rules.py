@@ -2,14 +2,21 @@
 
 Both engines call `decide`; it reads heights at time t only and returns how
 many grains the site sends to its left and right downward neighbours.  This
-is the only place where the physics of a toppling lives.
+is the only place where the physics of a toppling lives (docs/MODEL.md).
 """
 import taichi as ti
 
 from . import rng
+from .config import DISORDERS
 
-DISORDER_SITE = 0
-DISORDER_GLOBAL = 1
+# site: a fresh rule-(i) draw per site and step; global: one draw per step, shared by every site
+DISORDER_SITE, DISORDER_GLOBAL = DISORDERS
+
+# What a site sees at time t: its height and its two downward neighbours'.
+# Sinks are passed as height 0 with `*_is_sink = 1`; `same_site` is 1 when both
+# downward neighbours are one site (periodic W = 1).
+Neighbourhood = ti.types.struct(h=ti.i32, h_left=ti.i32, h_right=ti.i32,
+                                left_is_sink=ti.i32, right_is_sink=ti.i32, same_site=ti.i32)
 
 
 @ti.func
@@ -27,33 +34,31 @@ def slope_possible(h: ti.i32, sigma_c: ti.i32) -> ti.i32:
 
 
 @ti.func
-def decide(h: ti.i32, h_left: ti.i32, h_right: ti.i32,
-           left_is_sink: ti.i32, right_is_sink: ti.i32, same_site: ti.i32,
-           hc: ti.i32, sigma_c: ti.i32, mu0_threshold: ti.i64, disorder: ti.i32,
-           step_k: ti.u64, site: ti.i32):
-    """Grains (to_left, to_right, d) sent by a candidate site.
+def decide(v: ti.template(), p: ti.template(), disorder: ti.template(), step_k: ti.u64, site: ti.i32):
+    """Grains (to_left, to_right, d) sent by a candidate site with neighbourhood `v`.
 
-    Sink neighbours are passed as height 0 with `*_is_sink = 1`; `same_site`
-    is 1 when both downward neighbours are one site (periodic W = 1).
+    p: the run parameters (hc, sigma_c, mu0_threshold are used here).
+    disorder: DISORDER_SITE or DISORDER_GLOBAL, compiled in.
+    d = 1 if rule (i) fired (the to_left = to_right = 1 grains it sent are included).
     """
     # Rule (i), stochastic diffusion: one grain to each downward neighbour.
     draw_site = ti.u64(site)
-    if disorder == DISORDER_GLOBAL:
+    if ti.static(disorder == DISORDER_GLOBAL):
         draw_site = ti.u64(rng.GLOBAL_SITE)
     u_bits = ti.i64(rng.site_draw(step_k, draw_site, 0) >> ti.u64(32))
     # u < mu0 with u = u_bits / 2**32; sites with h < hc draw nothing (the value is unused)
-    d = ti.i32(h >= hc) * ti.i32(u_bits < mu0_threshold)
+    d = ti.i32(v.h >= p.hc) * ti.i32(u_bits < p.mu0_threshold)
     # Rule (ii), deterministic slope, on the local view after rule (i).
-    own = h - 2 * d
-    left = 0 if left_is_sink else h_left + d
-    right = 0 if right_is_sink else h_right + d
-    if same_site:  # one physical neighbour receives both shares
-        left = h_left + 2 * d
+    own = v.h - 2 * d
+    left = 0 if v.left_is_sink else v.h_left + d
+    right = 0 if v.right_is_sink else v.h_right + d
+    if v.same_site:  # one physical neighbour receives both shares
+        left = v.h_left + 2 * d
         right = left
     to_left = d
     to_right = d
     draw = 0
-    while (own - left >= sigma_c) or (own - right >= sigma_c):
+    while (own - left >= p.sigma_c) or (own - right >= p.sigma_c):
         go_left = own - left > own - right
         if own - left == own - right:  # tie: a fair coin from the site's own stream
             draw += 1
@@ -61,13 +66,13 @@ def decide(h: ti.i32, h_left: ti.i32, h_right: ti.i32,
         own -= 1
         if go_left:
             to_left += 1
-            if not left_is_sink:
+            if not v.left_is_sink:
                 left += 1
         else:
             to_right += 1
-            if not right_is_sink:
+            if not v.right_is_sink:
                 right += 1
-        if same_site:
-            left = h_left + to_left + to_right
+        if v.same_site:
+            left = v.h_left + to_left + to_right
             right = left
     return to_left, to_right, d

@@ -1,4 +1,4 @@
-"""Initial states and their validation, and the pool of compiled workspaces.
+"""Initial states and their validation.
 
 Shapes and dtypes (the record and total layout is in `schema`)
 -----------------
@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import rng, runtime
-from .config import INIT_CHOICES, ConfigError, ModelConfig
+from . import rng
+from .config import ConfigError, ModelConfig
 from .lattice import slopes_stable
 
-INIT_KINDS = INIT_CHOICES
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
 
 
@@ -57,31 +56,3 @@ def check_grains(grains, replicas: int) -> np.ndarray:
     if g.shape != (replicas,) or (g.size and g.min() < 0):
         raise ConfigError(f"grains must be {replicas} counts >= 0")
     return g
-
-
-class WorkspacePool:
-    """Reuses compiled workspaces of the same shape, one engine at a time.
-
-    Kernels of a `@ti.data_oriented` object compile once per object; handing a
-    released workspace to the next engine of the same shape skips that compile
-    (tests and sweeps create many engines).  A workspace is never shared by
-    two live engines.
-    """
-
-    def __init__(self):
-        self._free: dict[tuple, list] = {}
-        self._generation = -1
-
-    def acquire(self, key: tuple, factory):
-        if self._generation != runtime.generation():  # ti.init dropped every field
-            self._free.clear()
-            self._generation = runtime.generation()
-        free = self._free.get(key)
-        return free.pop() if free else factory()
-
-    def release(self, key: tuple, workspace) -> None:
-        if self._generation == runtime.generation():
-            self._free.setdefault(key, []).append(workspace)
-
-
-POOL = WorkspacePool()

@@ -282,14 +282,14 @@ def test_force_overwrites_but_a_failing_run_keeps_the_old_file(tmp_path, monkeyp
     assert run_cli(*SMALL, "--grains", 300, "--out", out) == 0
     before = digest(out)
     from taichi_slides import engine
-    real_run, calls = engine.Engine.run, []
+    real_run, calls = engine.FastEngine.run, []
 
     def failing_run(self, *a, **k):  # fails in the middle of recording
         calls.append(1)
         if len(calls) > 3:
             raise RuntimeError("simulated failure")
         return real_run(self, *a, **k)
-    monkeypatch.setattr(engine.Engine, "run", failing_run)
+    monkeypatch.setattr(engine.FastEngine, "run", failing_run)
     with pytest.raises(RuntimeError):
         run_cli(*SMALL, "--grains", 300, "--out", out, "--force")
     assert digest(out) == before

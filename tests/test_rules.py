@@ -3,7 +3,8 @@ import numpy as np
 import taichi as ti
 
 from taichi_slides import rng
-from taichi_slides.rules import DISORDER_GLOBAL, DISORDER_SITE, decide
+from taichi_slides.rules import DISORDER_GLOBAL, DISORDER_SITE, Neighbourhood, decide
+from taichi_slides.workspace import RunParams
 
 _out = {}
 
@@ -14,15 +15,17 @@ def run_decide(h, hl, hr, left_sink=0, right_sink=0, same=0, hc=2, sigma_c=8, mu
         _out["f"] = ti.field(ti.i32, shape=3)
 
         @ti.kernel
-        def k(h: ti.i32, hl: ti.i32, hr: ti.i32, ls: ti.i32, rs: ti.i32, same: ti.i32, hc: ti.i32,
-              sigma_c: ti.i32, thr: ti.i64, disorder: ti.i32, step_k: ti.u64, site: ti.i32):
-            a, b, d = decide(h, hl, hr, ls, rs, same, hc, sigma_c, thr, disorder, step_k, site)
+        def k(v: Neighbourhood, p: RunParams, disorder: ti.template(), step_k: ti.u64, site: ti.i32):
+            a, b, d = decide(v, p, disorder, step_k, site)
             _out["f"][0] = a
             _out["f"][1] = b
             _out["f"][2] = d
         _out["k"] = k
     thr = min(2**32, int(np.floor(mu0 * 2**32)))
-    _out["k"](h, hl, hr, left_sink, right_sink, same, hc, sigma_c, thr, disorder, step_k, site)
+    view = Neighbourhood(h=h, h_left=hl, h_right=hr, left_is_sink=left_sink, right_is_sink=right_sink,
+                         same_site=same)
+    params = RunParams(seed=0, mu0_threshold=thr, hc=hc, sigma_c=sigma_c, memory=1, column=-1)
+    _out["k"](view, params, disorder, step_k, site)
     return tuple(int(v) for v in _out["f"].to_numpy())
 
 

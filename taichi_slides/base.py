@@ -1,0 +1,166 @@
+"""What every engine does the same way: validation, lifetime, state in and out, batches.
+
+An engine owns one workspace (its Taichi fields and kernels, from the pool)
+for one ModelConfig.  Subclasses (`engine.FastEngine`, `dense.DenseEngine`)
+say how a batch of grains is relaxed (`_run_batch`) and how their kernels are
+compiled (`_compile`); everything else is here, so both engines take and give
+the same arrays.
+
+Shapes: heights (replicas, L, W) int32; grains (replicas,) int64; records and
+totals as in `schema`.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import runtime
+from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
+from .schema import concat_records, records_from_raw, totals_from_rows, totals_to_rows
+from .state import check_grains, check_heights, random_heights
+from .workspace import POOL, TOTALS_STRIDE, run_params
+
+
+class EngineBase:
+    """Drive and relax grains on `replicas` independent lattices of one ModelConfig."""
+
+    name: str                 # "fast" | "dense" (config.ENGINE_CHOICES)
+    workspace_class: type     # a workspace.Workspace subclass
+
+    def __init__(self, config: ModelConfig, replicas: int = 1, seed: int = 0, batch: int = DEFAULT_BATCH,
+                 capture_largest: bool = False, check_conservation: bool = False):
+        runtime.ensure_initialized()
+        if not isinstance(config, ModelConfig):
+            raise TypeError("config must be a ModelConfig")
+        if not (isinstance(replicas, int) and 1 <= replicas <= MAX_REPLICAS):
+            raise ConfigError(f"replicas must be in 1 .. {MAX_REPLICAS}, got {replicas!r}")
+        if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2**64):
+            raise ConfigError(f"seed must be an integer in 0 .. 2**64-1, got {seed!r}")
+        if not (isinstance(batch, int) and 1 <= batch <= MAX_BATCH):
+            raise ConfigError(f"batch must be in 1 .. {MAX_BATCH}, got {batch!r}")
+        self.config, self.replicas, self.seed, self.batch = config, replicas, int(seed), batch
+        self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
+                     bool(capture_largest), bool(check_conservation))
+        start = time.perf_counter()
+        self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
+            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation)))
+        self._ws.load_neighbours(config)
+        self.setup_seconds = time.perf_counter() - start
+        self._content_parts: list[np.ndarray] = []
+        self.compile_seconds = self.compile()
+
+    def compile(self) -> float:
+        """Compile every kernel for this config now; returns the seconds it took.
+
+        A warm-up on an empty lattice (`_compile`), after which the lattice is
+        empty again: __init__ calls it, before any state is loaded.  The kernels
+        of a pooled workspace are compiled already; then it costs next to nothing.
+        """
+        self.set_state()
+        start = time.perf_counter()
+        self._compile()
+        seconds = time.perf_counter() - start
+        self.set_state()
+        return seconds
+
+    # --- what a subclass provides --------------------------------------------------
+    def _compile(self) -> None:
+        """Call every kernel once (it may change the state; `compile` resets it)."""
+        raise NotImplementedError
+
+    def _run_batch(self, n: int, column: int) -> None:
+        """Drive n <= batch grains per replica; their records go to the workspace's `rec`."""
+        raise NotImplementedError
+
+    def _params(self, column: int) -> tuple:
+        """The kernels' run parameters, `workspace.RunParams` in order (column -1: random)."""
+        return run_params(self.config, self.seed, column)
+
+    # --- lifetime -----------------------------------------------------------
+    def close(self) -> None:
+        if self._ws is not None:
+            POOL.release(self._key, self._ws)
+            self._ws = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- state --------------------------------------------------------------
+    def set_state(self, heights=None, grains=None, totals=None) -> None:
+        """Load heights (replicas, L, W) or (L, W); None means an empty lattice."""
+        cfg = self.config
+        h = np.zeros((self.replicas, cfg.L, cfg.W), np.int32) if heights is None \
+            else check_heights(heights, cfg, self.replicas)
+        self._ws.h.from_numpy(h.reshape(self.replicas, cfg.sites))
+        self._ws.grain_index.from_numpy(check_grains(grains, self.replicas))
+        self._ws.totals.from_numpy(totals_to_rows(totals, self.replicas, TOTALS_STRIDE))
+        self._ws.reset()
+
+    def initialize(self, kind: str = "empty") -> None:
+        if kind not in INIT_CHOICES:
+            raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)}, got {kind!r}")
+        self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
+
+    def heights(self) -> np.ndarray:
+        return self._ws.h.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+
+    def grains(self) -> np.ndarray:
+        return self._ws.grain_index.to_numpy()
+
+    def totals(self) -> dict[str, np.ndarray]:
+        return totals_from_rows(self._ws.totals.to_numpy())
+
+    def state(self) -> dict:
+        return {"heights": self.heights(), "grains": self.grains(), "totals": self.totals()}
+
+    def toppling_map(self) -> np.ndarray:
+        """Per-site topplings of each replica's most recent grain, (replicas, L, W)."""
+        return self._ws.count.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+
+    def largest_map(self):
+        """(maps, sizes, grain indices) of the largest avalanche since the last `reset_largest`."""
+        if not self._ws.capture:
+            raise RuntimeError("create the engine with capture_largest=True")
+        maps = self._ws.best_map.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+        return maps, self._ws.best_size.to_numpy(), self._ws.best_grain.to_numpy()
+
+    def reset_largest(self) -> None:
+        self._ws.best_size.fill(0)
+        self._ws.best_grain.fill(-1)
+
+    def take_content(self) -> np.ndarray:
+        """Grains on each lattice after every record since the last call (check_conservation)."""
+        parts, self._content_parts = self._content_parts, []
+        return np.concatenate(parts, axis=1) if parts else np.zeros((self.replicas, 0), np.int64)
+
+    # --- running ------------------------------------------------------------
+    def run(self, grains: int, column: int | None = None, progress=None,
+            should_stop=None) -> dict[str, np.ndarray]:
+        """Drive `grains` grains per replica; returns their records, (replicas, grains) each.
+
+        column: drop every grain on this column of row 0 (hand-worked tests)
+        instead of a random one.  progress: callable(n_done) after each batch.
+        should_stop: callable checked between batches; when it says True the run
+        ends early and returns the records of the grains driven so far.
+        """
+        if not (isinstance(grains, (int, np.integer)) and grains >= 0):
+            raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
+        if column is not None and not (0 <= column < self.config.W):
+            raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
+        parts = []
+        done = 0
+        while done < grains and not (should_stop is not None and should_stop()):
+            n = int(min(self.batch, grains - done))
+            self._run_batch(n, -1 if column is None else int(column))
+            raw = self._ws.rec.to_numpy()[:, :n]
+            if self._ws.check:
+                self._content_parts.append(self._ws.content.to_numpy()[:, :n])
+            parts.append(records_from_raw(raw))
+            done += n
+            if progress is not None:
+                progress(n)
+        return concat_records(parts, self.replicas)

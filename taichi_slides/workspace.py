@@ -1,0 +1,229 @@
+"""Taichi fields and per-site functions that both engines own, and the workspace pool.
+
+A workspace is one `@ti.data_oriented` object holding every field of an
+engine, created in `__init__`; its kernels compile once per object and shape.
+`Workspace` has what both engines share (lattice tables, heights, per-site
+stamps and counts, per-replica scalars, totals, the record buffer);
+`engine.FastWorkspace` and `dense.DenseWorkspace` add their own fields and
+kernels.  Every ti.func takes the run's parameters as one `RunParams` struct,
+and every kernel takes the disorder kind as a compile-time switch.
+
+Field shapes: per site (L*W,), per replica and site (R, L*W), per replica (R,).
+"""
+
+import taichi as ti
+
+from . import runtime
+from .lattice import build_neighbours
+from .rules import Neighbourhood, decide, is_unstable, slope_possible
+from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_INDEX,
+                     TOTAL_FIELDS, TOTAL_INDEX, TOTAL_SOURCES)
+
+# The CPU backend hands a range-for to its threads in chunks of about 512
+# iterations, so a loop over R replicas alone runs on one thread.  Padding the
+# replica loop to (R, 512), with only k == 0 working, spreads replicas over the
+# threads (checked by scripts/bench.py).  GPU threads need no padding.
+CPU_REPLICA_PAD = 512
+NO_STAMP = -1
+# Each replica's scalars (clock, counters, totals) fill whole 128-byte blocks:
+# replicas on different threads then never write to one cache line (false sharing).
+REPLICA_BLOCK_BYTES = 128
+TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (len(TOTAL_FIELDS) used)
+assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
+
+# The run's parameters (ModelConfig's values as the kernels use them), handed to
+# every ti.func as one struct.  Kernels take them as scalar arguments, in this
+# order, and build the struct once with `run_params_struct`: a struct kernel
+# argument is re-read from memory in the inner loops (13 % slower, measured).
+RunParams = ti.types.struct(
+    seed=ti.u64,           # the run's seed
+    mu0_threshold=ti.i64,  # rule (i) fires iff a 32-bit uniform k < mu0_threshold
+    hc=ti.i32,             # critical height
+    sigma_c=ti.i32,        # critical slope
+    memory=ti.i64,         # correlation time t_c in steps (inf: 2**62)
+    column=ti.i32)         # drop every grain on this column; -1: a random column per grain
+
+_TI_INT = {"int32": ti.i32, "int64": ti.i64}
+# What one avalanche measured (schema.AVALANCHE_FIELDS); record quantities keep
+# their schema dtype, the two totals-only sums are 64-bit.
+AVALANCHE_TYPES = {name: _TI_INT[RECORD_DTYPES[name].__name__] if name in RECORD_DTYPES else ti.i64
+                   for name in AVALANCHE_FIELDS}
+Avalanche = ti.types.struct(**AVALANCHE_TYPES)
+
+
+def run_params(config, seed: int, column: int = -1) -> tuple:
+    """The kernel arguments of `RunParams` for a ModelConfig, in field order."""
+    return (seed, config.mu0_threshold, config.hc, config.sigma_c, config.memory_steps, column)
+
+
+@ti.func
+def run_params_struct(seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
+                      column: ti.i32):
+    return RunParams(seed=seed, mu0_threshold=mu0_threshold, hc=hc, sigma_c=sigma_c, memory=memory,
+                     column=column)
+
+
+@ti.data_oriented
+class Workspace:
+    """Fields both engines own, with the same names and meanings."""
+
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
+        n = L * W
+        self.R, self.L, self.W, self.N, self.G = replicas, L, W, n, batch
+        self.capture, self.check = capture, check
+        self.pad = 1 if runtime.is_gpu() else CPU_REPLICA_PAD
+        self.down_left = ti.field(ti.i32, shape=n)    # site index, or a sink code (< 0)
+        self.down_right = ti.field(ti.i32, shape=n)
+        self.up_a = ti.field(ti.i32, shape=n)         # feeding site, or -1
+        self.up_b = ti.field(ti.i32, shape=n)
+        self.row = ti.field(ti.i32, shape=n)          # row index i of each site
+        self.h = ti.field(ti.i32, shape=(replicas, n))          # height h(i, j)
+        self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
+        self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected
+        self._replica_scalars = []              # (field, bytes), placed by place_replica_scalars
+        self.clock = self.replica_scalar(ti.i64)        # internal-time stamp, grows across avalanches
+        self.grain_index = self.replica_scalar(ti.i64)  # grains driven so far: the RNG counter
+        self.totals = ti.field(ti.i64, shape=(replicas, TOTALS_STRIDE))  # running totals, TOTAL_INDEX
+        self.rec = ti.field(ti.i64, shape=(replicas, batch, len(RECORD_FIELDS)))  # records, RECORD_INDEX
+        self.content = ti.field(ti.i64, shape=(replicas, batch if check else 1))  # grains on the lattice after each record
+        self.best_map = ti.field(ti.i32, shape=(replicas, n if capture else 1))  # counts of the largest avalanche
+        self.best_size = self.replica_scalar(ti.i64)    # size of the largest avalanche so far
+        self.best_grain = self.replica_scalar(ti.i64)   # ... and its grain index
+
+    def replica_scalar(self, dtype):
+        """A field with one value per replica; placed with the others by `place_replica_scalars`."""
+        f = ti.field(dtype)
+        self._replica_scalars.append((f, 8 if dtype in (ti.i64, ti.u64, ti.f64) else 4))
+        return f
+
+    def place_replica_scalars(self) -> None:
+        """Place the per-replica scalar fields together (one struct per replica), padded.
+
+        Called once at the end of each subclass's __init__, after its own scalars."""
+        size = sum(nbytes for _, nbytes in self._replica_scalars)
+        pads = [ti.field(ti.i32) for _ in range((-size % REPLICA_BLOCK_BYTES) // 4)]
+        ti.root.dense(ti.i, self.R).place(*(f for f, _ in self._replica_scalars), *pads)
+
+    def load_neighbours(self, config) -> None:
+        nb = build_neighbours(config)
+        for name in ("down_left", "down_right", "up_a", "up_b", "row"):
+            getattr(self, name).from_numpy(getattr(nb, name))
+
+    def reset(self) -> None:
+        """Forget the last avalanche and the largest one (the state is set separately)."""
+        self.reset_stamps()
+
+    # --- per-site functions -------------------------------------------------
+    @ti.func
+    def at_site(self, f: ti.template(), r, x):
+        """f[r, x] for a site, 0 for a sink (x < 0)."""
+        v = ti.cast(0, f.dtype)
+        if x >= 0:
+            v = f[r, x]
+        return v
+
+    @ti.func
+    def height(self, r, x):
+        """Height of site x; a sink reads 0."""
+        return self.at_site(self.h, r, x)
+
+    @ti.func
+    def site_unstable(self, r, s, p: ti.template()):
+        h = self.h[r, s]
+        u = ti.i32(h >= p.hc)
+        if not u and slope_possible(h, p.sigma_c):  # rare: only then read the neighbours
+            u = is_unstable(h, self.height(r, self.down_left[s]),
+                            self.height(r, self.down_right[s]), p.hc, p.sigma_c)
+        return u
+
+    @ti.func
+    def decide_site(self, r, s, step_k, p: ti.template(), disorder: ti.template()):
+        """`rules.decide` for site s of replica r, with its neighbourhood read from the lattice."""
+        # The neighbours matter only if rule (ii) can fire; otherwise any heights
+        # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
+        view = Neighbourhood(h=self.h[r, s], h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
+                             same_site=0)
+        if slope_possible(view.h, p.sigma_c):
+            dl = self.down_left[s]
+            dr = self.down_right[s]
+            view.h_left = self.height(r, dl)
+            view.h_right = self.height(r, dr)
+            view.left_is_sink = ti.i32(dl < 0)
+            view.right_is_sink = ti.i32(dr < 0)
+            if ti.static(self.W == 1):  # one site below: only possible for W == 1
+                view.same_site = ti.i32(dl == dr and dl >= 0)
+        return decide(view, p, disorder, step_k, s)
+
+    # --- closing an avalanche -------------------------------------------------
+    @ti.func
+    def finish_record(self, r, g, av: ti.template()):
+        """Store the record of grain g (an `Avalanche`) and add it to the running totals."""
+        for name in ti.static(RECORD_FIELDS):
+            self.rec[r, g, ti.static(RECORD_INDEX[name])] = av[name]
+        # Plain read-modify-write, not `+=`: Taichi compiles `field[...] += v` to an
+        # atomic (a `lock`ed instruction on x64) even inside the serial per-replica
+        # loop, and each replica owns its row of every field.
+        for name in ti.static(TOTAL_FIELDS):
+            col = ti.static(TOTAL_INDEX[name])
+            add = ti.i64(1)  # GRAIN
+            if ti.static(TOTAL_SOURCES[name] == AVALANCHE):
+                add = ti.i64(av.size > 0)
+            elif ti.static(TOTAL_SOURCES[name] != GRAIN):
+                add = ti.i64(av[TOTAL_SOURCES[name]])
+            self.totals[r, col] = self.totals[r, col] + add
+        if ti.static(self.check):
+            total = ti.i64(0)
+            for s in range(self.N):
+                total += self.h[r, s]
+            self.content[r, g] = total
+        self.grain_index[r] = self.grain_index[r] + 1
+
+    @ti.func
+    def capture_if_largest(self, r, size):
+        """Keep the toppling-count map of the largest avalanche since the last reset."""
+        if ti.static(self.capture):
+            if size > self.best_size[r]:
+                for s in range(self.N):
+                    self.best_map[r, s] = self.count[r, s]
+                self.best_size[r] = size
+                self.best_grain[r] = self.grain_index[r]
+
+    @ti.kernel
+    def reset_stamps(self):
+        for r, s in self.h:
+            self.count[r, s] = 0
+            self.last_affected[r, s] = NO_STAMP
+        for r in self.clock:
+            self.clock[r] = 0
+            self.best_size[r] = 0
+            self.best_grain[r] = -1
+        for r, s in self.best_map:
+            self.best_map[r, s] = 0
+
+
+class WorkspacePool:
+    """Reuses compiled workspaces of the same shape, one engine at a time.
+
+    Kernels of a `@ti.data_oriented` object compile once per object; handing a
+    released workspace to the next engine of the same shape skips that compile
+    (tests and sweeps create many engines).  A workspace is never shared by
+    two live engines.
+    """
+
+    def __init__(self):
+        self._free: dict[tuple, list] = {}
+        self._generation = -1
+
+    def acquire(self, key: tuple, factory):
+        if self._generation != runtime.generation():  # ti.init dropped every field
+            self._free.clear()
+            self._generation = runtime.generation()
+        free = self._free.get(key)
+        return free.pop() if free else factory()
+
+    def release(self, key: tuple, workspace) -> None:
+        if self._generation == runtime.generation():
+            self._free.setdefault(key, []).append(workspace)
+
+
+POOL = WorkspacePool()
