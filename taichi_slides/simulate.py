@@ -264,6 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     except SearchInterrupted as exc:  # movies are made in one go: nothing was written
         print(f"simulate: interrupted: the movie search {exc}; no file written", file=sys.stderr)
         return 130
+    except KeyboardInterrupt:  # Ctrl-C while planning: the run takes signals itself once it starts
+        print("simulate: interrupted before the run started; no file written", file=sys.stderr)
+        return 130
     try:
         _print_summary(summary)
     except BrokenPipeError:  # e.g. piped into `head`: the file is written, nothing is lost
