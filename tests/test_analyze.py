@@ -45,8 +45,10 @@ def write_run(path, L=32, mu0=0.7, seed=1, grains=20_000, fields=RECORD_FIELDS, 
     if fields and grains:
         w.append_records({k: recs[k] for k in fields})
     heights = rng.integers(0, 2, (2, L, L)).astype(np.int32)
-    w.write_state(heights, np.full(2, grains, np.int64), {k: np.zeros(2, np.int64) for k in TOTAL_FIELDS},
-                  recorded=grains, transient_done=True)
+    totals = {k: np.zeros(2, np.int64) for k in TOTAL_FIELDS}
+    w.checkpoint({"heights": heights, "grains": np.full(2, grains, np.int64), "totals": totals,
+                  "start_totals": totals, "recorded": grains, "target": grains,
+                  "transient_done": True}, summary={})
     w.commit("complete")
     return str(path)
 
