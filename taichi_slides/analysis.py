@@ -145,6 +145,10 @@ class ExponentFit:
              "mle": _num(self.estimators.get("mle", np.nan)), "auto": bool(self.auto)}
         if with_small:
             d["plateau"] = bool(self.plateau)
+            if self.effective is not None:   # tau_eff(x), for plots of the plateau
+                e = self.effective
+                d["effective"] = {"x": [float(v) for v in e.x], "tau": [_num(v) for v in e.value],
+                                  "stat": [_num(v) for v in e.stat]}
             d["crossover"] = _num(self.crossover) if self.crossover is not None else None
             d["small"] = self.small.to_dict(with_small=False) if self.small is not None else None
         return d
@@ -1445,6 +1449,7 @@ class PoolAnalysis:
     slope: Estimate
     spanning: float | None
     notes: list[str]
+    outflow_density: tuple[np.ndarray, np.ndarray] | None = None   # P(J) over outflow events (log bins)
 
     def to_dict(self) -> dict[str, Any]:
         null = Estimate(np.nan, np.nan, np.nan).to_dict()
@@ -1453,7 +1458,10 @@ class PoolAnalysis:
                 **{k: (g.to_dict() if g is not None else None) for k, g in self.geometry.items()},
                 "outflow": {"mean_interval": self.mean_interval.to_dict() if self.mean_interval else null,
                             "mean_current": self.current.mean.to_dict() if self.current else null,
-                            "current_slope": self.current.slope.to_dict() if self.current else null},
+                            "current_slope": self.current.slope.to_dict() if self.current else null,
+                            "distribution": None if self.outflow_density is None else
+                            {"J": [float(v) for v in self.outflow_density[0]],
+                             "P": [float(v) for v in self.outflow_density[1]]}},
                 "state": {"mean_height": self.height.to_dict(), "mean_slope": self.slope.to_dict()},
                 "spanning_fraction": _num(self.spanning) if self.spanning is not None else None,
                 "notes": list(self.notes)}
@@ -1481,8 +1489,9 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
     for k in sorted(asked):
         missing = [n for n in needs[k] if not pool.has(n)]
         if missing:
-            raise AnalysisError(f"{k} needs {missing[0]}, which {', '.join(sorted(set(pool.sources)))} "
-                                f"did not record")
+            files = ", ".join(sorted(set(pool.sources)))
+            raise AnalysisError(f"{k} was not recorded in {files}" if missing == [k] else
+                                f"{k} needs {' and '.join(missing)}, not recorded in {files}")
     todo = list(observables) if observables else list(known)
     if pool.grains == 0 and any(pool.has(n) for n in needs["size"] + ["outflow"]):
         raise AnalysisError(f"{', '.join(sorted(set(pool.sources)))}: no recorded grains")
@@ -1529,10 +1538,12 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
                 raise
             geo[k] = None
             notes.append(f"{k}: {exc}")
-    interval = current = None
+    interval = current = density = None
     if pool.has("outflow"):
         J = pool.current()
         interval = mean_interval(J)
+        events = np.concatenate([j[j > 0] for j in J])
+        density = log_binned_density(events) if events.size else None
         try:
             current = current_series(J)
         except AnalysisError as exc:
@@ -1542,7 +1553,7 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
     if pool.has("length"):
         lengths = np.concatenate(pool.values("length"))
         spanning = float((lengths >= L).mean()) if lengths.size else None
-    return PoolAnalysis(L, exps, geo, interval, current, height, slope, spanning, notes)
+    return PoolAnalysis(L, exps, geo, interval, current, height, slope, spanning, notes, density)
 
 
 def analyze_sizes(pools: Mapping[int, Pool], observables: Sequence[str] = ("duration", "size", "mass",

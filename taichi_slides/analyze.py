@@ -123,8 +123,9 @@ def _table(result: dict[str, Any]) -> str:
         sm = (f"{small['tau']:.3f} +- {small['stat']:.3f} +- {small['sys']:.3f} [{small['xmin']}, {small['xmax']}]"
               if small else "-")
         cross = f"{e['crossover']:.1f}" if e["crossover"] is not None else "-"
+        flat = "" if e["plateau"] else "  (tau_eff has no plateau: not a power law)"
         lines.append(f"{k:<10} {e['tau']:8.3f} {e['stat']:7.3f} {e['sys']:7.3f}  "
-                     f"{'[%d, %d]' % (e['xmin'], e['xmax']):<16} {e['n']:8d}  {cross:>9}  {sm}")
+                     f"{'[%d, %d]' % (e['xmin'], e['xmax']):<16} {e['n']:8d}  {cross:>9}  {sm}{flat}")
     for k in A.GEOMETRY:
         g = result.get(k)
         lines.append(f"{k:<10} " + ("-" if g is None else
@@ -146,7 +147,8 @@ def _table(result: dict[str, Any]) -> str:
                      f"FSS {c['fss']['measure']:.3g} (beta = {c['fss']['beta']:.3f}, D = {c['fss']['D']:.3f})")
     for n in result.get("notes", []):
         lines.append(f"note: {n}")
-    lines.append("errors: stat = block bootstrap; sys = half the spread over nearby windows and two estimators")
+    lines.append("errors: stat = block bootstrap over consecutive grains; sys = largest deviation over nearby "
+                 "windows and two estimators, less its noise (README, Analysis)")
     return "\n".join(lines)
 
 

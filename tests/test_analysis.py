@@ -339,7 +339,8 @@ class FakeRun:
 def test_pools_keep_chains_apart_and_refuse_mixtures():
     p = A.pool_runs([FakeRun("a", 1), FakeRun("b", 2)])
     assert len(p.chains) == 4 and p.sources == ("a", "a", "b", "b") and p.heights.shape == (4, 8, 8)
-    assert np.array_equal(p.values("size")[2], FakeRun("b", 2).records["size"][0][FakeRun("b", 2).records["size"][0] > 0])
+    b_size = FakeRun("b", 2).records["size"][0]
+    assert np.array_equal(p.values("size")[2], b_size[b_size > 0])   # chain 2 = replica 0 of b, avalanches
     with pytest.raises(A.AnalysisError, match="mu0"):
         A.pool_runs([FakeRun("a", 1), FakeRun("b", 2, mu0=0.6)])
     with pytest.raises(A.AnalysisError, match="same seed"):

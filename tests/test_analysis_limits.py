@@ -7,7 +7,6 @@ Periodic sides, so that no side sink cuts an avalanche.
 """
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from taichi_slides import ModelConfig

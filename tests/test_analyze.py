@@ -103,6 +103,10 @@ def test_json_shape_and_pooling(runs, capsys):
               both["state"]["mean_height"], both["state"]["mean_slope"]):
         assert V_KEYS <= set(v) and v["error"] == pytest.approx(math.hypot(v["stat"], v["sys"]))
     assert "moments" not in both
+    eff = both["exponents"]["size"]["effective"]
+    assert len(eff["x"]) == len(eff["tau"]) == len(eff["stat"]) > 3
+    dist = both["outflow"]["distribution"]
+    assert len(dist["J"]) == len(dist["P"]) > 0 and all(p > 0 for p in dist["P"])
     # two seeds pool into one sample: more events, and the size exponent is the synthetic one
     assert both["exponents"]["size"]["n"] > one["exponents"]["size"]["n"]
     s = both["exponents"]["size"]
@@ -152,8 +156,8 @@ BAD = [
     (["text"], [], "not a readable HDF5"),
     (["other_h5"], [], "not a taichi_slides run"),
     (["empty"], [], "no recorded grains"),
-    (["size_only"], ["--window", "duration=2:10"], "duration"),
-    (["size_only"], ["--observables", "zeta"], "length"),
+    (["size_only"], ["--window", "duration=2:10"], "duration was not recorded"),
+    (["size_only"], ["--observables", "zeta"], "zeta needs length and width"),
     (["a"], ["--window", "size=10:1000000000"], "outside the data"),
     (["a"], ["--small-window", "duration=0:5"], "LO < HI"),
     (["a"], ["--window", "size=10-100"], "OBS=LO:HI"),
