@@ -1377,8 +1377,9 @@ MU0_CRITERIA = {
     "plateau": "the large-avalanche plateau of tau_eff(size) falls to 1 + PLATEAU_TOL (P(s) stops "
                "decaying: a bump of huge slides replaces the power law); between the grid points "
                "where the plateau value crosses it",
-    "spanning": "the fraction of avalanches that reach the bottom row (length = L) changes most: "
-                "the largest |d ln f / d mu0| between neighbouring grid points",
+    "spanning": "the fraction f of avalanches that reach the bottom row (length = L) jumps: the "
+                "largest |d ln f / d mu0| between neighbouring grid points, where it is more than "
+                "twice the median over the grid (a jump, not a steady decline)",
     "interval": "the mean interval between outflow events grows faster than exponentially: the "
                 "first pair of neighbouring grid points (from the top) where -d ln(interval) / d mu0 "
                 "exceeds twice its value between the two highest mu0",
@@ -1418,8 +1419,10 @@ def mu0_star(mu0: Sequence[float], plateau: Sequence[float] | None = None,
         with np.errstate(divide="ignore", invalid="ignore"):
             rate = np.abs(np.diff(np.log(s)) / np.diff(mu))
         ok = np.isfinite(rate)
-        out["spanning"] = {**(answer(int(np.nanargmax(np.where(ok, rate, np.nan)))) if ok.any()
-                              else {"value": None, "error": None}), "criterion": MU0_CRITERIA["spanning"]}
+        k = int(np.nanargmax(np.where(ok, rate, np.nan))) if ok.any() else -1
+        jump = k >= 0 and rate[k] > 2 * np.median(rate[ok])
+        out["spanning"] = {**(answer(k) if jump else {"value": None, "error": None}),
+                           "criterion": MU0_CRITERIA["spanning"]}
     if t is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             rate = -np.diff(np.log(t)) / np.diff(mu)      # > 0 when the interval grows as mu0 falls

@@ -360,6 +360,9 @@ def test_mu0_star_signatures_on_constructed_curves():
     for k in ("plateau", "spanning", "interval"):
         assert out[k]["value"] == pytest.approx(0.45) and out[k]["error"] == pytest.approx(0.05), k
         assert out[k]["criterion"]
+    # a steady decline is no jump, and a constant rate of growth is exponential, not faster
+    steady = A.mu0_star(mu, spanning=np.exp(-np.array(mu) * -2), interval=np.exp(-2 * np.array(mu)))
+    assert steady["spanning"]["value"] is None and steady["interval"]["value"] is None
     with pytest.raises(A.AnalysisError, match="three or more"):
         A.mu0_star([1.0, 0.5], [1.3, 1.2])
 
