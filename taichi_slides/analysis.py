@@ -14,15 +14,14 @@ Conventions
   with replacement, `BOOTSTRAP` times, from a fixed seed.  Every estimator is a
   function of per-block sums (histograms), so a bootstrap replicate is a matrix
   product and no Python loop runs over events.
-* Systematic errors (`sys`) are the largest deviation from the quoted value of
-  the estimate, less its own statistical noise (`systematic`), over a family
-  of nearby windows (each end moved in and out by
-  sqrt(2), see `window_family`, and, for windows the rule chose, the whole
-  plateau) and over two estimators: the maximum
-  likelihood fit of a discrete power law truncated to the window (`mle`) and
-  the least-squares slope of log P(X >= x) at the log-grid points of the
-  window (`cumulative`, MODEL.md's form P(X >= x) ~ x^(1 - tau), the quoted
-  value).
+* Systematic errors (`sys`) come from a family of nearby windows (each end
+  moved in and out by sqrt(2), see `window_family`, and, for windows the rule
+  chose, the upper half of the window) and two estimators: the least-squares
+  slope of log P(X >= x) at the log-grid points of the window (`cumulative`,
+  MODEL.md's form P(X >= x) ~ x^(1 - tau): the quoted value) and the maximum
+  likelihood fit of a discrete power law truncated to the window (`mle`).
+  sys is the largest deviation of any of them from the quoted value, less the
+  statistical noise of that deviation (`systematic`).
 * `error = sqrt(stat^2 + sys^2)`.
 
 Window rule (`choose_windows`): tau_eff(x) = 1 - dlog P(X >= x)/dlog x on log
@@ -32,10 +31,10 @@ max(PLATEAU_TOL, 2 stat) of the run's median.  The large-avalanche window is
 the flat run, among points with x >= `LARGE_XMIN` (all points where fewer
 than three lie there), spanning the widest range of log x (ties: the higher
 one); where nothing is flat, the three consecutive points of least spread.
-The run is shrunk by sqrt(2) at each end (where it still spans a factor 2),
-so that the family of windows (below) stays on the plateau; its upper half in
-log x (at least a factor 3), where corrections to scaling are smallest, joins
-the family, so the drift of the local exponent across the window enters `sys`.  The
+The window is that run shrunk by sqrt(2) at each end (where it still spans a
+factor 2), so that its family of windows stays on the plateau; its upper half
+in log x (at least a factor 3), where corrections to scaling are smallest,
+joins the family, so the drift of the local exponent enters `sys`.  The
 distribution has *two scales* when the median of the first three tau_eff
 points (x = 1 .. ~4) exceeds the plateau by more than `TWO_SCALE`; the
 crossover is then where tau_eff, followed down from the plateau, first reaches
