@@ -1,4 +1,4 @@
-"""Validated, frozen model configuration (MODEL.md, "State and parameters").
+"""Validated, frozen model configuration (docs/MODEL.md, "State and parameters").
 
 Every value is checked here, before any Taichi field is allocated, and a bad
 value raises :class:`ConfigError` with a one-line message that names the

@@ -1,6 +1,6 @@
 """The dense reference stepper: every site decides in every synchronous step.
 
-One kernel call per step and per phase, MODEL.md read literally: each site
+One kernel call per step and per phase, docs/MODEL.md read literally: each site
 that is a candidate (affected within the memory window) decides from the
 heights at time t, all moves are applied at once by each site *gathering*
 what its upward neighbours sent (the fast engine scatters), and `affect_all`

@@ -2,7 +2,7 @@
 
 Each replica's avalanches run serially inside the kernel (the outermost,
 parallel loop runs over replicas).  A step visits only the candidate sites
-that could topple ("active" sites), which MODEL.md allows because it equals
+that could topple ("active" sites), which docs/MODEL.md allows because it equals
 the dense sweep; `taichi_slides.dense` is that sweep, and the tests compare
 the two bit for bit.
 

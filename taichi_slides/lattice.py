@@ -1,4 +1,4 @@
-"""Lattice geometry (MODEL.md, "Lattice"): neighbour tables of the brick array.
+"""Lattice geometry (docs/MODEL.md, "Lattice"): neighbour tables of the brick array.
 
 Sites are numbered `s = i * W + j`.  The tables are plain NumPy arrays, built
 once per config and copied into Taichi fields by the engines, so no kernel

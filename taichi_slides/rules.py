@@ -1,4 +1,4 @@
-"""The toppling rule of one site for one synchronous step (MODEL.md, "One step").
+"""The toppling rule of one site for one synchronous step (docs/MODEL.md, "Relaxation").
 
 Both engines call `decide`; it reads heights at time t only and returns how
 many grains the site sends to its left and right downward neighbours.  This

@@ -19,7 +19,7 @@ _RANDOM_INIT_TAG = 0x5EED1A7714A1
 def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
     """Heights i.i.d. uniform in {0 .. m-1}, m = min(hc, sigma_c), from the counter-based hash.
 
-    m = hc is MODEL.md's random start.  When hc > sigma_c that start would hold
+    m = hc is the plain random start (docs/MODEL.md).  When hc > sigma_c that start would hold
     slopes >= sigma_c that no rule relaxes until something lands nearby, so the
     range is capped at sigma_c (README, "Decisions": "Random start").
     """
@@ -47,7 +47,7 @@ def check_heights(heights: np.ndarray, config: ModelConfig, replicas: int) -> np
         raise ConfigError("heights must be < 2**30")
     if not slopes_stable(h, config):
         raise ConfigError(f"heights must have every slope < sigma_c = {config.sigma_c} "
-                          "(MODEL.md: each avalanche starts from a slope-stable pile)")
+                          "(docs/MODEL.md: each avalanche starts from a slope-stable pile)")
     return np.ascontiguousarray(h, dtype=np.int32)
 
 

@@ -1,6 +1,6 @@
-"""A third, pure-Python implementation of MODEL.md for tiny lattices.
+"""A third, pure-Python implementation of docs/MODEL.md for tiny lattices.
 
-Written from MODEL.md, with dictionaries, sharing with the package only the
+Written from docs/MODEL.md, with dictionaries, sharing with the package only the
 random numbers (the RNG twins, the 32-bit mu0 threshold of the README's
 "Decisions", and the integer form of `memory`), so that the draws agree: it
 checks the Taichi rule and both Taichi engines, not just one against the other.

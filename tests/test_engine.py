@@ -106,7 +106,9 @@ def test_supercritical_candidate_that_fails_its_draw_ends_the_avalanche(engine):
         assert eng.heights()[0].tolist() == [[0, 0], [2, 0]]
 
 
-def test_memory_one_against_memory_inf():
+def test_the_oracle_with_memory_one_against_memory_inf():
+    # (On the engines directly: test_a_site_that_sends_and_receives_as_much_is_not_affected and
+    # test_the_memory_window_ends_at_a_plus_tc_minus_one below.)
     # memory = 1: a site may topple at step t only if it was affected at step t (MODEL.md's
     # Ref. LTU limit); memory = inf lets a candidate that failed its draw retry later.  Same
     # lattice and seeds: the memory = 1 rule holds in every step, and the dynamics do differ.
@@ -134,9 +136,10 @@ def test_memory_one_against_memory_inf():
             assert np.array_equal(eng.heights()[0], expect_h)
 
 
-def test_global_disorder_diffuses_all_or_none():
+def test_the_oracle_with_global_disorder_diffuses_all_or_none():
     # disorder = global: in each step the candidates with h >= hc share one draw, so either all of
-    # them diffuse (d = 1) or none does.
+    # them diffuse (d = 1) or none does.  This checks the oracle (which the engines must equal,
+    # below); the engines are checked directly in test_global_disorder_diffuses_all_candidates_or_none.
     cfg = ModelConfig(L=6, W=5, mu0=0.5, disorder="global", boundary="periodic", sigma_c=3)
     o = Oracle(cfg, 1, random_heights(cfg, 1, 1)[0])
     all_steps = none_steps = 0
@@ -301,3 +304,131 @@ def test_largest_avalanche_map_matches_its_record():
             assert grains[r] == g  # grain index since the start of the run
             assert (maps[r] > 0).sum() == recs["size"][r, g]
             assert maps[r].sum() == recs["mass"][r, g]
+
+
+# --- hand-worked cases of the lattice's edges, "affected" and the memory window ---------
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_odd_row_right_neighbour_of_the_last_column_is_a_side_sink(engine):
+    # L = 3, W = 2, open, mu0 = 1.  (0,1) = 1 and (1,1) = 1.  The grain makes (0,1) = 2: it
+    # sends one grain to each of (1,0), (1,1) (even row: columns j-1, j).  Step 1: (1,1) = 2
+    # sends one grain to (2,1) and one to its right neighbour, column 2 of an odd row: the
+    # side sink.  (1,0) = 1 and (2,1) = 1 stay.
+    cfg = ModelConfig(L=3, W=2, mu0=1.0)
+    with engine(cfg, seed=5) as eng:
+        eng.set_state(np.array([[0, 1], [0, 1], [0, 0]]))
+        rec = as_lists(eng.run(1, column=1))[0]
+        assert rec == dict(duration=2, size=2, mass=2, grains_moved=4, outflow_bottom=0,
+                           outflow_side=1, length=2, width=1)
+        assert eng.heights()[0].tolist() == [[0, 0], [1, 0], [0, 1]]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("L", [1, 2])
+def test_bottom_corner_sites_drain_into_the_bottom_sink(engine, L):
+    # The corner of the last row whose neighbour column lies outside 0 .. W-1 sends both
+    # grains to the bottom sink, none to the side (the bottom sink takes precedence).
+    # L = 1: the last row is even, (0,0)'s left neighbour is column -1.
+    # L = 2: the last row is odd, (1,1)'s right neighbour is column W = 2; the grain reaches
+    # it through (0,1) = 2, which sends one grain each to (1,0) and (1,1).
+    cfg = ModelConfig(L=L, W=2, mu0=1.0)
+    with engine(cfg, seed=6) as eng:
+        if L == 1:
+            eng.set_state(np.array([[1, 0]]))
+            rec = as_lists(eng.run(1, column=0))[0]
+            assert rec == dict(duration=1, size=1, mass=1, grains_moved=2, outflow_bottom=2,
+                               outflow_side=0, length=1, width=1)
+            assert not eng.heights().any()
+        else:
+            eng.set_state(np.array([[0, 1], [0, 1]]))
+            rec = as_lists(eng.run(1, column=1))[0]
+            assert rec == dict(duration=2, size=2, mass=2, grains_moved=4, outflow_bottom=2,
+                               outflow_side=0, length=2, width=1)
+            assert eng.heights()[0].tolist() == [[0, 0], [1, 0]]
+
+
+# L = 2, W = 2, open: a = (0,0) -> (side sink, c); b = (0,1) -> (c, d); c = (1,0) and
+# d = (1,1) drain into the bottom sink.  c is fed by a and b, d by b alone.
+A, B, C, D = 0, 1, 2, 3  # site indices i * W + j
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("memory", [1, "inf"])
+def test_a_site_that_sends_and_receives_as_much_is_not_affected(engine, memory):
+    # mu0 = 1, hc = 2, heights a = 2, b = 3, c = 1, d = 0; the grain lands on b.
+    # step 0: b = 4 topples: c = 2, d = 1, b = 2.  Affected at 1: b, c, d and a (feeds c).
+    # step 1: a, b, c (all at 2) topple: a -> side sink and c, b -> c and d, c -> bottom 2.
+    #   c sent 2 and got 2: no net change.  a, b, d changed.
+    # memory = 1: only sites affected at 2 are candidates at 2: a, b, d (c is not: its own
+    #   height and its downward "neighbours", the sink, did not change).  d = 2 topples; c
+    #   keeps its 2 grains.  Records: mass 1 + 3 + 1, outflow bottom 2 + 2.
+    # memory = inf: c is still a candidate (affected at 1) and topples again at step 2.
+    cfg = ModelConfig(L=2, W=2, mu0=1.0, memory=memory)
+    with engine(cfg, seed=7) as eng:
+        eng.set_state(np.array([[2, 3], [1, 0]]))
+        rec = as_lists(eng.run(1, column=1))[0]
+        if memory == 1:
+            assert rec == dict(duration=3, size=4, mass=5, grains_moved=10, outflow_bottom=4,
+                               outflow_side=1, length=2, width=2)
+            assert eng.heights()[0].tolist() == [[0, 0], [2, 0]]
+        else:
+            assert rec == dict(duration=3, size=4, mass=6, grains_moved=12, outflow_bottom=6,
+                               outflow_side=1, length=2, width=2)
+            assert not eng.heights().any()
+
+
+def _draw_ok(seed, step, site, cfg):
+    from taichi_slides import rng
+    gk = rng.grain_key_py(seed, 0, 0)
+    return rng.site_draw_py(rng.step_key_py(gk, step), site, 0) >> 32 < cfg.mu0_threshold
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_memory_window_ends_at_a_plus_tc_minus_one(engine):
+    # mu0 = 1/2, hc = 2, sigma_c = 7, heights a = 0, b = 1, c = 1, d = 5; the grain lands on b.
+    # A seed is chosen (from the RNG twins) whose draws give: step 0 b succeeds (b -> c, d);
+    # then c = 2 and d = 6 are affected at step a = 1.  d succeeds at steps 1, 2, 3 (it
+    # changes every step, so it stays affected, 6 -> 4 -> 2 -> 0, keeping the avalanche
+    # going); c fails at steps 1 and 2 and succeeds at step 3.  c is never affected again:
+    # its height does not change and its downward neighbours are the sink.
+    # memory = 3: step 3 = a + t_c - 1 is in c's window, so c topples there (2 grains out).
+    # memory = 2: step 3 = a + t_c is not; c keeps its 2 grains.
+    base = ModelConfig(L=2, W=2, mu0=0.5, sigma_c=7)
+
+    def wanted(seed):
+        return (_draw_ok(seed, 0, B, base) and all(_draw_ok(seed, t, D, base) for t in (1, 2, 3))
+                and not _draw_ok(seed, 1, C, base) and not _draw_ok(seed, 2, C, base)
+                and _draw_ok(seed, 3, C, base))
+    seed = _seed_where(wanted)
+    for memory, c_topples in [(3, True), (2, False)]:
+        with engine(base.replace(memory=memory), seed=seed) as eng:
+            eng.set_state(np.array([[0, 1], [1, 5]]))
+            rec = as_lists(eng.run(1, column=1))[0]
+            n = 1 + 3 + c_topples
+            assert rec == dict(duration=4, size=2 + c_topples, mass=n, grains_moved=2 * n,
+                               outflow_bottom=6 + 2 * c_topples, outflow_side=0, length=2,
+                               width=1 + c_topples), memory
+            assert eng.heights()[0].tolist() == [[0, 0], [0 if c_topples else 2, 0]], memory
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_global_disorder_diffuses_all_candidates_or_none(engine):
+    # The net-zero lattice above with mu0 = 1/2 and memory = 1, on 256 replicas (independent
+    # draws), all from a = 2, b = 3, c = 1, d = 0 with the grain on b.  Step 0: b alone draws.
+    # Step 1: a, b, c (all at 2) are candidates with h >= hc.  disorder = global: one draw,
+    # so all three topple or none; then step 2 has d alone.  The mass is 0, 1, 1 + 3 or
+    # 1 + 3 + 1, never 2 or 3, with probabilities 1/2, 1/4, 1/8, 1/8.  disorder = site:
+    # partial steps (mass 2 or 3) occur.
+    R = 256
+    heights = np.array([[2, 3], [1, 0]])
+    masses = {}
+    for disorder in ("global", "site"):
+        cfg = ModelConfig(L=2, W=2, mu0=0.5, memory=1, disorder=disorder)
+        with engine(cfg, replicas=R, seed=8) as eng:
+            eng.set_state(heights)
+            masses[disorder] = eng.run(1, column=1)["mass"][:, 0]
+    g = masses["global"]
+    assert set(g.tolist()) == {0, 1, 4, 5}
+    sigma = np.sqrt(0.25 / R)
+    assert abs((g == 0).mean() - 0.5) < 4 * sigma  # b's step-0 draw, 4 sigma
+    assert np.isin(masses["site"], [2, 3]).any()

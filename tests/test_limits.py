@@ -34,25 +34,40 @@ def test_dhar_ramaswamy_exact_properties(boundary):
     eng.close()
 
 
+def _sigma_of_mean(series):
+    """Standard error of the mean of (blocks, replicas) block means: replicas independent,
+    blocks an AR(1) series with its measured lag-1 correlation r, so the naive error is
+    scaled by sqrt((1 + r) / (1 - r))."""
+    x = series - series.mean()
+    r = (x[1:] * x[:-1]).sum() / (x ** 2).sum()
+    return series.std(ddof=1) / np.sqrt(series.size) * np.sqrt((1 + r) / (1 - r)), r
+
+
 def test_dhar_ramaswamy_mean_height_and_mass_per_grain():
-    # From the uniform random start (which *is* the steady state) the mean height stays 1/2:
-    # over 4 replicas x 128 x 64 sites and 50 snapshots the standard error is ~0.0005 (sites are
-    # uncorrelated); we allow 0.005.  With periodic sides every grain leaves at the bottom
-    # after L rows, two grains per toppling: <mass> = L/2 exactly in the mean.
-    L = 128
-    cfg = ModelConfig(L=L, W=64, mu0=1.0, boundary="periodic")
+    # From the uniform random start (which *is* the steady state) the mean height stays 1/2,
+    # and with periodic sides every grain leaves at the bottom after L rows, two grains per
+    # toppling: <mass> = L/2 per grain exactly in the mean.  Each within 4 sigma of the
+    # mean of 4 replicas x 50 blocks of 2000 grains (sigma: `_sigma_of_mean`; successive
+    # height snapshots are correlated, r ~ 0.6).  In the steady state each site is a fair
+    # bit, so one snapshot's mean has the standard deviation 0.5 / sqrt(L W) exactly; the
+    # scatter of the 200 snapshots is checked against it (relative error of a sample sd:
+    # 1 / sqrt(2 * 199) = 0.05, so 0.2 is 4 sigma).
+    L, W = 128, 64
+    cfg = ModelConfig(L=L, W=W, mu0=1.0, boundary="periodic")
     eng = FastEngine(cfg, replicas=4, seed=2, batch=4096)
     eng.initialize("random")
     means, masses = [], []
     for _ in range(50):
         recs = eng.run(2000)
-        means.append(eng.heights().mean())
-        masses.append(recs["mass"])
+        means.append(eng.heights().mean(axis=(1, 2)))
+        masses.append(recs["mass"].mean(axis=1))
     eng.close()
-    assert abs(np.mean(means) - 0.5) < 0.005
-    mass = np.concatenate(masses, axis=1)
-    err = mass.std() / np.sqrt(mass.size) * 10  # generous: successive grains are correlated
-    assert abs(mass.mean() - L / 2) < max(err, 0.02 * L)
+    means, masses = np.array(means), np.array(masses)  # (blocks, replicas)
+    assert 0.8 < means.std(ddof=1) / (0.5 / np.sqrt(L * W)) < 1.2
+    sigma_h, _ = _sigma_of_mean(means)
+    assert abs(means.mean() - 0.5) < 4 * sigma_h, (means.mean(), sigma_h)
+    sigma_m, _ = _sigma_of_mean(masses)
+    assert abs(masses.mean() - L / 2) < 4 * sigma_m, (masses.mean(), sigma_m)
     assert recs["outflow_side"].sum() == 0
 
 
@@ -104,11 +119,15 @@ def test_steady_state_outflow_is_one_per_grain():
     # MODEL.md: in the steady state the mean of J is 1 per driven grain.  Over 2 x 100k grains
     # J - 1 = -(change of the pile content) / grains, and the content of a 32 x 32 pile at
     # mu0 = 0.7 fluctuates by far less than 1 % of 10^5 grains.
+    # Exactly: sum of J = grains - (content after - content before), per replica.
     cfg = ModelConfig(L=32, W=32, mu0=0.7, boundary="periodic")
     eng, _ = run(cfg, 20_000)
+    before = eng.heights().sum(axis=(1, 2))
     recs = eng.run(100_000)
+    after = eng.heights().sum(axis=(1, 2))
     eng.close()
     J = recs["outflow_bottom"] + recs["outflow_side"]
+    assert np.array_equal(J.sum(axis=1), 100_000 - (after - before))
     assert abs(J.mean() - 1) < 0.01
     assert recs["outflow_side"].sum() == 0  # periodic: no side sinks
 
