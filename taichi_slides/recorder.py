@@ -203,6 +203,8 @@ def _new_temp(path: str) -> str:
             return temp
         except FileExistsError:
             continue
+        except OSError as exc:  # no space, no inodes, a read-only file system, ...
+            raise RunWriteError(f"cannot create {temp} ({reason(exc)}); {path} is unchanged") from None
     raise RunWriteError(f"cannot create a temporary file beside {path}")
 
 

@@ -209,6 +209,21 @@ def test_a_resume_that_cannot_copy_its_file_keeps_it(tmp_path, capsys, good, mon
     assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
 
 
+def test_no_room_for_the_temporary_file_is_one_line(tmp_path, capsys, good, monkeypatch):
+    before = digest(good)
+    real_open = os.open
+
+    def full(path, *args, **kwargs):  # no inode left for the sibling NAME.partial-PID
+        if ".partial-" in str(path):
+            raise OSError(28, "No space left on device")
+        return real_open(path, *args, **kwargs)
+    monkeypatch.setattr(recorder.os, "open", full)
+    refused(capsys, run_cli(*TINY, "--grains", 10, "--out", good, "--force"), "temp",
+            "No space left on device", status=simulate.EXIT_WRITE_FAILED)
+    monkeypatch.undo()
+    assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
+
+
 def test_an_unwritable_home_moves_the_kernel_cache_and_says_so_once(tmp_path):
     home = tmp_path / "home"
     home.write_text("a file, so nothing can be made under it (root ignores permission bits)")
