@@ -12,8 +12,14 @@ run time).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import pickle
 import platform
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -94,7 +100,7 @@ def dist(plan, progress):
     for r in plan.group("dist"):
         d = read_run(r.file)
         pool = A.pool_runs([d])
-        res = A.analyze_pool(pool)
+        res = A.analyze_pool(pool, observables=("duration", "size", "mass", "length", "D_par", "zeta"))
         cum = {k: A.cumulative(np.concatenate(pool.values(k))) for k in TAU_OBS}
         extra = {k: A.fit_exponent(pool.values(k), name=k) for k in ("grains_moved",)}
         # duration with the final quiet step counted: the other definition of a duration
@@ -105,6 +111,9 @@ def dist(plan, progress):
         if abs(d.model.mu0 - paper.MU0_STAR) < 1e-9:
             extra["decades"] = decade_windows(pool)
         extra["height"] = A.time_mean_height(pool.current(), d.state["heights"])
+        tot = d.state["totals"]  # since the start of the run (transient included): a share, not a fit
+        extra["slope_share"] = float(np.sum(tot["slope_grains"]) / max(1, np.sum(tot["grains_moved"])))
+        extra["transient"] = int(d.transient.get("grains", 0))
         sizes = np.concatenate(pool.values("size", avalanches_only=False))
         out[float(d.model.mu0)] = {"analysis": res, "cum": cum, "extra": extra, "stats": stats_of([d]),
                                    "zero_fraction": float((sizes == 0).mean()), "run": d.path}
@@ -249,6 +258,7 @@ def convergence(plan, dist_data):
             rows.append({"seconds": secs * m / n, "grains": m * len(pool.chains), "stat": f.stat, "tau": f.tau})
             m //= 2
         out["mu0_04"] = sorted(rows, key=lambda r: r["seconds"])
+        out["L04"] = int(d.model.L)
     return out
 
 
@@ -281,36 +291,69 @@ def variants(plan, variant_runs):
 
 # --- everything --------------------------------------------------------------------
 
+class Cache:
+    """Analysis results per group, pickled in RUNS/analysis, keyed by the group's input files
+    (their names carry the hash of their configuration; size and mtime catch a rerun) and by
+    the source of the analysis code: a second call with nothing new only redraws."""
+
+    def __init__(self, plan):
+        self.dir = plan.runs_dir / "analysis"
+        code = b"".join(Path(m.__file__).read_bytes() for m in (A, sys.modules[__name__], paper))
+        self.code = hashlib.sha256(code).hexdigest()[:12]
+
+    def get(self, name, files, compute):
+        stamp = [(os.path.basename(str(f)), os.path.getsize(f), int(os.path.getmtime(f))) for f in files]
+        key = hashlib.sha256(json.dumps([name, stamp, self.code]).encode()).hexdigest()[:12]
+        path = self.dir / f"{name}_{key}.pkl"
+        if path.exists():
+            try:
+                with open(path, "rb") as fh:
+                    return pickle.load(fh)
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+                pass  # a damaged cache is recomputed
+        value = compute()
+        self.dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        with open(tmp, "wb") as fh:
+            pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+        return value
+
+
 def analyse(plan, variant_runs, progress) -> dict:
     parts = set(plan.parts)
+    cache = Cache(plan)
+    files = {g: [r.file for r in plan.group(g)] for g in ("fig1", "dist", "fss", "fig6", "fig8", "slope", "conv",
+                                                          "rules")}
     data = {"mode": plan.mode, "machine": machine(), "parts": sorted(parts)}
     if "fig1" in parts:
-        data["fig1"] = fig1(plan)
+        data["fig1"] = cache.get("fig1", files["fig1"], lambda: fig1(plan))
         progress.step("analysed fig1")
     if parts & {"fig2", "fig3", "convergence", "study"}:
-        data["dist"] = dist(plan, progress)
-        data["mu0_star"] = mu0_star_of(plan)
+        data["dist"] = cache.get("dist", files["dist"], lambda: dist(plan, progress))
+        data["mu0_star"] = cache.get("mu0_star", files["dist"], lambda: mu0_star_of(plan))
         for p in ("fig2", "fig3"):
             if p in parts:
                 progress.step(f"analysed {p}")
     if parts & {"fig4", "fig5", "fig7"}:
-        data["fss"] = fss(plan)
+        data["fss"] = cache.get("fss", files["fss"], lambda: fss(plan))
         for p in ("fig4", "fig5", "fig7"):
             if p in parts:
                 progress.step(f"analysed {p}")
     if "fig6" in parts:
-        data["fig6"] = fig6(plan)
+        data["fig6"] = cache.get("fig6", files["fig6"], lambda: fig6(plan))
         progress.step("analysed fig6")
     if "fig8" in parts:
-        data["fig8"] = fig8(plan)
+        data["fig8"] = cache.get("fig8", files["fig8"], lambda: fig8(plan))
         progress.step("analysed fig8")
     if "slope" in parts:
-        data["slope"] = slope(plan)
+        data["slope"] = cache.get("slope", files["slope"], lambda: slope(plan))
         progress.step("analysed slope")
     if "convergence" in parts:
-        data["conv"] = convergence(plan, data["dist"])
+        data["conv"] = cache.get("conv", files["conv"] + files["dist"], lambda: convergence(plan, data["dist"]))
         progress.step("analysed convergence")
     if "study" in parts:
-        data["variants"] = variants(plan, variant_runs)
+        data["variants"] = cache.get("variants", files["rules"] + [v[-1] for v in variant_runs],
+                                     lambda: variants(plan, variant_runs))
         progress.step("analysed study")
     return data

@@ -39,9 +39,39 @@ def _inset(ax, bounds):
     return ins
 
 
-def _save(fig, path):
+def _legend_outside(ax):
+    """The legend right of the axes: it can never cover a curve or the inset."""
+    ax.legend(fontsize=LEGEND, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
+def _floor(ax, curves):
+    """y axis down to just below the smallest plotted probability (no empty decades)."""
+    low = min((np.min(P[P > 0]) for P in curves if np.any(P > 0)), default=1e-6)
+    ax.set_ylim(bottom=low / 3)
+
+
+def _axes_summary(ax) -> dict:
+    """What an axes shows: its title, labels and every labelled line with its number of points."""
+    lines = [{"label": ln.get_label(), "points": int(np.size(ln.get_xdata()))} for ln in ax.get_lines()
+             if not ln.get_label().startswith("_") and np.size(ln.get_xdata())]
+    for c in ax.containers:  # errorbar plots: the data line is the container's first artist
+        if hasattr(c, "lines") and c.lines[0] is not None and not c.get_label().startswith("_"):
+            lines.append({"label": c.get_label(), "points": int(np.size(c.lines[0].get_xdata()))})
+    out = {"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(), "lines": lines,
+           "images": len(ax.get_images())}
+    insets = [_axes_summary(a) for a in ax.child_axes]
+    if insets:
+        out["insets"] = insets
+    return out
+
+
+def _save(fig, path) -> list:
+    """Write the PNG; return the summary of its axes (results.json keeps it, the tests read it)."""
+    summary = [_axes_summary(ax) for ax in fig.axes if ax.get_visible() and ax.axison and
+               (ax.get_lines() or ax.get_images() or ax.containers)]
     fig.savefig(path)
     plt.close(fig)
+    return summary
 
 
 # --- Fig. 1 -----------------------------------------------------------------------
@@ -55,7 +85,7 @@ def fig1(data, plan, path):
             f"Fig. 1 ({kind}): L = {m['L']}, open sides, mu0 = {m['mu0']}: the largest of {m['grains']:,} "
             f"avalanches\nsize {m['size']}, mass {int(m['count'].sum())}, up to {int(m['count'].max())} "
             f"topplings per site").replace(",", " "))
-    _save(fig, path)
+    return _save(fig, path)
 
 
 # --- Figs. 2 and 3 ------------------------------------------------------------------
@@ -90,7 +120,7 @@ def _trend_inset(ax, dist, obs, bounds, label, exact=None, paper_04=None):
 def fig2(data, plan, path):
     dist = data["dist"]
     mus = [m for m in (*paper.FIG2_MU0, paper.MU0_STAR) if m in dist]
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=FIG_DPI, constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=FIG_DPI, constrained_layout=True)
     for k, m in enumerate(mus):
         x, P = dist[m]["cum"]["duration"]
         ax.loglog(x, P, drawstyle="steps-post", color=f"C{k}", lw=1.3, label=f"mu0 = {m}")
@@ -101,17 +131,17 @@ def fig2(data, plan, path):
     ax.set_ylabel("P(t): fraction of avalanches lasting t steps or longer")
     st = dist[mus[0]]["stats"]
     ax.set_title(f"Fig. 2: L = {st['L']}, open sides, hc = 2, sigma_c = 8; {_grains(st)} per mu0")
-    ax.legend(fontsize=LEGEND, loc="upper right")
-    _trend_inset(ax, dist, "duration", [0.09, 0.08, 0.36, 0.3], "tau_t - 1 (large)",
+    _legend_outside(ax)
+    _trend_inset(ax, dist, "duration", [0.09, 0.08, 0.4, 0.34], "tau_t - 1 (large)",
                  exact=paper.EXACT_MU0_1["duration"], paper_04=paper.LARGE_04["duration"])
-    ax.set_ylim(bottom=min(1e-7, ax.get_ylim()[0]))
-    _save(fig, path)
+    _floor(ax, [dist[m]["cum"]["duration"][1] for m in mus])
+    return _save(fig, path)
 
 
 def fig3(data, plan, path):
     dist = data["dist"]
     mus = [m for m in (*paper.FIG3_MU0, paper.MU0_STAR) if m in dist]
-    fig, axes = plt.subplots(2, 1, figsize=(7, 10), dpi=FIG_DPI, constrained_layout=True)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 10), dpi=FIG_DPI, constrained_layout=True)
     st = dist[mus[0]]["stats"]
     for ax, obs, name, sym in ((axes[0], "mass", "mass n (topplings)", "tau_n"),
                                (axes[1], "size", "size s (distinct sites)", "tau_s")):
@@ -124,21 +154,22 @@ def fig3(data, plan, path):
         ax.set_xlabel(name)
         letter = "n" if obs == "mass" else "s"
         ax.set_ylabel(f"D({letter}): fraction of avalanches of {obs} >= {letter}")
-        ax.legend(fontsize=LEGEND, loc="upper right")
+        _legend_outside(ax)
         exact = paper.EXACT_MU0_1["size"]  # at mu0 = 1 mass = size
-        _trend_inset(ax, dist, obs, [0.09, 0.08, 0.36, 0.3], f"{sym} - 1 (large)", exact=exact,
+        _trend_inset(ax, dist, obs, [0.09, 0.08, 0.4, 0.34], f"{sym} - 1 (large)", exact=exact,
                      paper_04=paper.LARGE_04[obs])
-        ax.set_ylim(bottom=min(1e-7, ax.get_ylim()[0]))
+        _floor(ax, [dist[m]["cum"][obs][1] for m in mus])
     axes[0].set_title(f"Fig. 3: L = {st['L']}, open sides, hc = 2, sigma_c = 8; {_grains(st)} per mu0")
-    _save(fig, path)
+    return _save(fig, path)
 
 
 # --- Figs. 4, 5, 7 --------------------------------------------------------------------
 
 def _fss_figure(data, path, key, xlabel, ylabel, fig_name, sym):
     f = data["fss"]
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=FIG_DPI, constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=FIG_DPI, constrained_layout=True)
     ins = _inset(ax, [0.09, 0.08, 0.38, 0.34])
+    plotted = []
     for k, (L, d) in enumerate(sorted(f["L"].items())):
         if key == "outflow":
             x, P = d["J"]
@@ -146,6 +177,7 @@ def _fss_figure(data, path, key, xlabel, ylabel, fig_name, sym):
         else:
             x, P = d["cum"][key]
             ax.loglog(x, P, drawstyle="steps-post", lw=1.3, color=f"C{k}", label=f"L = {L}")
+        plotted.append(P)
         alpha, phi = multifractal_spectrum(x, P, L)
         ins.plot(alpha, phi, ".", ms=2, color=f"C{k}")
     ins.set_xlabel(f"alpha_{sym} = ln({sym}/X0) / ln(L/L0)", fontsize=INSET)
@@ -162,23 +194,23 @@ def _fss_figure(data, path, key, xlabel, ylabel, fig_name, sym):
     ax.set_title(f"{fig_name}: mu0 = 0.7, open sides, L = {', '.join(map(str, sorted(f['L'])))}; "
                  f"{st['replicas'] // len(f['L'])} x {st['grains_per_replica']:,} grains per L".replace(",", " ")
                  + verdict, fontsize=9)
-    ax.legend(fontsize=LEGEND, loc="upper right")
-    ax.set_ylim(bottom=min(1e-8, ax.get_ylim()[0]))
-    _save(fig, path)
+    _legend_outside(ax)
+    _floor(ax, plotted)
+    return _save(fig, path)
 
 
 def fig4(data, plan, path):
-    _fss_figure(data, path, "duration", "duration t (steps)", "P(t): fraction lasting t or longer",
+    return _fss_figure(data, path, "duration", "duration t (steps)", "P(t): fraction lasting t or longer",
                 "Fig. 4", "t")
 
 
 def fig5(data, plan, path):
-    _fss_figure(data, path, "size", "size s (distinct sites)", "D(s): fraction of size s or larger",
+    return _fss_figure(data, path, "size", "size s (distinct sites)", "D(s): fraction of size s or larger",
                 "Fig. 5", "s")
 
 
 def fig7(data, plan, path):
-    _fss_figure(data, path, "outflow", "outflow current J (grains leaving per avalanche)",
+    return _fss_figure(data, path, "outflow", "outflow current J (grains leaving per avalanche)",
                 "P(J): probability per unit J of an outflow event", "Fig. 7", "J")
 
 
@@ -186,11 +218,12 @@ def fig7(data, plan, path):
 
 def fig6(data, plan, path):
     f = data["fig6"]
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=FIG_DPI, constrained_layout=True)
-    for k, m in enumerate(sorted(f["P"], reverse=True)):
-        if m in paper.FIG6_MU0:
-            x, P = f["P"][m]
-            ax.loglog(x, P, "o-", ms=2.5, lw=1, color=f"C{k}", label=f"mu0 = {m}")
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=FIG_DPI, constrained_layout=True)
+    plotted = []
+    for k, m in enumerate(m for m in sorted(f["P"], reverse=True) if m in paper.FIG6_MU0):
+        x, P = f["P"][m]
+        plotted.append(P)
+        ax.loglog(x, P, "o-", ms=2.5, lw=1, color=f"C{k}", label=f"mu0 = {m}")
     ins = _inset(ax, [0.09, 0.08, 0.4, 0.36])
     for sc, marker, fill in ((8, "^", "none"), (4, "^", None)):
         pts = f["interval"][sc]
@@ -213,9 +246,9 @@ def fig6(data, plan, path):
     ax.set_ylabel("P(J): probability per unit J of an outflow event")
     ax.set_title(f"Fig. 6: L = {st['L']}, periodic sides, sigma_c = 8 (inset: 8 and 4); "
                  f"{_grains(st)} per point", fontsize=10)
-    ax.legend(fontsize=LEGEND, loc="upper right")
-    ax.set_ylim(bottom=min(1e-8, ax.get_ylim()[0]))
-    _save(fig, path)
+    _legend_outside(ax)
+    _floor(ax, plotted)
+    return _save(fig, path)
 
 
 # --- Fig. 8 ------------------------------------------------------------------------------
@@ -246,7 +279,7 @@ def fig8(data, plan, path):
     st = f[mus[0]]["stats"]
     np.atleast_1d(axes)[-1].set_xlabel("t (thousands of driven grains)")
     fig.suptitle(f"Fig. 8: outflow current, L = {st['L']}, periodic sides; {_grains(st)} per mu0", fontsize=11)
-    _save(fig, path)
+    return _save(fig, path)
 
 
 # --- the mean slope -------------------------------------------------------------------------
@@ -266,7 +299,7 @@ def slope(data, plan, path):
     ax.set_title(f"Mean slope: L = {st['L']}, periodic sides, sigma_c = 8; {_grains(st)} after the transient",
                  fontsize=10)
     ax.legend(fontsize=LEGEND, loc="center right")
-    _save(fig, path)
+    return _save(fig, path)
 
 
 # --- error against run time -----------------------------------------------------------------
@@ -285,9 +318,10 @@ def convergence(data, plan, path):
             s = np.array([r["seconds"] for r in rows])
             e = np.array([r[key]["error"] for r in rows])
             st = np.array([r[key]["stat"] for r in rows])
-            ax.loglog(s, e, "o-", color=f"C{k}", ms=4, label=f"L = {L}: total error")
-            ax.fill_between(s, st * 1e-3, st, color=f"C{k}", alpha=0.15, lw=0,
-                            label=f"L = {L}: stat error (band)")
+            ax.loglog(s, e, "o-", color=f"C{k}", ms=4, label=f"L = {L}: |estimate - exact|")
+            ax.fill_between(s, np.maximum(e - st, e * 0.05), e + st, color=f"C{k}", alpha=0.2, lw=0,
+                            label=f"L = {L}: ± stat error")
+            ax.loglog(s, st, ":", color=f"C{k}", lw=1.2, label=f"L = {L}: stat error alone")
         first = min((r for rows in c["L"].values() for r in rows if key in r), key=lambda r: r["seconds"],
                     default=None)
         if first is not None:
@@ -296,9 +330,7 @@ def convergence(data, plan, path):
         ax.set_xlabel("wall seconds of recording (1 thread)")
         ax.set_ylabel(label)
         ax.set_title(f"mu0 = 1 (exact), periodic sides: {label}", fontsize=9)
-        ax.legend(fontsize=7, loc="lower left", ncol=2)
-        lo = min(ax.get_lines()[0].get_ydata().min(), 1e-4)
-        ax.set_ylim(bottom=lo / 3)
+        ax.legend(fontsize=7, loc="lower left", ncol=3)
     ax = axes[4]
     rows = c.get("mu0_04", [])
     if rows:
@@ -307,14 +339,21 @@ def convergence(data, plan, path):
         ax.loglog(s, rows[0]["stat"] * np.sqrt(s[0] / s), "k--", lw=0.9, label="∝ 1/√time")
         ax.set_xlabel("wall seconds of recording (1 thread)")
         ax.set_ylabel("stat error of tau_t")
-        ax.set_title("mu0 = 0.4, L = 128, open sides: statistical error of tau_t", fontsize=9)
+        ax.set_title(f"mu0 = 0.4, L = {c['L04']}, open sides: statistical error of tau_t (automatic window)",
+                     fontsize=9)
         ax.legend(fontsize=8, loc="lower left")
     axes[5].axis("off")
-    axes[5].text(0.0, 0.9, "Where the total error (points) leaves its stat band and\n"
-                           "flattens, the finite-size bias of that L dominates:\n"
-                           "longer runs no longer help; a larger L does.", fontsize=10, va="top")
+    axes[5].text(0.0, 0.95, "Points: |estimate - exact| after that much recording.\n"
+                            "Band: ± its statistical error; dotted: the statistical\n"
+                            "error alone, which falls as 1/√time (dashed).\n\n"
+                            "While the points lie inside their band, statistics\n"
+                            "dominate. Where they flatten above the dotted line,\n"
+                            "the finite-size bias of that L dominates: a longer\n"
+                            "run no longer helps, a larger L does.\n\n"
+                            "Mean height and grains moved have no window and\n"
+                            "(nearly) no finite-size bias at mu0 = 1.", fontsize=10, va="top")
     fig.suptitle(f"Error against run time on this machine: {c['machine']}", fontsize=11)
-    _save(fig, path)
+    return _save(fig, path)
 
 
 DRAW = {"fig1.png": fig1, "fig2.png": fig2, "fig3.png": fig3, "fig4.png": fig4, "fig5.png": fig5,
@@ -322,5 +361,6 @@ DRAW = {"fig1.png": fig1, "fig2.png": fig2, "fig3.png": fig3, "fig4.png": fig4, 
         "convergence.png": convergence}
 
 
-def draw(name, data, plan, path):
-    DRAW[name](data, plan, path)
+def draw(name, data, plan, path) -> list:
+    """Draw one output; returns what each of its axes shows (`_axes_summary`)."""
+    return DRAW[name](data, plan, path)

@@ -20,7 +20,11 @@ import numpy as np
 import paper
 from repro_analysis import SYMBOL, TAU_OBS, diff, err, est, from_fit
 
-RULE = "agrees: |ours - paper| <= 2 x sqrt(stat^2 + sys^2 + paper_error^2)"
+RULE = ("agrees: |ours - paper| <= 2 x sqrt(stat^2 + sys^2 + paper_error^2); for an exponent also "
+        "the paper's value must be reachable: some local slope tau_eff(x) of our distribution in "
+        "that regime (small: x up to the crossover; large: from the crossover to the end of the "
+        "automatic window) lies within 2 stat of it, since a fit over any window there returns a "
+        "value between the extreme local slopes")
 ROW_PARTS = {"fig2": "dist", "fig3": "dist", "fig4": "fss", "fig5": "fss", "fig7": "fss", "fig6": "fig6",
              "fig8": "fig8", "slope": "slope", "study": "study", "convergence": "conv"}
 
@@ -32,7 +36,42 @@ def verdict(ours: dict, value: float, paper_error: float = 0.0) -> str:
     return "agrees" if abs(ours["value"] - value) <= 2 * e else "disagrees"
 
 
+def reach(fit, target, small=False):
+    """Range of the local slopes (effective exponents, +- 2 stat) in one regime of a fit, and
+    whether `target` lies in it.  Regimes: small = x <= crossover, large = crossover .. the
+    upper end of the large window (beyond it the cutoff makes every larger value 'reachable')."""
+    if fit is None:
+        return None
+    eff = fit.effective
+    if eff is None or eff.x.size == 0:
+        return None
+    cross = getattr(fit, "crossover", None)
+    if small:
+        if cross is None:
+            return None
+        sel = eff.x <= cross
+    else:
+        top = fit.xmax
+        low = cross if cross is not None else 0
+        sel = (eff.x >= low) & (eff.x <= top)
+    if not np.any(sel):
+        return None
+    lo = float(np.min(eff.value[sel] - 2 * eff.stat[sel]))
+    hi = float(np.max(eff.value[sel] + 2 * eff.stat[sel]))
+    return {"min": lo, "max": hi, "reachable": bool(lo <= target <= hi)}
+
+
+def judged(ours, value, paper_error, r):
+    """The verdict of RULE: combined error, and (for exponents) reachability."""
+    v = verdict(ours, value, paper_error)
+    if v == "agrees" and r is not None and not r["reachable"]:
+        return "disagrees"
+    return v
+
+
 def row(rid, quantity, where, paper_value, ours, stats, verdict_, source, paper_error=None, checked=""):
+    """One line of the main table; `checked` (the study's account) is kept for disagreements
+    and for rows whose criterion it states."""
     return {"id": rid, "quantity": quantity, "where": where, "paper": paper_value, "paper_error": paper_error,
             "ours": ours, "stats": stats, "verdict": verdict_, "source": source, "checked": checked}
 
@@ -53,29 +92,39 @@ def dist_rows(data, study):
     st = dist[star]["stats"]
     rows = []
     where = f"mu0 = {star}, L = {st['L']}, open"
-    for obs in TAU_OBS:
-        o = _tau(dist, star, obs)
-        rows.append(row(f"{SYMBOL[obs]}@0.4", f"{SYMBOL[obs]}, large avalanches", where, paper.LARGE_04[obs],
-                        o, st, verdict(o, paper.LARGE_04[obs]), "fig2/fig3", checked=study.explain(obs, False)))
     geo = dist[star]["analysis"]
-    for name, fit in (("tau_l", geo.exponents.get("length")), ("D_par", geo.geometry.get("D_par")),
-                      ("zeta", geo.geometry.get("zeta"))):
-        o = from_fit(fit)
-        key = {"tau_l": "length", "D_par": "D_par", "zeta": "zeta"}[name]
-        rows.append(row(f"{name}@0.4", name, where, paper.GEOMETRY_04[key], o, st,
-                        verdict(o, paper.GEOMETRY_04[key], paper.GEOMETRY_ERROR), "geometry",
-                        paper_error=paper.GEOMETRY_ERROR, checked=study.explain(key, False)))
-    for obs in TAU_OBS:
-        o = _tau(dist, star, obs, small=True)
-        rows.append(row(f"{SYMBOL[obs]}^s@mu0*", f"{SYMBOL[obs]}^s, small avalanches", where,
-                        paper.SMALL_AT_STAR[obs], o, st, verdict(o, paper.SMALL_AT_STAR[obs]), "fig2/fig3",
-                        checked=study.explain(obs, True)))
+    specs = [(f"{SYMBOL[o]}@0.4", f"{SYMBOL[o]}, large avalanches", o, False, paper.LARGE_04[o], 0.0,
+              geo.exponents.get(o)) for o in TAU_OBS]
+    specs += [(f"{n}@0.4", n, key, False, paper.GEOMETRY_04[key], paper.GEOMETRY_ERROR, fit)
+              for n, key, fit in (("tau_l", "length", geo.exponents.get("length")),
+                                  ("D_par", "D_par", geo.geometry.get("D_par")),
+                                  ("zeta", "zeta", geo.geometry.get("zeta")))]
+    specs += [(f"{SYMBOL[o]}^s@mu0*", f"{SYMBOL[o]}^s, small avalanches", o, True, paper.SMALL_AT_STAR[o], 0.0,
+               geo.exponents.get(o)) for o in TAU_OBS]
+    for rid, quantity, key, small, value, perr, fit in specs:
+        o = from_fit(fit.small if small and fit is not None else fit)
+        r = reach(fit, value, small)
+        v = judged(o, value, perr, r)
+        note = study.explain(key, small) if v == "disagrees" else ""
+        if r is not None:
+            note = (f"local slopes in this regime span {r['min']:.3f}..{r['max']:.3f} (± 2 stat): the paper's "
+                    f"{value} is {'' if r['reachable'] else 'not '}reachable. " + note).strip()
+        rows.append(row(rid, quantity, where, value, {**o, "reach": r}, st, v,
+                        "geometry" if key in ("length", "D_par", "zeta") else "fig2/fig3",
+                        paper_error=perr or None, checked=note))
     ms = data.get("mu0_star", {})
-    for sig, v in ms.get("mu0_star", {}).items():
+    grid = {"L": st["L"], "grains": sum(d["stats"]["grains"] for d in dist.values()),
+            "replicas": sum(d["stats"]["replicas"] for d in dist.values()),
+            "grains_per_replica": st["grains_per_replica"],
+            "wall_seconds": sum(d["stats"]["wall_seconds"] for d in dist.values())}
+    for sig in ("plateau", "spanning", "interval"):
+        v = ms.get("mu0_star", {}).get(sig, {"value": None, "error": None, "criterion": "not computed"})
         o = est(v["value"] if v["value"] is not None else np.nan, v["error"] or np.nan, 0.0)
         rows.append(row(f"mu0*:{sig}", f"mu0* ({sig} signature)", f"L = {st['L']}, open, grid "
-                        f"{', '.join(str(m) for m in sorted(dist))}", paper.MU0_STAR, o, st,
-                        verdict(o, paper.MU0_STAR), "analysis.mu0_star", checked=v["criterion"]))
+                        f"{', '.join(str(m) for m in sorted(dist))}", paper.MU0_STAR, o, grid,
+                        verdict(o, paper.MU0_STAR) if v["value"] is not None else "not measured",
+                        "analysis.mu0_star", checked=v["criterion"] + ("" if v["value"] is not None else
+                                                                         ": not met on this grid")))
     for obs in TAU_OBS:  # the insets' trend: tau_X - 1 from mu0 = 1 to 0.4
         d = diff(_tau(dist, 1.0, obs), _tau(dist, star, obs)) if 1.0 in dist else est(np.nan, np.nan, np.nan)
         exact = float(paper.EXACT_MU0_1["size" if obs == "mass" else obs])
@@ -86,7 +135,8 @@ def dist_rows(data, study):
                         verdict(d, p), "fig2/fig3 insets",
                         checked=f"paper: exact mu0 = 1 value minus its mu0 = 0.4 value; ours {mono}"))
     lo, hi = paper.HIMALAYA_TAU_M
-    m = 0.45 if 0.45 in dist else None
+    inside = [m for m in dist if 0.4 < m < 0.5] or sorted(dist, key=lambda m: abs(m - 0.45))[:1]
+    m = min(inside, key=lambda m: abs(m - 0.45)) if inside else None
     if m is not None:
         o = _tau(dist, m, "mass")
         o = est(o["value"] - 1, o["stat"], o["sys"]) if o["value"] is not None else o
@@ -255,6 +305,13 @@ class Study:
         self._note("duration", True, f"t+1: tau_t^s {self._fmt(from_fit(plus.small)) if plus.small else '-'}.")
         self._note("duration", False, f"t+1: {self._fmt(from_fit(plus))}.")
         p0 = d["zero_fraction"]
+        share = d["extra"]["slope_share"]
+        self.add("rule:ii-share", "How much does rule (ii) move at mu0 = 0.4?",
+                 "grains moved by rule (ii) / all grains moved (run totals)",
+                 {"share": f"{share:.2e}", "transient grains (auto)": str(d["extra"]["transient"])},
+                 "rule (ii) moves a negligible share: no reading of rule (ii) (order, one grain per step, "
+                 "ties) can move the mu0 = 0.4 exponents" if share < 1e-3 else
+                 "rule (ii) carries a visible share: its reading matters")
         self.add("def:zeros", "Zero-size events in the normalisation?", "P over all grains instead of avalanches",
                  {"fraction of grains without toppling": f"{p0:.4f}"},
                  f"P(X >= x) is multiplied by the constant {1 - p0:.4f} for every x >= 1: no exponent changes")
@@ -410,6 +467,34 @@ def _jsonable(x):
     return x
 
 
+def convergence_summary(data) -> list:
+    """Per L and quantity: the error after the whole run, its stat part, and the recording time
+    a run needs for a statistical error of 0.01 and of 0.005 (stat ~ 1/sqrt(time), from the
+    longest prefix)."""
+    c = data.get("conv")
+    if not c:
+        return []
+    out = []
+    labels = {"duration": "tau_t", "size": "tau_s", "height": "mean height", "moved": "grains moved per grain"}
+    for L, rows in sorted(c["L"].items()):
+        for key, name in labels.items():
+            rs = [r for r in rows if key in r]
+            if not rs:
+                continue
+            last = max(rs, key=lambda r: r["seconds"])
+            st, secs = last[key]["stat"], last["seconds"]
+            need = {f"{t:g}": secs * (st / t) ** 2 for t in (0.01, 0.005)}
+            out.append({"L": L, "quantity": name, "seconds": secs, "grains": last["grains"],
+                        "error": last[key]["error"], "stat": st, "seconds_for_stat": need,
+                        "bias_dominates": bool(last[key]["error"] > 2 * st)})
+    for r in c.get("mu0_04", [])[-1:]:
+        out.append({"L": c.get("L04"), "quantity": "tau_t at mu0 = 0.4", "seconds": r["seconds"],
+                    "grains": r["grains"], "error": None, "stat": r["stat"],
+                    "seconds_for_stat": {f"{t:g}": r["seconds"] * (r["stat"] / t) ** 2 for t in (0.01, 0.005)},
+                    "bias_dominates": None})
+    return out
+
+
 def build(data):
     study = Study(data)
     rows = []
@@ -441,8 +526,8 @@ def _fmt_ours(o):
 
 def markdown(result) -> str:
     lines = [f"# Does taichi_slides reproduce Tadić's paper?", "",
-             f"Mode `{result['mode']}`, made {result['made']} on {result['machine']} in {result['wall_seconds']:.0f} s "
-             f"(this call). Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
+             f"Mode `{result['mode']}`, made {result['made']} on {result['machine']}: {result['wall_seconds']:.0f} s "
+             f"wall, {result['cpu_seconds'] or 0:.0f} CPU s (this call). Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
              "states an error only for tau_l, D_par, zeta (±0.03).", "",
              "| quantity | where | paper | ours | L | grains (all replicas) | replicas | wall s | verdict | checked |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -458,11 +543,23 @@ def markdown(result) -> str:
     for s in result["study"]:
         vals = "; ".join(f"{k}: {v if not isinstance(v, list) else ' → '.join(v)}" for k, v in s["values"].items())
         lines.append(f"| {s['id']} | {s['question']} | {s['reading']} | {vals} | {s['conclusion']} |")
+    if result.get("convergence"):
+        lines += ["", "## Error against run time (convergence.png)", "",
+                  "mu0 = 1, periodic sides (exact answers); recording seconds on one thread of this machine. "
+                  "The time for a given statistical error is extrapolated as 1/sqrt(time) from the whole run.", "",
+                  "| L | quantity | run s | grains | total error | stat | s for stat 0.01 | s for stat 0.005 | "
+                  "bias dominates |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in result["convergence"]:
+            e = "-" if r["error"] is None else f"{r['error']:.2g}"
+            b = "-" if r["bias_dominates"] is None else ("yes" if r["bias_dominates"] else "no")
+            lines.append(f"| {r['L']} | {r['quantity']} | {r['seconds']:.0f} | {r['grains']} | {e} | "
+                         f"{r['stat']:.2g} | {r['seconds_for_stat']['0.01']:.3g} | "
+                         f"{r['seconds_for_stat']['0.005']:.3g} | {b} |")
     lines.append("")
     return "\n".join(lines)
 
 
-def write(data, plan, media_dir, wall):
+def write(data, plan, media_dir, wall, cpu=None, figures=None):
     rows, study = build(data)
     path_json = media_dir / "results.json"
     old = {}
@@ -478,9 +575,13 @@ def write(data, plan, media_dir, wall):
         sids = {s["id"] for s in study}
         study = [s for s in old.get("study", []) if s["id"] not in sids and "variants" not in data
                  and "dist" not in data] + study
+    drawn = dict(old.get("figures", {})) if old.get("mode") == plan.mode else {}
+    drawn.update(figures or {})
+    conv = convergence_summary(data) or (old.get("convergence") if old.get("mode") == plan.mode else None)
     result = {"mode": plan.mode, "made": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-              "machine": data["machine"], "wall_seconds": wall, "rule": RULE, "rows": _jsonable(rows),
-              "study": _jsonable(study)}
+              "machine": data["machine"], "wall_seconds": wall, "cpu_seconds": cpu, "rule": RULE, "rows": _jsonable(rows),
+              "study": _jsonable(study), "figures": _jsonable(drawn),
+              "convergence": _jsonable(conv or [])}
     tmp = path_json.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     tmp.replace(path_json)

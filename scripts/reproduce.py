@@ -81,15 +81,18 @@ SIZES = {
              "conv": dict(grains={64: 16_000_000, 128: 8_000_000, 256: 4_000_000}, replicas=2, L=CONV_L),
              "rules": dict(grains=2_000_000, replicas=4, L=128),
              "variants": dict(grains=2_000_000, replicas=4, L=128, transient=500_000)},
-    "smoke": {"fig1": dict(grains=2_000, replicas=1, L=24),
-              "dist": dict(grains=20_000, replicas=2, L=24, mu0=(1.0, 0.7, 0.5, 0.4, 0.3)),
+    # smoke: short fixed transients (the automatic one would dominate), sizes just big enough
+    # for every fit to have its points
+    "smoke": {"flags": ["--transient", "3000"],
+              "fig1": dict(grains=2_000, replicas=1, L=24),
+              "dist": dict(grains=20_000, replicas=2, L=24, mu0=(1.0, 0.4, 0.3)),
               "fss": dict(grains=20_000, replicas=2, L=(12, 24)),
               "fig6": dict(grains=10_000, replicas=2, L=16, mu0=(1.0, 0.6, 0.2)),
-              "fig8": dict(grains=60_000, replicas=1, L=16, mu0=(1.0, 0.3)),
-              "slope": dict(grains=5_000, replicas=2, L=12, mu0=(0.0, 0.2, 1.0)),
+              "fig8": dict(grains=45_000, replicas=1, L=16, mu0=(1.0, 0.3)),
+              "slope": dict(grains=3_000, replicas=2, L=12, mu0=(0.0, 0.1, 0.2, 1.0)),
               "conv": dict(grains={16: 40_000, 32: 20_000}, replicas=2, L=(16, 32)),
               "rules": dict(grains=10_000, replicas=2, L=24),
-              "variants": dict(grains=10_000, replicas=2, L=24, transient=5_000)},
+              "variants": dict(grains=10_000, replicas=2, L=24, transient=3_000)},
 }
 DIST_RECORD = "duration,size,mass,grains_moved,length,width,outflow_bottom,outflow_side"
 
@@ -167,8 +170,8 @@ def build_plan(mode: str, parts: list, runs_dir: Path, media_dir: Path) -> Plan:
         elif g == "variants":
             for sw in VARIANTS:
                 plan.variants.append((sw, dict(L=s["L"], mu0=0.4), s))
-    for r in plan.runs:
-        r.flags += ["--seed", str(_seed(r))]
+    for r in plan.runs:  # the mode's flags first: a group's own (conv: --transient 0) win
+        r.flags = list(S.get("flags", [])) + r.flags + ["--seed", str(_seed(r))]
     return plan
 
 
@@ -285,6 +288,14 @@ def run_variants(plan: Plan, progress: Progress) -> list:
     return out
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished child processes (the runs): a measure
+    of the work that does not depend on how busy a shared machine is."""
+    import resource
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
 # --- command line ----------------------------------------------------------------
 
 def parse_args(argv=None):
@@ -336,16 +347,18 @@ def main(argv=None) -> int:
         run_sweep(plan, progress, a.workers, a.scheduler)
         variants = run_variants(plan, progress)
         data = repro_analysis.analyse(plan, variants, progress)
+        figures = {}
         for name in draws:
             progress.note(f"drawing {name}")
-            repro_draw.draw(name, data, plan, a.media_dir / name)
+            figures[name] = repro_draw.draw(name, data, plan, a.media_dir / name)
             progress.step(f"wrote {name}")
-        repro_results.write(data, plan, a.media_dir, wall=time.perf_counter() - t0)
+        cpu = _cpu_seconds()
+        repro_results.write(data, plan, a.media_dir, wall=time.perf_counter() - t0, cpu=cpu, figures=figures)
         progress.step("wrote results.md, results.json")
     finally:
         progress.close()
     print(f"reproduce: {a.mode} mode, parts {', '.join(a.parts)}: outputs in {a.media_dir} "
-          f"({time.perf_counter() - t0:.0f} s)")
+          f"({time.perf_counter() - t0:.0f} s wall, {_cpu_seconds():.0f} CPU s)")
     return 0
 
 

@@ -12,7 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
                "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.render",
                "taichi_slides.sweep", "taichi_slides.analysis"]
-FIGURE_SCRIPTS = ["_figures", "fig1", "fig2_3", "fig4_5_7", "fig6", "fig8", "slope_vs_mu0"]
+FIGURE_SCRIPTS = ["paper", "reproduce", "repro_analysis", "repro_draw", "repro_results"]
 ALL_MODULES = sorted(f"taichi_slides.{f[:-3]}" for f in os.listdir(os.path.join(ROOT, "taichi_slides"))
                      if f.endswith(".py") and f != "__init__.py")
 
