@@ -34,10 +34,13 @@ import taichi as ti
 
 from taichi_slides import rng, runtime
 from taichi_slides.config import ConfigError, ModelConfig
-from taichi_slides.engine import CPU_REPLICA_PAD
 from taichi_slides.lattice import BOTTOM_SINK, build_neighbours
-from taichi_slides.rules import DISORDER_GLOBAL, DISORDER_SITE, decide, is_unstable
+from taichi_slides.rules import Neighbourhood, decide, is_unstable
 from taichi_slides.state import random_heights
+from taichi_slides.workspace import CPU_REPLICA_PAD
+
+# The parameters rules.decide reads (the engines pass their RunParams struct).
+Params = ti.types.struct(mu0_threshold=ti.i64, hc=ti.i32, sigma_c=ti.i32)
 
 SWITCHES = {"rule_order": ("model", "slope_first"), "affected": ("model", "own", "gross"),
             "stop": ("model", "stable")}
@@ -107,22 +110,19 @@ class _Workspace:
                            self.height(r, self.down_right[s]), hc, sigma_c)
 
     @ti.func
-    def decide_site(self, r, s, step_k, hc, sigma_c, thr, disorder):
+    def decide_site(self, r, s, step_k, p: ti.template(), disorder: ti.template()):
         dl = self.down_left[s]
         dr = self.down_right[s]
-        h = self.h[r, s]
-        hl = self.height(r, dl)
-        hr = self.height(r, dr)
-        same = ti.i32(dl == dr and dl >= 0)
-        to_left, to_right, d = decide(h, hl, hr, ti.i32(dl < 0), ti.i32(dr < 0), same, hc, sigma_c, thr,
-                                      disorder, step_k, s)
+        view = Neighbourhood(h=self.h[r, s], h_left=self.height(r, dl), h_right=self.height(r, dr),
+                             left_is_sink=ti.i32(dl < 0), right_is_sink=ti.i32(dr < 0),
+                             same_site=ti.i32(dl == dr and dl >= 0))
+        to_left, to_right, d = decide(view, p, disorder, step_k, s)
         if ti.static(self.slope_first):
             # rule (ii) alone on the heights at t (no diffusion: threshold 0), then rule (i)
             # alone (no slope rule: a critical slope never reached), from the same draws
-            sl, sr, _ = decide(h, hl, hr, ti.i32(dl < 0), ti.i32(dr < 0), same, hc, sigma_c, ti.i64(0),
-                               disorder, step_k, s)
-            _, _, d2 = decide(h, hl, hr, ti.i32(dl < 0), ti.i32(dr < 0), same, hc, NEVER, thr,
-                              disorder, step_k, s)
+            sl, sr, _ = decide(view, Params(mu0_threshold=0, hc=p.hc, sigma_c=p.sigma_c), disorder, step_k, s)
+            _, _, d2 = decide(view, Params(mu0_threshold=p.mu0_threshold, hc=p.hc, sigma_c=NEVER), disorder,
+                              step_k, s)
             to_left, to_right, d = sl + d2, sr + d2, d2
         return to_left, to_right, d
 
@@ -137,7 +137,8 @@ class _Workspace:
         return n
 
     @ti.func
-    def avalanche(self, r, g, seed, thr, hc, sigma_c, disorder):
+    def avalanche(self, r, g, seed, p: ti.template(), disorder: ti.template()):
+        hc, sigma_c = p.hc, p.sigma_c
         for k in range(self.n_toppled[r]):
             self.count[r, self.toppled[r, k]] = 0
         grain_k = rng.grain_key(seed, r, self.grain_index[r])
@@ -162,7 +163,7 @@ class _Workspace:
             n_top = 0
             for k in range(n_act):
                 s = self.active[r, cur, k]
-                to_left, to_right, d = self.decide_site(r, s, step_k, hc, sigma_c, thr, disorder)
+                to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder)
                 self.top_site[r, n_top] = s
                 self.top_left[r, n_top] = to_left
                 self.top_right[r, n_top] = to_right
@@ -248,11 +249,12 @@ class _Workspace:
 
     @ti.kernel
     def run_batch(self, n: ti.i32, seed: ti.u64, thr: ti.i64, hc: ti.i32, sigma_c: ti.i32,
-                  disorder: ti.i32):
+                  disorder: ti.template()):
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
+                p = Params(mu0_threshold=thr, hc=hc, sigma_c=sigma_c)
                 for g in range(n):
-                    self.avalanche(r, g, seed, thr, hc, sigma_c, disorder)
+                    self.avalanche(r, g, seed, p, disorder)
 
 
 _WORKSPACES: dict = {}
@@ -287,12 +289,11 @@ class VariantEngine:
 
     def run(self, grains: int) -> dict[str, np.ndarray]:
         c = self.config
-        disorder = DISORDER_GLOBAL if c.disorder == "global" else DISORDER_SITE
         parts = []
         done = 0
         while done < grains:
             n = min(self.batch, grains - done)
-            self._ws.run_batch(n, self.seed, c.mu0_threshold, c.hc, c.sigma_c, disorder)
+            self._ws.run_batch(n, self.seed, c.mu0_threshold, c.hc, c.sigma_c, c.disorder)
             parts.append(self._ws.rec.to_numpy()[:, :n])
             done += n
         raw = np.concatenate(parts, axis=1) if parts else np.zeros((self.replicas, 0, len(FIELDS)), np.int64)

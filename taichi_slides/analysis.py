@@ -1572,3 +1572,87 @@ def analyze_sizes(pools: Mapping[int, Pool], observables: Sequence[str] = ("dura
             collapses[k] = collapse({L: np.concatenate(v) for L, v in per_L.items()},
                                     beta0=m.tau.value * m.D.value, D0=m.D.value)
     return {"moments": moments, "collapse": collapses}
+
+
+# =============================================================================
+# Additions for scripts/reproduce.py: per-grain means, the time-averaged
+# height, an exponential fit (Fig. 6 inset)
+# =============================================================================
+
+def mean_per_grain(chains: Sequence[np.ndarray], blocks: int = BLOCKS, replicates: int = BOOTSTRAP,
+                   seed: int = SEED) -> Estimate:
+    """Mean of a per-grain series (e.g. grains_moved of every record) over all chains,
+    with a block-bootstrap error."""
+    chains = _as_chains(chains)
+    label, B = block_index([c.size for c in chains], blocks)
+    v = np.concatenate(chains).astype(float)
+    if v.size == 0:
+        raise AnalysisError("no grains to average")
+    return _ratio_bootstrap(v, np.ones_like(v), label, B, replicates, seed)
+
+
+def time_mean_height(current_chains: Sequence[np.ndarray], final_heights: np.ndarray,
+                     first: int | None = None, blocks: int = BLOCKS, replicates: int = BOOTSTRAP,
+                     seed: int = SEED) -> Estimate:
+    """Mean height per site averaged over the grains of a run, from its outflow alone.
+
+    Conservation (MODEL.md) fixes the content after grain g of a chain of N:
+    C_g = C_N - (N - g) + sum_{g' > g} J_g', with C_N from the final state; so
+    the whole time series of the mean height follows exactly from J and the
+    final heights.  `first`: average over the first `first` grains only (a
+    prefix of the run, for error-against-run-time studies).
+    """
+    chains = _as_chains(current_chains)
+    h = np.asarray(final_heights)
+    if h.ndim == 2:
+        h = h[None]
+    if h.shape[0] != len(chains):
+        raise AnalysisError(f"{len(chains)} outflow chains but {h.shape[0]} final states")
+    sites = h.shape[1] * h.shape[2]
+    series = []
+    for c, hh in zip(chains, h):
+        after = np.concatenate([np.cumsum(c[::-1])[::-1][1:], [0]])   # sum of J after grain g
+        N = c.size
+        content = hh.sum() - (N - 1 - np.arange(N)) + after          # C_g, g = 0 .. N-1
+        series.append((content / sites)[:first] if first is not None else content / sites)
+    return mean_per_grain(series, blocks, replicates, seed)
+
+
+@dataclass(frozen=True)
+class ExponentialFit:
+    """y = amplitude * exp(-rate * x) by weighted least squares on ln y."""
+
+    rate: Estimate
+    amplitude: float
+    chi2: float            # of the straight line in ln y
+    dof: int
+    curvature: Estimate    # q^2-like coefficient of a quadratic in x: 0 for a pure exponential
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rate": self.rate.to_dict(), "amplitude": _num(self.amplitude), "chi2": _num(self.chi2),
+                "dof": int(self.dof), "curvature": self.curvature.to_dict()}
+
+
+def fit_exponential(x: np.ndarray, y: np.ndarray, y_err: np.ndarray) -> ExponentialFit:
+    """Rate of y ~ exp(-rate x) (Fig. 6 inset: intervals against mu0).
+
+    stat: from the weights (errors of ln y = y_err / y); sys: the largest change
+    of the rate when either end point is left out.  `curvature`: the quadratic
+    coefficient of ln y in x with its error; a pure exponential has 0.
+    """
+    x, y, e = (np.asarray(a, float) for a in (x, y, y_err))
+    ok = np.isfinite(x) & np.isfinite(y) & (y > 0) & np.isfinite(e) & (e > 0)
+    x, ly, w = x[ok], np.log(y[ok]), (y[ok] / e[ok])
+    if x.size < 3:
+        raise AnalysisError("an exponential fit needs three or more points")
+    coef, cov = np.polyfit(x, ly, 1, w=w, cov="unscaled")
+    chi2 = float(np.sum((w * (ly - np.polyval(coef, x))) ** 2))
+    alts = [np.polyfit(x[s], ly[s], 1, w=w[s])[0] for s in (slice(1, None), slice(None, -1)) if x[s].size >= 3]
+    sys = max((abs(a - coef[0]) for a in alts), default=0.0)
+    if x.size >= 4:
+        c2, cov2 = np.polyfit(x, ly, 2, w=w, cov="unscaled")
+        curv = Estimate(float(c2[0]), float(np.sqrt(cov2[0, 0])), 0.0)
+    else:
+        curv = Estimate(np.nan, np.nan, 0.0)
+    return ExponentialFit(Estimate(float(-coef[0]), float(np.sqrt(cov[0, 0])), float(sys)),
+                          float(np.exp(coef[1])), chi2, int(x.size - 2), curv)

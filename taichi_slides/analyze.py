@@ -105,6 +105,15 @@ def _mu0_star(runs) -> dict[str, Any]:
     return {"mu0_star": A.mu0_star([r["mu0"] for r in rows], **cols), "grid": rows}
 
 
+def mu0_star_of_runs(runs) -> dict[str, Any]:
+    """What `--mu0-star` computes, for scripts: runs (as `recorder.read_run` returns them) over
+    mu0, all else equal -> {"mu0_star": {signature: {value, error, criterion}}, "grid": [...]}."""
+    try:
+        return _mu0_star(runs)
+    except _Refusal as exc:
+        raise A.AnalysisError(str(exc)) from None
+
+
 def _fmt(e: dict | None, key="value") -> str:
     if e is None or e.get(key) is None:
         return "-"
