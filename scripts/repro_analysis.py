@@ -173,11 +173,14 @@ def fig6(plan):
         out["stats"][(mu0, sc)] = stats_of([d])
         if sc == 8:
             out["P"][mu0] = A.log_binned_density(np.concatenate([j[j > 0] for j in J]))
-    out["fit"] = {}
+    out["fit"], out["fit_critical"] = {}, {}
     for sc, pts in out["interval"].items():
-        mus = sorted(pts)
-        out["fit"][sc] = A.fit_exponential(np.array(mus), np.array([pts[m].value for m in mus]),
-                                           np.array([pts[m].stat for m in mus]))
+        mus = np.array(sorted(pts))
+        vals = np.array([pts[m].value for m in mus])
+        errs = np.array([pts[m].stat for m in mus])
+        out["fit"][sc] = A.fit_exponential(mus, vals, errs)        # the whole grid, as the inset
+        crit = mus >= paper.MU0_STAR - 1e-9                         # the paper's critical range only
+        out["fit_critical"][sc] = A.fit_exponential(mus[crit], vals[crit], errs[crit]) if crit.sum() >= 3 else None
     return out
 
 

@@ -81,10 +81,11 @@ def fig1(data, plan, path):
     fig, axes = plt.subplots(len(maps), 1, figsize=(9, 4 * len(maps)), dpi=FIG_DPI, constrained_layout=True)
     for ax, m in zip(np.atleast_1d(axes), maps):
         kind = "scaling region" if m["mu0"] > paper.MU0_STAR else "erosional slide"
+        n = f"{m['grains']:,}".replace(",", " ")
         toppling_map_figure(m["count"], ax=ax, title=(
-            f"Fig. 1 ({kind}): L = {m['L']}, open sides, mu0 = {m['mu0']}: the largest of {m['grains']:,} "
-            f"avalanches\nsize {m['size']}, mass {int(m['count'].sum())}, up to {int(m['count'].max())} "
-            f"topplings per site").replace(",", " "))
+            f"Fig. 1 ({kind}): L = {m['L']}, open sides, mu0 = {m['mu0']}: the largest avalanche of {n} "
+            f"grains\nsize {m['size']}, mass {int(m['count'].sum())}, up to {int(m['count'].max())} "
+            f"topplings per site"))
     return _save(fig, path)
 
 
@@ -191,9 +192,9 @@ def _fss_figure(data, path, key, xlabel, ylabel, fig_name, sym):
         verdict = (f"\ncollapse measure: multifractal {c.multifractal:.3g}, simple FSS {c.fss:.3g}"
                    f" (D = {c.D:.2f}); moments: sigma(q) {'linear' if m.linear else 'curved'}")
     st = f["stats"]
+    grains = f"{st['grains_per_replica']:,}".replace(",", " ")
     ax.set_title(f"{fig_name}: mu0 = 0.7, open sides, L = {', '.join(map(str, sorted(f['L'])))}; "
-                 f"{st['replicas'] // len(f['L'])} x {st['grains_per_replica']:,} grains per L".replace(",", " ")
-                 + verdict, fontsize=9)
+                 f"{st['replicas'] // len(f['L'])} x {grains} grains per L" + verdict, fontsize=9)
     _legend_outside(ax)
     _floor(ax, plotted)
     return _save(fig, path)
@@ -233,10 +234,13 @@ def fig6(data, plan, path):
         kw = {"mfc": fill} if fill else {}
         color = "C0" if sc == 8 else "C3"
         ins.errorbar(mus, vals, errs, fmt=marker, ms=5, color=color, label=f"sigma_c = {sc}", **kw)
-        fit = f["fit"][sc]
-        xs = np.linspace(mus.min(), mus.max(), 50)
+        fit = f["fit_critical"].get(sc) or f["fit"][sc]
+        lo = paper.MU0_STAR if f["fit_critical"].get(sc) else mus.min()
+        xs = np.linspace(lo, mus.max(), 50)
         ins.plot(xs, fit.amplitude * np.exp(-fit.rate.value * xs), "-", color=color, lw=0.9,
-                 label=f"exp fit, rate {fit.rate.value:.2f}")
+                 label=f"exp fit (mu0 >= {lo:g}), rate {fit.rate.value:.2f}")
+        xe = np.linspace(mus.min(), lo, 20)
+        ins.plot(xe, fit.amplitude * np.exp(-fit.rate.value * xe), ":", color=color, lw=0.9)
     ins.set_yscale("log")
     ins.set_xlabel("mu0", fontsize=INSET)
     ins.set_ylabel("mean interval (grains)", fontsize=INSET)
@@ -265,14 +269,16 @@ def fig8(data, plan, path):
         ax.plot(t, s.J, lw=0.7, color="C0", label="J(t), mean over 1000 grains")
         tl = np.array([t0, t.max()])
         mean, slope = late.mean.value, late.slope.value
-        ax.plot(tl, mean + slope * (tl * 1000 - late.t.mean()), "k--", lw=1.2,
+        ax.plot(tl, mean + slope * (tl * 1000 - late.t.mean()), "--", color="C3", lw=1.4,
                 label=f"fit for t > {t0}: mean {mean:.4f} +- {late.mean.stat:.4f}")
         ref = paper.FIG8_MEANS.get(m)
+        if ref is not None:
+            ax.plot(tl, [ref, ref], ":", color="k", lw=1.2, label=f"paper's mean {ref}")
         ax.axhline(1.0, color="0.6", lw=0.6)
         ax.set_ylabel("J(t)")
         ax.set_title(f"mu0 = {m}: slope {slope * 1000:.1e} +- {late.slope.stat * 1000:.0e} per 1000 grains"
                      + (f"; paper: mean {ref}" if ref else ""), fontsize=9)
-        ax.legend(fontsize=LEGEND - 1, loc="upper right", ncol=2, frameon=False)
+        ax.legend(fontsize=LEGEND - 1, loc="upper right", ncol=3, frameon=False)
         lo, hi = np.percentile(s.J, [0.5, 99.5])
         pad = 0.35 * (hi - lo)
         ax.set_ylim(lo - 0.1 * pad, hi + pad)  # headroom for the legend above the data
@@ -330,7 +336,6 @@ def convergence(data, plan, path):
         ax.set_xlabel("wall seconds of recording (1 thread)")
         ax.set_ylabel(label)
         ax.set_title(f"mu0 = 1 (exact), periodic sides: {label}", fontsize=9)
-        ax.legend(fontsize=7, loc="lower left", ncol=3)
     ax = axes[4]
     rows = c.get("mu0_04", [])
     if rows:
@@ -343,15 +348,18 @@ def convergence(data, plan, path):
                      fontsize=9)
         ax.legend(fontsize=8, loc="lower left")
     axes[5].axis("off")
-    axes[5].text(0.0, 0.95, "Points: |estimate - exact| after that much recording.\n"
+    handles, labels = axes[0].get_legend_handles_labels()
+    axes[5].legend(handles, labels, loc="lower left", fontsize=8, ncol=2, frameon=False)  # one legend for all
+    axes[5].text(0.0, 1.0, "Points: |estimate - exact| after that much recording.\n"
                             "Band: ± its statistical error; dotted: the statistical\n"
                             "error alone, which falls as 1/√time (dashed).\n\n"
                             "While the points lie inside their band, statistics\n"
                             "dominate. Where they flatten above the dotted line,\n"
                             "the finite-size bias of that L dominates: a longer\n"
                             "run no longer helps, a larger L does.\n\n"
-                            "Mean height and grains moved have no window and\n"
-                            "(nearly) no finite-size bias at mu0 = 1.", fontsize=10, va="top")
+                            "Mean height and grains moved need no window; the\n"
+                            "height's stat error stays flat while the run is short\n"
+                            "against the pile's memory (about L x L grains).", fontsize=10, va="top")
     fig.suptitle(f"Error against run time on this machine: {c['machine']}", fontsize=11)
     return _save(fig, path)
 

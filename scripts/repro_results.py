@@ -202,12 +202,19 @@ def fig6_rows(data):
         pure = c.value is None or not np.isfinite(c.value) or abs(c.value) <= 3 * c.stat
         o = {**est(fit.rate.value, fit.rate.stat, fit.rate.sys), "chi2_per_dof": fit.chi2 / max(fit.dof, 1),
              "curvature": c.to_dict()}
+        crit = f.get("fit_critical", {}).get(sc)
+        extra = ""
+        if crit is not None:
+            o["critical_range"] = {"rate": crit.rate.to_dict(), "curvature": crit.curvature.to_dict()}
+            extra = (f"; on mu0 >= {paper.MU0_STAR} alone: rate {crit.rate.value:.2f} ± {crit.rate.error:.2f}, "
+                     f"quadratic term {crit.curvature.value:.2f} ± {crit.curvature.stat:.2f}")
         rows.append(row(f"fig6:rate:sigma_c={sc}", f"rate k of the mean outflow interval ~ exp(-k mu0), "
                         f"sigma_c = {sc}", f"L = {st['L']}, periodic, mu0 = "
                         f"{min(f['interval'][sc])}..{max(f['interval'][sc])}", "exponential growth", o, st,
                         "agrees" if pure and fit.rate.value > 0 else "disagrees", "analysis.fit_exponential",
                         checked="exponential when the rate is positive and the quadratic term of ln(interval) "
-                                "in mu0 is within 3 stat errors of 0"))
+                                f"in mu0 is within 3 stat errors of 0; whole grid: quadratic term {c.value:.2f} ± "
+                                f"{c.stat:.2f}" + extra))
     return rows
 
 
@@ -300,8 +307,9 @@ class Study:
                  {"tau_t": [self._fmt(from_fit(base["duration"])), self._fmt(from_fit(plus))],
                   "tau_t^s": [self._fmt(from_fit(base["duration"].small)) if base["duration"].small else "-",
                               self._fmt(from_fit(plus.small)) if plus.small else "-"]},
-                 "see values: large tau_t barely moves; the small-avalanche slope changes with the shift "
-                 "of t by one step")
+                 _shift_text(from_fit(base["duration"]), from_fit(plus), "large tau_t") + "; " +
+                 (_shift_text(from_fit(base["duration"].small), from_fit(plus.small), "small tau_t^s")
+                  if base["duration"].small is not None and plus.small is not None else "no small window"))
         self._note("duration", True, f"t+1: tau_t^s {self._fmt(from_fit(plus.small)) if plus.small else '-'}.")
         self._note("duration", False, f"t+1: {self._fmt(from_fit(plus))}.")
         p0 = d["zero_fraction"]
@@ -320,7 +328,9 @@ class Study:
                  {"tau_n": [self._fmt(from_fit(base["mass"])), self._fmt(from_fit(gm))],
                   "tau_n^s": [self._fmt(from_fit(base["mass"].small)) if base["mass"].small else "-",
                               self._fmt(from_fit(gm.small)) if gm.small else "-"]},
-                 "grains moved ~ 2 x topplings: the same exponent within errors")
+                 _shift_text(from_fit(base["mass"]), from_fit(gm), "large tau_n") + "; " +
+                 (_shift_text(from_fit(base["mass"].small), from_fit(gm.small), "small tau_n^s")
+                  if base["mass"].small is not None and gm.small is not None else "no small window"))
         self._note("mass", False, f"grains moved: {self._fmt(from_fit(gm))}.")
         for obs in TAU_OBS:
             s = base[obs].small
@@ -329,7 +339,11 @@ class Study:
                          "cumulative slope?", f"MLE of the density on the small window [{s.xmin}, {s.xmax}]",
                          {"cumulative": f"{s.estimators.get('cumulative', np.nan):.3f}",
                           "density (MLE)": f"{s.estimators.get('mle', np.nan):.3f}"},
-                         "the density slope is steeper on the first decade")
+                         f"the density slope is {'steeper' if s.estimators.get('mle', 0) > s.tau else 'shallower'} "
+                         f"than the cumulative one on this window, and further from the paper's "
+                         f"{paper.SMALL_AT_STAR[obs]}" if abs(s.estimators.get('mle', 0) - paper.SMALL_AT_STAR[obs]) >
+                         abs(s.tau - paper.SMALL_AT_STAR[obs]) else
+                         f"the density slope is closer to the paper's {paper.SMALL_AT_STAR[obs]}")
                 self._note(obs, True, f"density slope {s.estimators.get('mle', np.nan):.3f}.")
 
     def _windows(self):
@@ -427,6 +441,15 @@ class Study:
                          if r["values"].get(key, "-") != "-"]
                 if parts:
                     self._note(obs, small, "rule readings: " + ", ".join(parts) + ".")
+
+
+def _shift_text(a, b, name) -> str:
+    """How far a second definition moves an estimate, in units of its combined error."""
+    if a["value"] is None or b["value"] is None:
+        return f"{name}: not measured"
+    d = b["value"] - a["value"]
+    e = math.hypot(err(a), err(b))
+    return f"{name} moves by {d:+.3f} ({abs(d) / e:.1f} combined errors)" if e > 0 else f"{name} moves by {d:+.3f}"
 
 
 def _rule_conclusion(name, vals) -> str:
@@ -527,7 +550,7 @@ def _fmt_ours(o):
 def markdown(result) -> str:
     lines = [f"# Does taichi_slides reproduce Tadić's paper?", "",
              f"Mode `{result['mode']}`, made {result['made']} on {result['machine']}: {result['wall_seconds']:.0f} s "
-             f"wall, {result['cpu_seconds'] or 0:.0f} CPU s (this call). Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
+             f"wall (this call), load average {result['load']} on this shared host. Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
              "states an error only for tau_l, D_par, zeta (±0.03).", "",
              "| quantity | where | paper | ours | L | grains (all replicas) | replicas | wall s | verdict | checked |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -559,7 +582,7 @@ def markdown(result) -> str:
     return "\n".join(lines)
 
 
-def write(data, plan, media_dir, wall, cpu=None, figures=None):
+def write(data, plan, media_dir, wall, load=None, figures=None):
     rows, study = build(data)
     path_json = media_dir / "results.json"
     old = {}
@@ -579,7 +602,7 @@ def write(data, plan, media_dir, wall, cpu=None, figures=None):
     drawn.update(figures or {})
     conv = convergence_summary(data) or (old.get("convergence") if old.get("mode") == plan.mode else None)
     result = {"mode": plan.mode, "made": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-              "machine": data["machine"], "wall_seconds": wall, "cpu_seconds": cpu, "rule": RULE, "rows": _jsonable(rows),
+              "machine": data["machine"], "wall_seconds": wall, "load": load, "rule": RULE, "rows": _jsonable(rows),
               "study": _jsonable(study), "figures": _jsonable(drawn),
               "convergence": _jsonable(conv or [])}
     tmp = path_json.with_suffix(".json.tmp")

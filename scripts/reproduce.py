@@ -288,12 +288,9 @@ def run_variants(plan: Plan, progress: Progress) -> list:
     return out
 
 
-def _cpu_seconds() -> float:
-    """CPU time of this process and of its finished child processes (the runs): a measure
-    of the work that does not depend on how busy a shared machine is."""
-    import resource
-    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
-                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+def _load() -> str:
+    """The machine's 1-, 5- and 15-minute load averages: wall times mean little without them."""
+    return " / ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
 # --- command line ----------------------------------------------------------------
@@ -352,13 +349,12 @@ def main(argv=None) -> int:
             progress.note(f"drawing {name}")
             figures[name] = repro_draw.draw(name, data, plan, a.media_dir / name)
             progress.step(f"wrote {name}")
-        cpu = _cpu_seconds()
-        repro_results.write(data, plan, a.media_dir, wall=time.perf_counter() - t0, cpu=cpu, figures=figures)
+        repro_results.write(data, plan, a.media_dir, wall=time.perf_counter() - t0, load=_load(), figures=figures)
         progress.step("wrote results.md, results.json")
     finally:
         progress.close()
     print(f"reproduce: {a.mode} mode, parts {', '.join(a.parts)}: outputs in {a.media_dir} "
-          f"({time.perf_counter() - t0:.0f} s wall, {_cpu_seconds():.0f} CPU s)")
+          f"({time.perf_counter() - t0:.0f} s wall, load average {_load()})")
     return 0
 
 
