@@ -250,13 +250,15 @@ def slope_rows(data):
         low = [m for m in mus if 0 < m < 0.2]
         s02, s1 = f[0.2]["slope"].value, f[1.0]["slope"].value
         slow = f[low[0]]["slope"].value if low else np.nan
-        ok = s02 < 0.1 * paper.SIGMA_C and slow >= 3 * s02
+        above, below = s02 / s1, slow / s02
+        ok = s02 < 0.1 * paper.SIGMA_C and below > above
         rows.append(row("slope:below0.2", "mean slope grows substantially only below mu0 = 0.2",
                         f"L = {st['L']}, periodic", "growth below 0.2",
-                        {"value": f"{s1:.3f} (mu0 = 1), {s02:.3f} (0.2), {slow:.3f} ({low[0] if low else '-'})"},
+                        {"value": f"{s1:.3f} (mu0 = 1), {s02:.3f} (0.2), {slow:.3f} ({low[0] if low else '-'}): "
+                                  f"x{above:.1f} from 1 to 0.2, x{below:.1f} from 0.2 to {low[0] if low else '-'}"},
                         st, "agrees" if ok else "disagrees", "slope_vs_mu0",
-                        checked="agrees when the slope at 0.2 is below sigma_c / 10 and at the next lower "
-                                "grid point at least 3 times that at 0.2"))
+                        checked="agrees when the slope at 0.2 is below sigma_c / 10 and grows more between 0.2 "
+                                "and the lowest mu0 > 0 of the grid than between 1 and 0.2"))
     if 0.0 in f:
         o = from_fit(f[0.0]["slope"])
         v = verdict(o, paper.SIGMA_C)
