@@ -180,7 +180,7 @@ def _fss_figure(data, path, key, xlabel, ylabel, fig_name, sym):
             ax.loglog(x, P, drawstyle="steps-post", lw=1.3, color=f"C{k}", label=f"L = {L}")
         plotted.append(P)
         alpha, phi = multifractal_spectrum(x, P, L)
-        ins.plot(alpha, phi, ".", ms=2, color=f"C{k}")
+        ins.plot(alpha, phi, ".", ms=2, color=f"C{k}", label=f"L = {L}")  # colours as in the legend
     ins.set_xlabel(f"alpha_{sym} = ln({sym}/X0) / ln(L/L0)", fontsize=INSET)
     ins.set_ylabel(f"phi_{sym}", fontsize=INSET)
     ax.set_xlabel(xlabel)
