@@ -152,7 +152,7 @@ def mu0_star_of(plan):
 def fss(plan):
     runs = [read_run(r.file) for r in plan.group("fss")]
     pools = A.group_runs(runs)
-    out = {"L": {}, "stats": stats_of(runs)}
+    out = {"L": {}, "stats": {**stats_of(runs), "L": f"{min(pools)}-{max(pools)}"}}
     for L, pool in pools.items():
         out["L"][L] = {"cum": {k: A.cumulative(np.concatenate(pool.values(k))) for k in ("duration", "size")},
                        "J": A.log_binned_density(np.concatenate(pool.values("outflow")))}

@@ -84,8 +84,8 @@ def fig1(data, plan, path):
         n = f"{m['grains']:,}".replace(",", " ")
         toppling_map_figure(m["count"], ax=ax, title=(
             f"Fig. 1 ({kind}): L = {m['L']}, open sides, mu0 = {m['mu0']}: the largest avalanche of {n} "
-            f"grains\nsize {m['size']}, mass {int(m['count'].sum())}, up to {int(m['count'].max())} "
-            f"topplings per site"))
+            f"grains\nsize {m['size']}, mass {int(m['count'].sum())}, at most {int(m['count'].max())} "
+            f"toppling(s) per site"))
     return _save(fig, path)
 
 
