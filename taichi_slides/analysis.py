@@ -63,6 +63,8 @@ LARGE_XMIN = 8         # the large window starts here (the density's lattice cor
 FAMILY_TAIL = 10       # events above a window's upper end for it to be used
 FAMILY_FACTORS = (2 ** -0.5, 1.0, 2 ** 0.5)
 FAMILY_MIN_SPAN = 3    # xmax / xmin of a family member, at least
+MIN_WINDOW_VALUES = 3  # distinct event values inside a given window: two points fix a line, not a test of it
+MIN_WINDOW_EVENTS = 30  # events inside a given window (a bootstrap over 40 blocks needs some in most blocks)
 MOMENT_Q = tuple(np.round(np.arange(0.5, 4.01, 0.25), 2))
 LINEAR_Q_MIN = 1.5     # simple FSS: sigma(q) = D (q - tau + 1) for q > tau - 1 (tau < 2); the
                        # lower limit of <X^q> adds L^-D(q + 1 - tau) corrections, small from 1.5 on
@@ -707,6 +709,22 @@ def _edge_index(edges: np.ndarray, x: int) -> int:
     return int(np.searchsorted(edges, x))
 
 
+def _check_window_data(values: np.ndarray, window: tuple[int, int], flag: str, name: str) -> None:
+    """Refuse a given window that holds too few events or distinct values for a slope."""
+    a, b = int(window[0]), int(window[1])
+    inside = values[(values >= a) & (values <= b)]
+    distinct = np.unique(inside).size
+    if inside.size < MIN_WINDOW_EVENTS or distinct < MIN_WINDOW_VALUES:
+        raise AnalysisError(f"{flag} {name}={a}:{b} holds {inside.size} events with {distinct} distinct values "
+                            f"(need >= {MIN_WINDOW_EVENTS} events and >= {MIN_WINDOW_VALUES} distinct values)")
+
+
+def _check_finite(value: float, flag: str, name: str, window: tuple[int, int]) -> None:
+    if not np.isfinite(value):
+        raise AnalysisError(f"{flag} {name}={int(window[0])}:{int(window[1])} gives no finite estimate "
+                            f"(choose a window with data spread over it)")
+
+
 def fit_exponent(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, int] | None = None,
                  small_window: tuple[int, int] | None = None, x_limit: float | None = None,
                  blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
@@ -728,6 +746,7 @@ def fit_exponent(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, i
             if not (1 <= a < b <= vmax):
                 raise AnalysisError(f"--{label} {name}={a}:{b} lies outside the data: {name} spans 1 .. {vmax} "
                                     f"(need 1 <= LO < HI <= {vmax})")
+            _check_window_data(allv, (a, b), f"--{label}", name)
     # every window end of the families must be a histogram edge
     extra: list[int] = []
     for w in (window, small_window):
@@ -748,6 +767,10 @@ def fit_exponent(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, i
     fam_small = _family(sw, None, vmax) if sw is not None else []
     main = _fit_on(hist, W, fam_large, window is None, eff)
     small = _fit_on(hist, W, fam_small, small_window is None, None) if sw is not None else None
+    if window is not None:
+        _check_finite(main.tau, "--window", name, window)
+    if small_window is not None:
+        _check_finite(small.tau, "--small-window", name, small_window)
     cross = auto.crossover if window is None or small_window is None else None
     return ExponentFit(main.tau, main.stat, main.sys, main.xmin, main.xmax, main.n,
                        crossover=cross, small=small, estimators=main.estimators, family=main.family,
@@ -852,7 +875,8 @@ def _fit_on(hist: BlockHistogram, W: np.ndarray, windows: list[tuple[int, int]],
 def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarray],
                     window: tuple[int, int] | None = None, x_limit: float | None = None,
                     blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
-                    name: str = "x", relation: tuple[float, np.ndarray] | None = None) -> ScalingFit:
+                    name: str = "x", relation: tuple[float, np.ndarray] | None = None,
+                    window_name: str | None = None) -> ScalingFit:
     """Exponent of <y | x> ~ x^e (D_par: y = size, zeta: y = width, x = length).
 
     Estimators: the least-squares slope of log <y | x> against log x (`mean`,
@@ -865,7 +889,7 @@ def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarra
     <s | l> ~ l^1.5 (1 + c l^-1/2)), and the relation between the cumulative
     exponents is free of that correction.  Events with
     x > `x_limit` are left out (pass L - 1 for lengths: those that reach the
-    bottom are cut by it).
+    bottom are cut by it).  `window_name` names a given window in messages (e.g. zeta).
     """
     xc, yc = _as_chains(x_chains), _as_chains(y_chains)
     if x_limit is not None:  # events cut by the lattice (length = L) do not follow the scaling form
@@ -883,7 +907,8 @@ def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarra
     if window is not None:
         a, b = int(window[0]), int(window[1])
         if not (1 <= a < b <= vmax):
-            raise AnalysisError(f"--window {name}={a}:{b} lies outside the data: {name} spans 1 .. {vmax}")
+            raise AnalysisError(f"--window {window_name or name}={a}:{b} lies outside the data: {name} spans 1 .. {vmax}")
+        _check_window_data(x, (a, b), "--window", window_name or name)
         for a2, b2 in window_family(a, b, 1, vmax):
             extra += [a2, b2 + 1]
     edges = np.unique(np.concatenate([_even_edges(vmax, PER_DECADE), np.asarray(extra, np.int64)]))
@@ -961,6 +986,8 @@ def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarra
             reps = np.concatenate([reps, rel_boot[:, None]], axis=1)
     n = int(full[0][i0:j0].sum())
     value = float(point[0, 0])
+    if window is not None:
+        _check_finite(value, "--window", window_name or name, window)
     return ScalingFit(Estimate(value, float(_std(bt[0, 0])), systematic(values, reps)),
                       int(edges[i0]), int(edges[j0] - 1), n,
                       estimators={"mean": value, "log_mean": float(point[0, 1]),
@@ -1497,6 +1524,11 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
     todo = list(observables) if observables else list(known)
     if pool.grains == 0 and any(pool.has(n) for n in needs["size"] + ["outflow"]):
         raise AnalysisError(f"{', '.join(sorted(set(pool.sources)))}: no recorded grains")
+    if any(pool.has(n) for n in needs["size"] + ["mass", "duration", "length"]):
+        n_aval = sum(int(avalanches(c).sum()) for c in pool.chains)
+        if n_aval == 0:  # every table entry would be empty: say so instead
+            raise AnalysisError(f"{', '.join(sorted(set(pool.sources)))}: no avalanches in {pool.grains} "
+                                f"recorded grains (nothing toppled); nothing to analyse")
     notes: list[str] = []
     L = pool.L
     exps: dict[str, ExponentFit | None] = {}
@@ -1534,7 +1566,7 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
             if k == "zeta" and geo.get("D_par") is not None and geo["D_par"].boot is not None:
                 relation["zeta"] = (geo["D_par"].estimate.value - 1, geo["D_par"].boot - 1)
             geo[k] = fit_conditional(pool.values("length"), pool.values(y), windows.get(k), x_limit=L - 1,
-                                     name="length", relation=relation[k])
+                                     name="length", relation=relation[k], window_name=k)
         except AnalysisError as exc:
             if k in windows:
                 raise

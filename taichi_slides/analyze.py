@@ -114,10 +114,15 @@ def mu0_star_of_runs(runs) -> dict[str, Any]:
         raise A.AnalysisError(str(exc)) from None
 
 
+def _n(x, spec: str) -> str:
+    """A number of the table, "-" where the analysis has none."""
+    return "-" if x is None else format(x, spec)
+
+
 def _fmt(e: dict | None, key="value") -> str:
     if e is None or e.get(key) is None:
         return "-"
-    return f"{e[key]:.4g} +- {e['stat'] or 0:.2g} +- {e['sys'] or 0:.2g}"
+    return f"{e[key]:.4g} +- {_n(e['stat'], '.2g')} +- {_n(e['sys'], '.2g')}"
 
 
 def _table(result: dict[str, Any]) -> str:
@@ -129,17 +134,17 @@ def _table(result: dict[str, Any]) -> str:
             lines.append(f"{k:<10} -")
             continue
         small = e["small"]
-        sm = (f"{small['tau']:.3f} +- {small['stat']:.3f} +- {small['sys']:.3f} [{small['xmin']}, {small['xmax']}]"
-              if small else "-")
-        cross = f"{e['crossover']:.1f}" if e["crossover"] is not None else "-"
+        sm = (f"{_n(small['tau'], '.3f')} +- {_n(small['stat'], '.3f')} +- {_n(small['sys'], '.3f')} "
+              f"[{small['xmin']}, {small['xmax']}]" if small else "-")
+        cross = _n(e["crossover"], ".1f")
         flat = "" if e["plateau"] else "  (tau_eff has no plateau: not a power law)"
-        lines.append(f"{k:<10} {e['tau']:8.3f} {e['stat']:7.3f} {e['sys']:7.3f}  "
+        lines.append(f"{k:<10} {_n(e['tau'], '8.3f'):>8} {_n(e['stat'], '7.3f'):>7} {_n(e['sys'], '7.3f'):>7}  "
                      f"{'[%d, %d]' % (e['xmin'], e['xmax']):<16} {e['n']:8d}  {cross:>9}  {sm}{flat}")
     for k in A.GEOMETRY:
         g = result.get(k)
         lines.append(f"{k:<10} " + ("-" if g is None else
-                                    f"{g['value']:8.3f} {g['stat']:7.3f} {g['sys']:7.3f}  "
-                                    f"[{g['xmin']}, {g['xmax']}] (length)"))
+                                    f"{_n(g['value'], '8.3f'):>8} {_n(g['stat'], '7.3f'):>7} "
+                                    f"{_n(g['sys'], '7.3f'):>7}  [{g['xmin']}, {g['xmax']}] (length)"))
     o = result["outflow"]
     lines.append(f"mean interval between outflow events: {_fmt(o['mean_interval'])} grains")
     lines.append(f"mean current J: {_fmt(o['mean_current'])}, slope of J(t): {_fmt(o['current_slope'])} per grain")
@@ -149,11 +154,12 @@ def _table(result: dict[str, Any]) -> str:
         lines.append(f"avalanches reaching the bottom row: {result['spanning_fraction']:.4g}")
     for k, m in result.get("moments", {}).items():
         lines.append(f"moments of {k} over L = {m['L']}: D = {_fmt(m['D'])}, tau = {_fmt(m['tau'])}, "
-                     f"curvature {m['curvature']['value']:.3g} +- {m['curvature']['stat']:.2g} "
+                     f"curvature {_n(m['curvature']['value'], '.3g')} +- {_n(m['curvature']['stat'], '.2g')} "
                      f"({'linear' if m['linear'] else 'not linear'})")
     for k, c in result.get("collapse", {}).items():
-        lines.append(f"collapse of {k}: multifractal {c['multifractal']['measure']:.3g}, "
-                     f"FSS {c['fss']['measure']:.3g} (beta = {c['fss']['beta']:.3f}, D = {c['fss']['D']:.3f})")
+        lines.append(f"collapse of {k}: multifractal {_n(c['multifractal']['measure'], '.3g')}, "
+                     f"FSS {_n(c['fss']['measure'], '.3g')} (beta = {_n(c['fss']['beta'], '.3f')}, "
+                     f"D = {_n(c['fss']['D'], '.3f')})")
     for n in result.get("notes", []):
         lines.append(f"note: {n}")
     lines.append("errors: stat = block bootstrap over consecutive grains; sys = largest deviation over nearby "
@@ -174,12 +180,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.mu0_star:
             result = _mu0_star(runs)
             if args.json:
-                print(json.dumps(result))
-            else:
-                for k, v in result["mu0_star"].items():
-                    val = "not on the grid" if v["value"] is None else f"{v['value']:.3f} +- {v['error']:.3f}"
-                    print(f"mu0* ({k}): {val}  [{v['criterion']}]")
-            return 0
+                return _emit(json.dumps(result))
+            lines = []
+            for k, v in result["mu0_star"].items():
+                val = "not on the grid" if v["value"] is None else f"{v['value']:.3f} +- {v['error']:.3f}"
+                lines.append(f"mu0* ({k}): {val}  [{v['criterion']}]")
+            return _emit("\n".join(lines))
         pools = A.group_runs(runs)
         top = max(pools)
         result = A.analyze_pool(pools[top], windows, small, observables).to_dict()
@@ -190,7 +196,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (_Refusal, A.AnalysisError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(result) if args.json else _table(result))
+    return _emit(json.dumps(result) if args.json else _table(result))
+
+
+def _emit(text: str) -> int:
+    try:
+        print(text)
+        sys.stdout.flush()
+    except BrokenPipeError:  # e.g. piped into `head`: the reader has what it wanted
+        sys.stdout = None
     return 0
 
 

@@ -36,12 +36,15 @@ def synthetic_records(L, grains, rng, replicas=2):
             "width": width}
 
 
-def write_run(path, L=32, mu0=0.7, seed=1, grains=20_000, fields=RECORD_FIELDS, boundary="open"):
+def write_run(path, L=32, mu0=0.7, seed=1, grains=20_000, fields=RECORD_FIELDS, boundary="open", quiet=False):
+    """quiet: every grain is recorded but nothing topples (all records 0)."""
     rng = np.random.default_rng(seed)
     model = ModelConfig(L=L, mu0=mu0, boundary=boundary)
     run = RunConfig(grains=grains, replicas=2, seed=seed, record=tuple(fields) or ()).to_dict()
     w = RunWriter.create(str(path), model, run, "test", tuple(fields), maps=False)
     recs = synthetic_records(L, grains, rng)
+    if quiet:
+        recs = {k: np.zeros_like(v) for k, v in recs.items()}
     if fields and grains:
         w.append_records({k: recs[k] for k in fields})
     heights = rng.integers(0, 2, (2, L, L)).astype(np.int32)
@@ -66,6 +69,7 @@ def runs(tmp_path_factory):
         "mu03": write_run(d / "mu03.h5", mu0=0.3, seed=6),
         "size_only": write_run(d / "size_only.h5", seed=7, fields=("size",)),
         "empty": write_run(d / "empty.h5", seed=8, grains=0),
+        "quiet": write_run(d / "quiet.h5", seed=9, grains=500, quiet=True),
     }
     (d / "notes.txt").write_text("not a run\n")
     files["text"] = str(d / "notes.txt")
@@ -165,6 +169,13 @@ BAD = [
     (["a", "mu05"], [], "different model parameters"),
     (["a", "a_again"], [], "same seed"),
     (["a", "L16"], ["--mu0-star"], "differ only in mu0"),
+    # inside 1 .. max but without a usable slope: sizes are capped at L^2 = 1024 (two values here),
+    # outflow events are even and >= 12, length 1 and 2 are two points
+    (["a"], ["--window", "size=1020:1024"], "2 distinct values (need >= 30 events and >= 3 distinct"),
+    (["a"], ["--window", "outflow=1:3"], "holds 0 events"),
+    (["a"], ["--small-window", "outflow=2:11"], "holds 0 events"),
+    (["a"], ["--window", "zeta=1:2"], "--window zeta=1:2 holds"),
+    (["quiet"], [], "no avalanches in 1000 recorded grains"),
 ]
 
 
@@ -180,3 +191,22 @@ def test_bad_input_is_one_line_and_exit_2(runs, capsys, files, flags, message):
 def test_missing_file_is_refused(tmp_path, capsys):
     assert cli(tmp_path / "nope.h5") == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_table_prints_a_dash_for_missing_numbers(runs, capsys):
+    result = json_of(capsys, runs["a"])
+    result["exponents"]["size"].update(tau=None, stat=None, sys=None)
+    result["zeta"].update(value=None)
+    lines = analyze._table(result).splitlines()
+    size = next(x for x in lines if x.startswith("size "))
+    zeta = next(x for x in lines if x.startswith("zeta "))
+    assert size.split()[1:4] == ["-", "-", "-"] and zeta.split()[1] == "-"
+
+
+def test_a_closed_pipe_is_not_an_error(runs):
+    """`analyze RUN | head`: the reader leaves early (`true` leaves before the analysis has
+    printed a line, so the write meets a closed pipe); no traceback, exit 0."""
+    p = subprocess.run(f"{sys.executable} -m taichi_slides.analyze {runs['a']} | true; "
+                       "exit ${PIPESTATUS[0]}", shell=True, executable="/bin/bash",
+                       capture_output=True, text=True)
+    assert p.returncode == 0 and "Error" not in p.stderr, p.stderr
