@@ -46,6 +46,7 @@ from typing import Any
 
 from .config import ConfigError
 from .recorder import read_run
+from .scenes import SCENES
 
 try:
     import tomllib
@@ -59,6 +60,7 @@ EXECUTION_KEYS = ("threads", "arch", "engine", "batch")
 # Flags the sweep sets itself, per point.
 OWN_FLAGS = ("--out", "--force", "--resume", "--list-scenes")
 SPEC_KEYS = ("scene", "base", "grid")
+SCHEDULER_TIMEOUT = 10    # seconds to reach a --scheduler before the sweep refuses it
 
 
 class SweepError(ConfigError):
@@ -117,7 +119,9 @@ def _safe(value: Any) -> str:
 
 
 def run_label(point: dict[str, Any]) -> str:
-    return "_".join(f"{k.replace('_', '')}{_safe(v)}" for k, v in point.items()) or "run"
+    """KEY-VALUE pairs joined by _: {mu0: 0.5, sigma_c: 8} -> mu0-0.5_sigma_c-8 (the key
+    keeps its name, a '-' ends it, so a digit of the key never runs into the value)."""
+    return "_".join(f"{k}-{_safe(v)}" for k, v in point.items()) or "run"
 
 
 def config_hash(config: dict) -> str:
@@ -185,6 +189,8 @@ def read_spec(path: str) -> tuple[str | None, dict[str, Any], dict[str, list]]:
     scene = spec.get("scene")
     if scene is not None and not isinstance(scene, str):
         raise SweepError(f"spec {path}: scene must be a string, got {scene!r}")
+    if scene is not None and scene not in SCENES:
+        raise SweepError(f"spec {path}: scene must be one of {', '.join(SCENES)}, got {scene!r}")
     base, grid = spec.get("base", {}), spec.get("grid", {})
     if not isinstance(base, dict) or not isinstance(grid, dict):
         raise SweepError(f"spec {path}: base and grid must be tables")
@@ -206,6 +212,8 @@ def read_spec(path: str) -> tuple[str | None, dict[str, Any], dict[str, list]]:
 def make_points(directory: str, scene: str, extra: list[str], settings: list[str] | None = None,
                 spec: str | None = None) -> list[Point]:
     """The points of a --set grid or of a spec, with their simulate arguments (not yet resolved)."""
+    if scene is not None and scene not in SCENES:  # every point would fail the same way
+        raise SweepError(f"--scene must be one of {', '.join(SCENES)}, got {scene!r}")
     bad = [f for f in extra if f.split("=", 1)[0] in OWN_FLAGS]
     if bad:
         raise SweepError(f"{bad[0].split('=', 1)[0]} is set by the sweep for each point; drop it")
@@ -437,11 +445,23 @@ class _Index:
 def run_sweep(points: list[Point], directory: str, header: dict, scheduler: str | None = None,
               workers: int = 2, progress: bool = True) -> list[Point]:
     """Resolve, probe and run the points; returns them with their final status."""
-    os.makedirs(directory, exist_ok=True)
+    _make_dir(directory)
+    # reach the scheduler before any point is touched: an address that answers nothing is refused
+    client = _client(scheduler, workers) if scheduler else None
+    try:
+        return _run_points(points, directory, header, client, workers, progress)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_points(points: list[Point], directory: str, header: dict, client, workers: int,
+                progress: bool) -> list[Point]:
+    scheduler = client is not None
     for p in points:
         resolve(p, directory)
         if p.config is not None:
-            adopted = adopt_partial(p) if scheduler is None else None
+            adopted = adopt_partial(p) if not scheduler else None
             probe(p)
             if adopted and p.status == "pending":
                 p.note = f"continued from {os.path.basename(adopted)}, left by a killed run"
@@ -481,9 +501,8 @@ def run_sweep(points: list[Point], directory: str, header: dict, scheduler: str 
                 bar.update(1)
                 show()
         else:
-            client = _client(scheduler, workers)
-            with client:
-                for p, result in _on_dask(client, todo, task, on_start):
+            with (client or _client(None, workers)) as c:
+                for p, result in _on_dask(c, todo, task, on_start):
                     judge(p, result)
                     index.write()
                     bar.update(1)
@@ -505,7 +524,11 @@ def _client(scheduler: str | None, workers: int):
     except ImportError:
         raise SweepError("sweeps on Dask need it: pip install 'taichi_slides[sweep]' (or --workers 0)") from None
     if scheduler:
-        return Client(scheduler)
+        try:
+            return Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except (OSError, TimeoutError, ValueError) as exc:  # refused, unreachable, or not an address
+            raise SweepError(f"--scheduler: cannot reach a Dask scheduler at {scheduler} within "
+                             f"{SCHEDULER_TIMEOUT} s ({_one_line(exc)})") from None
     # one single-threaded worker process per slot; each runs one simulate process at a time
     return Client(LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None))
@@ -543,6 +566,17 @@ def pools(directory: str) -> list[tuple[dict, Any]]:
     return [(cfg, pool_runs([read_run(f) for f in files])) for cfg, files in seed_groups(directory)]
 
 
+def _make_dir(directory: str) -> None:
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise SweepError(f"--dir: {directory} exists and is not a directory")
+    try:
+        os.makedirs(directory, exist_ok=True)
+        if not os.access(directory, os.W_OK):
+            raise PermissionError(13, "Permission denied")
+    except OSError as exc:
+        raise SweepError(f"--dir: cannot create or write {directory} ({exc.strerror or _one_line(exc)})") from None
+
+
 def sweep(scene: str | None, settings: list[str] | None, directory: str, extra: list[str] | None = None,
           scheduler: str | None = None, workers: int = 2, spec: str | None = None,
           progress: bool = True) -> list[str]:
@@ -553,9 +587,7 @@ def sweep(scene: str | None, settings: list[str] | None, directory: str, extra: 
     """
     if workers < 0:
         raise SweepError(f"workers must be >= 0, got {workers}")
-    if os.path.exists(directory) and not os.path.isdir(directory):
-        raise SweepError(f"--dir: {directory} exists and is not a directory")
-    os.makedirs(directory, exist_ok=True)
+    _make_dir(directory)
     extra = list(extra or [])
     points = make_points(directory, scene, extra, settings, spec)
     header = {"spec": spec, "scene": points[0].argv[1] if points else scene,

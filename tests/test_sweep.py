@@ -44,7 +44,9 @@ def test_grid_is_the_cartesian_product_and_names_are_readable_and_unique():
     pts = sw.grid_points(["mu0=1,0.5", "sigma-c=4,8"])
     assert pts == [{"mu0": "1", "sigma_c": "4"}, {"mu0": "1", "sigma_c": "8"},
                    {"mu0": "0.5", "sigma_c": "4"}, {"mu0": "0.5", "sigma_c": "8"}]
-    assert sw.run_label(pts[1]) == "mu01_sigmac8"
+    assert sw.run_label(pts[1]) == "mu0-1_sigma_c-8"
+    # the key ends at its '-': mu0 = 0.5 and a key 'mu' = 00.5 no longer read alike
+    assert sw.run_label({"mu0": "0.5"}) == "mu0-0.5" != sw.run_label({"mu": "00.5"})
     assert sw._unique(["a", "b", "a"]) == ["a-1", "b", "a-2"]
 
 
@@ -67,7 +69,7 @@ def test_names_hash_the_resolved_configuration(tmp_path):
         sw.resolve(p, str(tmp_path))
         return os.path.basename(p.file)
     base = point_file("--L", "10", "--grains", "300")
-    assert base.startswith("mu00.5_") and base.endswith(".h5")
+    assert base.startswith("mu0-0.5_") and base.endswith(".h5")
     assert point_file("--L", "10", "--grains", "300", "--threads", "1", "--batch", "64",
                       "--engine", "dense") == base
     assert point_file("--L", "10", "--grains", "301") != base
@@ -88,6 +90,10 @@ def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys):
         ([str(tmp_path / "none.toml"), "--dir", d], "does not exist"),
         ([spec, "--config", spec, "--dir", d], "give one or the other"),
         (["--dir", d], "spec file"),
+        ([write_spec(tmp_path / "d.toml", {}, {"mu0": [0.5]}, scene="fig9"), "--dir", d],
+         "scene must be one of default"),
+        (["--scene", "fig9", "--set", "mu0=1", "--dir", d], "--scene must be one of default"),
+        (["--set", "mu0=1", "--dir", "/proc/no/such/dir"], "--dir: cannot create or write /proc/no/such/dir"),
     ]
     for argv, message in cases:
         assert sw.main(argv) == 2, argv
@@ -96,6 +102,7 @@ def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert sw.main(["--set", "mu0=1", "--dir", str(tmp_path / "file")]) == 2
     assert "not a directory" in capsys.readouterr().err
+    assert not os.path.exists("/proc/no")
     assert not os.path.exists(d) or os.listdir(d) in ([], [sw.POINTS_DIR])
 
 
@@ -105,7 +112,7 @@ def test_spec_on_a_local_cluster_runs_the_valid_points_and_reruns_nothing(tmp_pa
     spec = write_spec(tmp_path / "spec.toml", TINY, {"mu0": [0.4, 2.0, 1.0]})
     assert sw.main([spec, "--dir", str(d), "--workers", "2", "--no-progress"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == ("sweep: 2 of 3 points done, 1 failed: mu02.0: mu0 must be in [0, 1], got 2.0")
+    assert err[-1] == ("sweep: 2 of 3 points done, 1 failed: mu0-2.0: mu0 must be in [0, 1], got 2.0")
     idx = index(d)
     assert [p["status"] for p in idx["points"]] == ["done", "failed", "done"]
     assert idx["sweep"]["counts"] == {"done": 2, "failed": 1, "running": 0, "pending": 0}
@@ -153,20 +160,20 @@ def test_interrupted_point_resumes_bit_identical_and_damaged_file_is_reported(tm
     assert sw.main([spec, "--dir", str(d), "--workers", "0", "--no-progress",
                     "--stop-after-batches", "1"]) == 1
     line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert line.startswith("sweep: 0 of 2 points done, 2 failed: seed3: interrupted with 200 grains to go")
-    assert "seed4: " in line and "is damaged" in line
+    assert line.startswith("sweep: 0 of 2 points done, 2 failed: seed-3: interrupted with 200 grains to go")
+    assert "seed-4: " in line and "is damaged" in line
     st = {p["label"]: p["status"] for p in index(d)["points"]}
-    assert st == {"seed3": "failed", "seed4": "failed"}
+    assert st == {"seed-3": "failed", "seed-4": "failed"}
     assert read_run(points[0].file, records=False).status == "interrupted"
     # second sweep: the interrupted point is continued, the damaged file left as it was
     assert sw.main([spec, "--dir", str(d), "--workers", "0", "--no-progress"]) == 1
     line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert line.startswith("sweep: 1 of 2 points done, 1 failed: seed4: ") and "damaged" in line
+    assert line.startswith("sweep: 1 of 2 points done, 1 failed: seed-4: ") and "damaged" in line
     assert open(damaged, "rb").read() == damaged_bytes
     resumed = read_run(points[0].file)
     assert resumed.status == "complete" and [leg["resume"] for leg in json.loads(resumed.attrs["legs"])] \
         == [False, True]
-    direct = direct_run(tmp_path, ["--scene", "fig6", "--config", str(d / ".points" / "seed3.toml")])
+    direct = direct_run(tmp_path, ["--scene", "fig6", "--config", str(d / ".points" / "seed-3.toml")])
     for k in direct.records:
         assert np.array_equal(resumed.records[k], direct.records[k]), k
     assert np.array_equal(resumed.state["heights"], direct.state["heights"])
@@ -238,3 +245,16 @@ def test_a_partial_file_left_by_a_killed_point_is_adopted_and_continued(tmp_path
     for k in direct.records:
         assert np.array_equal(got.records[k], direct.records[k]), k
     assert np.array_equal(got.state["heights"], direct.state["heights"])
+
+
+def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    """Port 1 of the loopback answers nothing; the sweep gives up after its connect timeout
+    (shortened here) with one line, before any point is resolved."""
+    pytest.importorskip("dask.distributed")
+    monkeypatch.setattr(sw, "SCHEDULER_TIMEOUT", 1)
+    d = tmp_path / "s"
+    assert sw.main(["--set", "mu0=0.5", "--dir", str(d), "--scheduler", "tcp://127.0.0.1:1",
+                    "--L", "8", "--grains", "10", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--scheduler: cannot reach a Dask scheduler at tcp://127.0.0.1:1" in err[0], err
+    assert not (d / sw.INDEX_NAME).exists()
