@@ -45,6 +45,7 @@ MAX_FRAMES = 1000        # default frame limit of a movie
 HOLD_SECONDS = 1.5       # the closing frame of an avalanche movie
 SEARCH_LIMIT = 1_000_000
 HEADER_PX, LEGEND_PX, MARGIN_PX = 30, 22, 4
+TRANSPORT = "transport: i, left to right ->"
 
 
 # --- maps -----------------------------------------------------------------------
@@ -195,6 +196,8 @@ def avalanche_frame(count: np.ndarray, active: np.ndarray | None, lines: tuple[s
     img = Image.fromarray(frame, mode="P")
     _text(img, (MARGIN_PX, 2), lines[0], 4)
     _text(img, (MARGIN_PX, 15), lines[1], 4)
+    # grains move to larger i, left to right (rule (ii) topples downward)
+    _text(img, (w - MARGIN_PX - ImageDraw.Draw(img).textlength(TRANSPORT, font=_font()), 15), TRANSPORT, 4)
     y = h - LEGEND_PX + 5
     x = MARGIN_PX
     _text(img, (x, y), "topplings:", 4)
@@ -291,54 +294,85 @@ def avalanche_gif(images: list[np.ndarray], path: str, fps: float) -> None:
 PILE_UI = [(255, 255, 255), (0, 0, 0), (150, 150, 150), (220, 30, 30)]  # bg, text, J, cursor
 PILE_LEVELS = 240
 PILE_STRIP_PX = 70
+PILE_LEGEND_PX = 18   # the row of colour boxes under the lattice
 
 
 def pile_palette():
-    cmap = matplotlib.colormaps["viridis"]
+    # light for 0 (most sites), dark for the steep or tall ones: 0 and 1 stay apart
+    cmap = matplotlib.colormaps["YlGnBu"]
     ramp = [tuple(int(round(255 * c)) for c in cmap(k / (PILE_LEVELS - 1))[:3]) for k in range(PILE_LEVELS)]
     return PILE_UI + [(0, 0, 0)] * (16 - len(PILE_UI)) + ramp
 
 
-def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str, vmax: float,
+def pile_scale(fields: np.ndarray) -> int:
+    """Top of the pile movie's colour scale: the 99.9th percentile of the whole movie's
+    (integer) values, at least 2.  Stated on every frame; higher values take the top
+    colour.  The mean slope at mu0 = 0.2 is ~0.3 (most sites 0 or 1), so a scale to
+    sigma_c = 8 would draw a nearly uniform lattice."""
+    return int(max(np.ceil(np.percentile(fields, 99.9)), 2))
+
+
+def strip_max(J: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(largest J of the grains under each of `width` strip pixels, pixel edges in grains):
+    the largest, so that a single discharge stands out of the hundreds of grains a pixel holds."""
+    edges = np.linspace(0, J.size, width + 1).astype(np.int64)
+    top = np.array([J[a:b].max() if b > a else 0 for a, b in zip(edges[:-1], edges[1:])], np.int64)
+    return top, edges
+
+
+def _colour_legend(img: Image.Image, x: int, y: int, vmax: int, label: str) -> None:
+    """One box per value 0 .. vmax (the last one: vmax and above), after `label`."""
+    draw = ImageDraw.Draw(img)
+    _text(img, (x, y), label, 1)
+    x += int(draw.textlength(label, font=_font())) + 6
+    values = list(range(vmax + 1)) if vmax <= 16 else [round(k * vmax / 8) for k in range(9)]
+    for v in values:
+        lev = 16 + int(round(v / vmax * (PILE_LEVELS - 1)))
+        draw.rectangle([x, y, x + 11, y + 11], fill=lev, outline=1)
+        text = f">={v}" if v == vmax else f"{v}"
+        _text(img, (x + 14, y), text, 1)
+        x += 18 + int(draw.textlength(text, font=_font()))
+
+
+def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str, vmax: int,
                title: str, progress=None) -> list[np.ndarray]:
     """Palette frames of a pile movie: `fields` (frames, L, W) after `grains[k]` grains,
-    drawn on [0, vmax], and the outflow J (all grains) as a strip below, up to now."""
+    coloured on 0 .. vmax (clipped above) with a legend of the colours, and the outflow
+    J (all grains) as a strip below, up to now: the largest J under each pixel."""
     n, L, W = fields.shape
     scale = movie_scale(L, W)
     lat_h, lat_w = (2 * W + 1) * scale, 2 * L * scale
     width = max(lat_w, 360) + 2 * MARGIN_PX
     strip_w = width - 2 * MARGIN_PX
-    height = HEADER_PX + lat_h + 16 + PILE_STRIP_PX + 14
-    # J per strip pixel: the mean over its grains, against the balance J = 1 (below it
-    # the pile grows, far above it a discharge empties it)
-    edges = np.linspace(0, J.size, strip_w + 1).astype(np.int64)
-    mean = np.array([J[a:b].mean() if b > a else 0.0 for a, b in zip(edges[:-1], edges[1:])])
-    jtop = max(float(mean.max(initial=0)), 2.0)
-    bar = np.round(mean / jtop * (PILE_STRIP_PX - 1)).astype(int)
-    one = int(round(1 / jtop * (PILE_STRIP_PX - 1)))
+    height = HEADER_PX + lat_h + PILE_LEGEND_PX + 16 + PILE_STRIP_PX + 14
+    top_j, edges = strip_max(J, strip_w)
+    jtop = max(int(top_j.max(initial=0)), 1)
+    bar = np.round(top_j / jtop * (PILE_STRIP_PX - 1)).astype(int)
     per_px = J.size / strip_w
     frames = []
     for k in range(n):
         frame = np.zeros((height, width), np.uint8)
-        lev = np.clip(np.round(fields[k] / max(vmax, 1e-9) * (PILE_LEVELS - 1)), 0, PILE_LEVELS - 1)
+        lev = np.clip(np.round(fields[k] / vmax * (PILE_LEVELS - 1)), 0, PILE_LEVELS - 1)
         lat = lattice_pixels((16 + lev).astype(np.uint8), scale)
         frame[HEADER_PX:HEADER_PX + lat_h, MARGIN_PX:MARGIN_PX + lat_w] = lat
         _outline(frame, HEADER_PX, MARGIN_PX, lat.shape, 2)
-        top = HEADER_PX + lat_h + 16
+        top = HEADER_PX + lat_h + PILE_LEGEND_PX + 16
         base = top + PILE_STRIP_PX - 1
         now = int(np.searchsorted(edges, grains[k], side="right")) - 1
         for x in range(min(now + 1, strip_w)):
             if bar[x] > 0:
                 frame[base - bar[x] + 1:base + 1, MARGIN_PX + x] = 2
-        frame[base - one, MARGIN_PX:MARGIN_PX + strip_w:3] = 1  # J = 1, dotted
         frame[top:base + 1, MARGIN_PX + min(now, strip_w - 1)] = 3
         frame[base + 1, MARGIN_PX:MARGIN_PX + strip_w] = 1
         img = Image.fromarray(frame, mode="P")
         _text(img, (MARGIN_PX, 2), title, 1)
-        _text(img, (MARGIN_PX, 15), f"grain {int(grains[k]):,}: {label} (0 .. {vmax:g}, "
-                                    f"dark to light); mean {fields[k].mean():.3f}, largest {fields[k].max():g}", 1)
-        _text(img, (MARGIN_PX, top - 14), f"outflow J: mean of {per_px:.0f} grains per pixel; "
-                                          f"dotted J = 1, top {jtop:.1f}; largest single J {int(J.max(initial=0))}", 1)
+        _text(img, (MARGIN_PX, 15), f"grain {int(grains[k]):,}: {label}; mean {fields[k].mean():.3f}, "
+                                    f"largest {fields[k].max():g}", 1)
+        _text(img, (width - MARGIN_PX - ImageDraw.Draw(img).textlength(TRANSPORT, font=_font()), 2),
+              TRANSPORT, 1)
+        _colour_legend(img, MARGIN_PX, HEADER_PX + lat_h + 4, vmax, f"{label.split(' max')[0]}:")
+        _text(img, (MARGIN_PX, top - 14), f"outflow J: largest single J of the {per_px:.0f} grains under "
+                                          f"each pixel (top {jtop})", 1)
         _text(img, (MARGIN_PX, base + 2), "0", 1)
         right = f"{J.size:,} grains"
         _text(img, (width - MARGIN_PX - ImageDraw.Draw(img).textlength(right, font=_font()), base + 2),
@@ -512,6 +546,9 @@ def _plan(argv: list[str]):
                               f"more than --max-frames {a.max_frames}; raise --every")
         if a.grains // a.every < 1:
             raise RenderError(f"--every {a.every} is more than --grains {a.grains}: no frame")
+        if a.grains % a.every:
+            raise RenderError(f"--grains {a.grains} must be a multiple of --every {a.every} "
+                              f"(one frame every {a.every} grains)")
     else:
         if len(chosen) != 1:
             raise RenderError("give one of --min-size N, --min-duration T, --largest-in K "
@@ -624,9 +661,7 @@ def _render_pile(a, model, run) -> int:
     finally:
         fast.close()
     J = np.concatenate(J)
-    # slopes on [0, sigma_c] (rule (ii)'s threshold); heights up to their 99.9th percentile,
-    # so that a few tall sites do not wash out the pile (taller ones are drawn at the top colour)
-    vmax = float(model.sigma_c) if a.show == "slope" else float(max(np.ceil(np.percentile(fields, 99.9)), 1))
+    vmax = pile_scale(fields)
     label = "heights" if a.show == "height" else "local slope max(h - h_down)"
     title = f"pile: L={model.L} W={model.W} mu0={model.mu0} {model.boundary} sigma_c={model.sigma_c} seed {run.seed}"
     with _bar(a.quiet, n, "frames", " frames") as bar:
@@ -634,7 +669,8 @@ def _render_pile(a, model, run) -> int:
     ms = frame_ms(a.fps)
     _write_atomic(a.gif, lambda path: write_gif(images, pile_palette(), path,
                                                 [ms] * (n - 1) + [int(HOLD_SECONDS * 1000)]))
-    print(f"{a.gif}: {n} frames, one every {a.every} grains; mean J {J.mean():.4f}, largest J {J.max()}")
+    print(f"{a.gif}: {n} frames, one every {a.every} grains; colours 0 .. {vmax} (clipped above); "
+          f"mean J {J.mean():.4f}, largest J {J.max()}")
     return 0
 
 

@@ -153,6 +153,8 @@ def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
         (["--pile", *base, "--grains", "100", "--every", "1", "--max-frames", "10",
           "--gif", str(tmp_path / "p.gif")], "more than --max-frames"),
         ([str(tmp_path / "none.h5"), "--out", str(tmp_path / "x.gif")], "does not exist"),
+        (["--pile", *base, "--grains", "50", "--every", "7", "--gif", str(tmp_path / "p.gif")],
+         "--grains 50 must be a multiple of --every 7"),
     ]
     for argv, message in cases:
         assert render.main(argv) == 2, argv
@@ -225,3 +227,43 @@ def test_a_128_by_128_avalanche_movie_stays_within_a_few_megabytes(tmp_path):
     path = tmp_path / "big.gif"
     render.avalanche_gif(images, str(path), fps=15)
     assert path.stat().st_size < 3_000_000
+
+
+def test_pile_strip_shows_the_largest_J_under_each_pixel():
+    J = np.array([0, 1, 0, 5, 2, 0, 0, 0, 3, 3])
+    top, edges = render.strip_max(J, 2)
+    assert top.tolist() == [5, 3] and edges.tolist() == [0, 5, 10]
+    assert render.pile_scale(np.zeros((3, 4, 4))) == 2          # at least 2
+    f = np.zeros((1, 100, 100))
+    f[0, :3, :] = 6                                              # 0.3 % of the sites at 6
+    assert render.pile_scale(f) == 6
+
+
+def test_pile_frames_scale_colours_to_the_data_and_keep_discharges_tall():
+    """Palette frames, hand-checked: a site at vmax or above takes the top colour, one at 0
+    the bottom; the strip pixel holding the single largest J is the full strip height,, one
+    whose largest J is half of it half the height, however many quiet grains share it."""
+    L = W = 8
+    fields = np.zeros((2, L, W))
+    fields[:, 0, 0] = 9          # above vmax: clipped to the top colour
+    fields[:, 3, 3] = 2
+    J = np.ones(4000, np.int64)
+    J[100] = 400                 # the discharge
+    J[3000] = 200                # half of it
+    frames = render.pile_movie(fields, np.array([2000, 4000]), J, "local slope max(h - h_down)", 4, "t")
+    f = frames[-1]
+    scale = render.movie_scale(L, W)
+    lat = f[render.HEADER_PX:render.HEADER_PX + (2 * W + 1) * scale,
+            render.MARGIN_PX:render.MARGIN_PX + 2 * L * scale]
+    levels = set(np.unique(lat).tolist())
+    assert {16, 16 + render.PILE_LEVELS - 1, 16 + round(2 / 4 * (render.PILE_LEVELS - 1))} <= levels
+    strip_w = f.shape[1] - 2 * render.MARGIN_PX
+    top, edges = render.strip_max(J, strip_w)
+    top_row = render.HEADER_PX + (2 * W + 1) * scale + render.PILE_LEGEND_PX + 16
+    strip = f[top_row:top_row + render.PILE_STRIP_PX, render.MARGIN_PX:render.MARGIN_PX + strip_w]
+    bars = (strip == 2).sum(axis=0)
+    x_big, x_half = np.searchsorted(edges, 100, "right") - 1, np.searchsorted(edges, 3000, "right") - 1
+    assert bars[x_big] == render.PILE_STRIP_PX - 1       # the strip's full height
+    assert bars[x_half] == round(200 / 400 * (render.PILE_STRIP_PX - 1))
+    quiet = [x for x in range(strip_w) if x not in (x_big, x_half, strip_w - 1)]
+    assert set(bars[quiet].tolist()) == {round(1 / 400 * (render.PILE_STRIP_PX - 1))}
