@@ -7,7 +7,11 @@
    --batch), and compares every record and the final heights, grain counters and
    totals bit for bit.
 2. Prints topplings/s on --arch for R = 1, 256, 4096 and 65536 replicas
-   (--bench-replicas) at --bench-L, each after a warm-up run that compiles.
+   (--bench-replicas) at --bench-L: each R drives the same --bench-warmup grains
+   per replica first (compiles, and leaves the random start: default L^2, about
+   one transient), then is timed over the same --bench-grains grains per
+   replica, so every R is measured in the same state over the same stretch of
+   its history; only the number of replicas differs.
 
 Exit status 0 when everything is identical, 1 when something differs, 2 when
 the arch cannot be started (no GPU: one line, nothing else is run).
@@ -58,23 +62,20 @@ def differences(a: dict, b: dict) -> list[str]:
 
 
 def throughput(arch: str, threads: int | None, cfg: ModelConfig, replicas: int, grains: int,
-               seed: int = 1) -> tuple[float, float]:
-    """(topplings/s, grains/s) of `grains` grains per replica, after a compiling warm-up."""
+               warmup: int, seed: int = 1) -> tuple[float, float]:
+    """(topplings/s, grains/s) of `grains` grains per replica, timed after `warmup` grains
+    per replica (the same for every R: the kernels compile and the pile leaves its random
+    start, so that every R is timed in the same state)."""
     start(arch, threads)
     with FastEngine(cfg, replicas=replicas, seed=seed, batch=grains) as eng:
         eng.initialize("random")
-        eng.run(grains)  # warm-up: the kernels compile, the pile leaves its random start
+        eng.run(warmup)
         before = int(eng.totals()["topplings"].sum())
         t0 = time.perf_counter()
         eng.run(grains)
         secs = time.perf_counter() - t0
         topplings = int(eng.totals()["topplings"].sum()) - before
     return topplings / secs, replicas * grains / secs
-
-
-def bench_grains(replicas: int, total: int) -> int:
-    """Grains per replica: about `total` in all, at least 16 each."""
-    return max(16, total // replicas)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,8 +94,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bench-L", type=int, default=32)
     p.add_argument("--bench-mu0", type=float, default=0.7)
     p.add_argument("--bench-replicas", default=",".join(map(str, BENCH_REPLICAS)))
-    p.add_argument("--bench-total", type=int, default=1 << 20, help="grains per benchmark, over all replicas")
+    p.add_argument("--bench-grains", type=int, default=256, help="timed grains per replica (every R)")
+    # From the random start at L = 32, mu0 = 0.7 (64 replicas) the mean outflow per grain is
+    # 0.88 over the first 256 grains and 1.00 +- 0.02 from 512 on, the mean height flat
+    # throughout: L^2 grains cover the transient there.
+    p.add_argument("--bench-warmup", type=int, default=None,
+                   help="grains per replica before timing, every R (default: bench-L^2, about one transient)")
     a = p.parse_args(argv)
+    if a.bench_grains < 1 or (a.bench_warmup is not None and a.bench_warmup < 1):
+        p.error("--bench-grains and --bench-warmup must be >= 1")
+    warmup = a.bench_warmup if a.bench_warmup is not None else a.bench_L ** 2
     cfg = ModelConfig(L=a.L, mu0=a.mu0, boundary=a.boundary)
     _started[0] = None
     try:
@@ -109,8 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     bcfg = ModelConfig(L=a.bench_L, mu0=a.bench_mu0)
     rates = []
     for R in (int(v) for v in a.bench_replicas.split(",")):
-        g = bench_grains(R, a.bench_total)
-        rates.append((R, g, *throughput(a.arch, a.threads, bcfg, R, g)))
+        rates.append((R, a.bench_grains, *throughput(a.arch, a.threads, bcfg, R, a.bench_grains, warmup)))
     ref = run_once("cpu", a.ref_threads, a.ref_batch, cfg, a.replicas, a.grains, a.seed)
     bad = differences(ref, got)
     events = int(ref["totals"]["topplings"].sum())
@@ -118,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{events:,} topplings; {a.arch} ({device}) vs cpu reference: "
           + ("records and final state bit-identical" if not bad else "DIFFER in " + ", ".join(bad)))
     for R, g, tps, gps in rates:
-        print(f"{a.arch} ({device}) L={a.bench_L} mu0={a.bench_mu0} R={R:6d} x {g} grains: "
+        print(f"{a.arch} ({device}) L={a.bench_L} mu0={a.bench_mu0} R={R:6d} x {g} grains after {warmup} "
+              f"warm-up grains: "
               f"{tps:.3g} topplings/s, {gps:.3g} grains/s")
     return 1 if bad else 0
 

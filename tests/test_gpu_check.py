@@ -27,12 +27,15 @@ def test_check_compares_bit_for_bit_and_benchmarks(gpu_check, capsys):
     # the checked side: 1 thread, batch 37; the reference: 2 threads, batch 64
     assert gpu_check.main(["--arch", "cpu", "--threads", "1", "--batch", "37", "--ref-threads", "2",
                            "--ref-batch", "64", "--L", "12", "--replicas", "3", "--grains", "300",
-                           "--bench-L", "8", "--bench-replicas", "1,4", "--bench-total", "2000"]) == 0
+                           "--bench-L", "8", "--bench-replicas", "1,4", "--bench-grains", "500",
+                           "--bench-warmup", "64"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert "records and final state bit-identical" in out[0]
-    rates = [re.search(r"R=\s*(\d+) x (\d+) grains: ([0-9.e+]+) topplings/s", line) for line in out[1:]]
-    assert [(int(m.group(1)), int(m.group(2))) for m in rates] == [(1, 2000), (4, 500)]
-    assert all(float(m.group(3)) > 0 for m in rates)
+    rates = [re.search(r"R=\s*(\d+) x (\d+) grains after (\d+) warm-up grains: ([0-9.e+]+) topplings/s", line)
+             for line in out[1:]]
+    # the same warm-up and the same timed grains per replica for every R
+    assert [(int(m.group(1)), int(m.group(2)), int(m.group(3))) for m in rates] == [(1, 500, 64), (4, 500, 64)]
+    assert all(float(m.group(4)) > 0 for m in rates)
 
 
 def test_differences_names_what_differs(gpu_check):
