@@ -241,7 +241,7 @@ def test_pile_strip_shows_the_largest_J_under_each_pixel():
 
 def test_pile_frames_scale_colours_to_the_data_and_keep_discharges_tall():
     """Palette frames, hand-checked: a site at vmax or above takes the top colour, one at 0
-    the bottom; the strip pixel holding the single largest J is the full strip height,, one
+    the bottom; the strip pixel holding the single largest J is the full strip height, one
     whose largest J is half of it half the height, however many quiet grains share it."""
     L = W = 8
     fields = np.zeros((2, L, W))
