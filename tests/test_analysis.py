@@ -286,16 +286,32 @@ def fss_sample(tau, D, L, n, rng):
     return v
 
 
+def fss_moments(tau, D, L, q):
+    """<X^q> of `fss_sample` exactly, from `fss_pmf`."""
+    k, pk = fss_pmf(tau, D, L)
+    assert abs(pk.sum() - 1) < 1e-8
+    return (pk * k.astype(float) ** np.asarray(q, float)[:, None]).sum(axis=1)
+
+
 def test_moment_analysis_recovers_tau_and_D_of_exact_fss_and_calls_it_linear():
     rng = np.random.default_rng(8)
     tau, D = 1.4, 1.5
-    data = {L: [fss_sample(tau, D, L, 100_000, rng)] for L in (16, 32, 64, 128)}
+    Ls = (16, 32, 64, 128)
+    data = {L: [fss_sample(tau, D, L, 100_000, rng)] for L in Ls}
     m = A.moment_analysis(data)
-    assert abs(m.D.value - D) <= 3 * m.D.error + 0.02
-    assert abs(m.tau.value - tau) <= 3 * m.tau.error + 0.02
+    # What the estimator must give on these L is the slope of the exact moments, not D and
+    # tau themselves: the lower cutoff and the floor add corrections ~ L^-D(q + 1 - tau).
+    # Computed, they move D by -0.004 and tau by -0.011 (a bias, no noise); the sample must
+    # then agree with the exact-moment values within 3 of its bootstrap standard errors.
+    sig = np.polyfit(np.log(Ls), np.log(np.array([fss_moments(tau, D, L, m.q) for L in Ls])), 1)[0]
+    q = m.q >= A.LINEAR_Q_MIN - 1e-9
+    slope, icpt = np.polyfit(m.q[q], sig[q], 1)
+    D_L, tau_L = slope, 1 - icpt / slope
+    assert abs(D_L - D) < 0.005 and abs(tau_L - tau) < 0.015, (D_L, tau_L)
+    assert abs(m.D.value - D_L) <= 3 * m.D.stat, (m.D, D_L)
+    assert abs(m.tau.value - tau_L) <= 3 * m.tau.stat, (m.tau, tau_L)
+    assert np.all(np.abs(m.sigma[q] - sig[q]) <= 3 * m.sigma_stat[q])
     assert m.linear, m.curvature
-    q = m.q >= A.LINEAR_Q_MIN
-    assert np.all(np.abs(m.sigma[q] - D * (m.q[q] + 1 - tau)) <= 3 * m.sigma_stat[q] + 0.03)
 
 
 def test_moment_analysis_reports_curvature_of_data_without_simple_scaling():
@@ -309,21 +325,62 @@ def test_moment_analysis_reports_curvature_of_data_without_simple_scaling():
     assert not m.linear and abs(m.curvature.value - v / 2) < 4 * m.curvature.stat + 0.005
 
 
+def fss_pmf(tau, D, L):
+    """P(X = k) of `fss_sample`, k = 1 .. 60 L^D (as in `fss_moments`)."""
+    from scipy.integrate import quad
+    c = L ** D
+    N_L = quad(lambda s: s ** -tau * np.exp(-s / c), 1, np.inf, limit=200)[0]
+    k = np.arange(1, int(60 * c) + 11, dtype=float)
+    xg, wg = np.polynomial.legendre.leggauss(6)
+    s = k[:, None] + (xg + 1) / 2
+    pk = (tau - 1) * (s ** -tau * np.exp(-s / c) * wg / 2).sum(axis=1)
+    pk[0] += 1 - N_L * (tau - 1)
+    return k.astype(np.int64), pk
+
+
+def noise_free_sample(tau, D, L, n):
+    """The n quantiles (i + 1/2) / n of `fss_sample`'s law: a sample without noise."""
+    k, pk = fss_pmf(tau, D, L)
+    return k[np.minimum(np.searchsorted(np.cumsum(pk), (np.arange(n) + 0.5) / n), k.size - 1)]
+
+
+# Seed-to-seed standard deviations of the collapse on `fss_sample` data (tau = 1.4, D = 1.2,
+# L = 32 .. 256, 400k events each), measured over seeds 10 .. 14: the collapse has no error
+# bar of its own.  Their means (D 1.189, beta 1.761) match the noise-free values (1.186, 1.758).
+COLLAPSE_SD = {"D": 0.022, "beta": 0.042, "phi_slope": 0.007}
+
+
 def test_collapse_of_exact_fss_data():
     # P(X, L) = a X^-tau G(X / L^D): the FSS collapse finds beta = tau D and D and beats the
     # multifractal form; the multifractal transform gives phi(alpha) with slope -tau for
     # alpha < D (plus log(a) / log(L / L0)), as the theory of the transform predicts.
+    # On these L the estimators have a bias of their own (log bins, the floor, the lower
+    # cutoff): computed on a noise-free sample it is -0.014 for D, +0.078 for beta and
+    # at most 0.026 for the slopes of phi.  The sample must agree with the noise-free values
+    # within 3 seed-to-seed standard deviations.
     rng = np.random.default_rng(10)
     tau, D = 1.4, 1.2
-    data = {L: fss_sample(tau, D, L, 400_000, rng) for L in (32, 64, 128, 256)}
+    Ls = (32, 64, 128, 256)
+    data = {L: fss_sample(tau, D, L, 400_000, rng) for L in Ls}
     c = A.collapse({L: v[v >= 2] for L, v in data.items()}, beta0=1.5, D0=1.0)
-    assert abs(c.D - D) < 0.05 and abs(c.beta - tau * D) < 0.08, (c.beta, c.D)
+    exact = {L: noise_free_sample(tau, D, L, 400_000) for L in Ls}
+    c0 = A.collapse({L: v[v >= 2] for L, v in exact.items()}, beta0=1.5, D0=1.0)
+    assert abs(c0.D - D) < 0.02 and abs(c0.beta - tau * D) < 0.09, (c0.beta, c0.D)
+    assert abs(c.D - c0.D) <= 3 * COLLAPSE_SD["D"], (c.D, c0.D)
+    assert abs(c.beta - c0.beta) <= 3 * COLLAPSE_SD["beta"], (c.beta, c0.beta)
     assert c.fss < c.multifractal / 3
-    for L, (x, p) in c.curves.items():
-        a, f = multifractal_spectrum(x, p, L)
-        sel = (a > 0.35) & (a < 0.7 * D)
-        slope = np.polyfit(a[sel], f[sel], 1)[0]
-        assert abs(slope + tau) < 0.1, (L, slope)
+
+    def phi_slopes(col):
+        out = {}
+        for L, (x, p) in col.curves.items():
+            a, f = multifractal_spectrum(x, p, L)
+            sel = (a > 0.35) & (a < 0.7 * D)
+            out[L] = np.polyfit(a[sel], f[sel], 1)[0]
+        return out
+    got, want = phi_slopes(c), phi_slopes(c0)
+    for L in Ls:
+        assert abs(want[L] + tau) < 0.03, (L, want[L])
+        assert abs(got[L] - want[L]) <= 3 * COLLAPSE_SD["phi_slope"], (L, got[L], want[L])
 
 
 # --- pools, mu0*, and the Taichi-free import --------------------------------------------
