@@ -210,6 +210,24 @@ def test_rule_on_a_two_scale_law_reports_the_crossover_and_both_exponents():
         A.fit_exponent(v, window=(10, 10**12), name="x")
 
 
+def test_coverage_of_the_automatic_window_and_its_systematic_error():
+    """200 samples of 20,000 events with an exponential cutoff at 200^1.5 ~ 2800 (`fss_sample`,
+    tau = 1.3 or 1.5): the rule picks each window itself, the cutoff bends the cumulative
+    there, and stat alone covers the true tau in under half of them (over 400 samples: 0 %).
+    The quoted error sqrt(stat^2 + sys^2) must cover it at least 68.27 % of the time, less
+    3 binomial standard deviations (over 400 samples: 69 %)."""
+    rng = np.random.default_rng(22)
+    hits, stat_hits = [], []
+    for _ in range(200):
+        tau = float(rng.choice([1.3, 1.5]))
+        f = A.fit_exponent(fss_sample(tau, 1.5, 200, 20_000, rng), name="x", replicates=100)
+        hits.append(abs(f.tau - tau) <= f.error)
+        stat_hits.append(abs(f.tau - tau) <= f.stat)
+    p = 0.6827
+    assert np.mean(hits) >= p - 3 * np.sqrt(p * (1 - p) / len(hits)), np.mean(hits)
+    assert np.mean(stat_hits) < 0.5
+
+
 def test_effective_exponents_of_an_exact_cumulative_are_flat():
     v = pareto_integers(1.7, 100_000, np.random.default_rng(6), cap=10**9)
     eff = A.effective_exponents(A.block_histogram([v]))
