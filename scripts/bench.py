@@ -1,99 +1,339 @@
-"""Throughput benchmark of the engines (speed targets live here, not in tests).
+"""Whole-process benchmark against a plain C implementation (speed targets live here).
 
-    python scripts/bench.py            # L=128, mu0=0.4, hc=2, sigma_c=8, open, random start
+    python scripts/bench.py              # the six workloads of issue 10, 3 repeats
+    python scripts/bench.py --quick      # a smoke run: small runs, one repeat
+    python scripts/bench.py --only 1,3   # some of the workloads (numbers of the table)
 
-Prints, for the fast engine with 1 thread x 1 replica and 2 threads x 2
-replicas, and for the dense reference stepper: driven grains per second,
-topplings (mass) per second and the compile time of the first batch.  Each
-figure is the best of --repeats timed runs after a warm-up, the two fast
-configurations interleaved (the machine is shared and noisy; the best run is
-the least disturbed one, and interleaving exposes both to the same noise).
+For each workload (hc = 2, sigma_c = 8, random start, a fixed transient of
+G/2 grains) it runs whole processes: the project's command line with
+recording (an HDF5 file of all eight observables, as a user runs it) and
+`scripts/c_reference/slides_ref.c` (the same rules, compiled with `cc -O2`,
+recording the eight observables into memory and writing them out), each for G
+and 2G recorded grains.  The marginal cost per grain, (cost(2G) - cost(G)) / G,
+cancels start-up, imports and compilation.  It prints:
+
+- per grain, project and C, and their ratio (target: <= 0.6 on one thread);
+- grains/s and topplings/s of both;
+- the speed-up of 2 threads with 2 replicas over 1 thread with 1 replica
+  (target: >= 1.8 at L = 64, mu0 = 0.7 and L = 128, mu0 = 0.4), beside the
+  machine's two-process ceiling: two 1-thread C processes at once against one
+  alone, measured in the same invocation, so a busy host can be told apart
+  from a regression;
+- the project's marginal cost split into kernel, host-side record handling,
+  HDF5 writing and compression, and Python overhead (the rest);
+- whether the project's records equal C's bit for bit (they must: same hash).
+
+Costs are CPU seconds (user + system, of the whole process and all its
+threads) unless marked wall: on a shared host a process's wall time is
+inflated by other processes while its CPU time is not.  The thread speed-ups
+are necessarily wall-clock.  Each figure is the minimum over --repeats
+interleaved runs (project and C alternate, so both meet the same noise).
+
+The project's runs go through `taichi_slides.simulate.main` in a child
+process started as `bench.py --child`, which only adds timers around the
+engine's and the writer's calls (a few per batch) to give the split.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass, field
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
+sys.path.insert(0, ROOT)
+
+TARGET_RATIO = 0.6
+TARGET_SPEEDUP = 1.8
+SPEEDUP_WORKLOADS = (2, 3)  # the target's two workloads (numbers in WORKLOADS, from 1)
 
 
-from taichi_slides import ModelConfig, runtime
-from taichi_slides.dense import DenseEngine
-from taichi_slides.engine import FastEngine
+@dataclass(frozen=True)
+class Workload:
+    label: str
+    model: dict
+    grains: int  # G: recorded grains per replica of the shorter run; the marginal G grains
+    # cost the project about 2 s of CPU, so the noise of start-up (about 0.1 s) stays small
 
 
-def measure(engine_cls, cfg, threads, replicas, grains, seed=1):
-    """One timed run of `grains` grains per replica after a warm-up from the random start."""
-    runtime.init("cpu", threads=threads)
-    eng = engine_cls(cfg, replicas=replicas, seed=seed, batch=min(grains, 8192))
-    compile_s = eng.compile_seconds
-    eng.initialize("random")
-    eng.run(max(grains // 4, 1))
+WORKLOADS = (
+    Workload("L=32 mu0=0.7 open", dict(L=32, mu0=0.7), 500_000),
+    Workload("L=64 mu0=0.7 open", dict(L=64, mu0=0.7), 300_000),
+    Workload("L=128 mu0=0.4 open", dict(L=128, mu0=0.4), 150_000),
+    Workload("L=128 mu0=1 periodic", dict(L=128, mu0=1.0, boundary="periodic"), 150_000),
+    Workload("L=48 mu0=0.2 periodic", dict(L=48, mu0=0.2, boundary="periodic"), 300_000),
+    Workload("L=512 mu0=0.7 open", dict(L=512, mu0=0.7), 30_000),
+)
+SEED = 1
+# A private Taichi offline cache: the shared one's lock, contended by other
+# processes, sometimes fails and the kernel is then compiled from scratch.
+CHILD_ENV = {**os.environ, "TI_OFFLINE_CACHE_FILE_PATH": os.path.join(
+    tempfile.gettempdir(), f"taichi_slides_bench_ticache-{os.getuid()}")}
+PARTS = ("kernel", "records", "hdf5", "python")
+PART_NAMES = {"kernel": "kernel", "records": "record handling", "hdf5": "HDF5 write+compress",
+              "python": "Python overhead"}
+
+
+# --- the child: the project's command line with timers -------------------------
+
+class _Timers:
+    def __init__(self):
+        self.cpu = {}
+        self.wall = {}
+
+    def wrap(self, cls, name: str, part: str) -> None:
+        inner = getattr(cls, name)
+        timers = self
+
+        def timed(*args, **kwargs):
+            # the engine compiles its kernel with a call of 0 grains: start-up, not kernel time
+            key = "compile" if part == "kernel" and args[1] == 0 else part
+            c0, w0 = time.process_time(), time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                timers.cpu[key] = timers.cpu.get(key, 0.0) + time.process_time() - c0
+                timers.wall[key] = timers.wall.get(key, 0.0) + time.perf_counter() - w0
+
+        setattr(cls, name, timed)
+
+
+def child(profile_path: str, argv: list[str]) -> int:
+    """Run the command line as `python -m taichi_slides.simulate` would, timing its parts."""
+    from taichi_slides import engine, recorder, simulate
+    timers = _Timers()
+    timers.wrap(engine.FastEngine, "_run_chunk", "kernel")   # inside engine_run
+    timers.wrap(engine.FastEngine, "run", "engine_run")      # kernel + record handling
+    for name in ("append_records", "write_state", "write_summary", "write_transient", "update_maps",
+                 "flush", "commit"):
+        timers.wrap(recorder.RunWriter, name, "hdf5")
+    code = simulate.main(argv)
+    with open(profile_path, "w") as fh:
+        json.dump({"cpu": timers.cpu, "wall": timers.wall}, fh)
+    return code
+
+
+# --- running whole processes ----------------------------------------------------
+
+def timed_process(cmd: list[str]) -> dict:
+    """Run one process; its wall seconds and CPU seconds (user + system, all threads).
+
+    The CPU time is the growth of RUSAGE_CHILDREN, so processes run one at a time here."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    recs = eng.run(grains)
-    dt = time.perf_counter() - t0
-    eng.close()
-    return {"engine": engine_cls.name, "threads": threads, "replicas": replicas,
-            "grains_per_s": replicas * grains / dt, "topplings_per_s": float(recs["mass"].sum()) / dt,
-            "compile_s": compile_s}
+    proc = subprocess.run(cmd, capture_output=True, env=CHILD_ENV)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({proc.returncode}): {proc.stderr.decode()[-800:]}")
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    return {"wall": wall, "cpu": cpu, "stdout": proc.stdout.decode()}
 
 
-def two_processes(a) -> float:
-    """Topplings/s of two independent single-thread processes at once: the machine's own
-    two-core ceiling, to read the 2-thread scaling against (shared hosts fall short of 2x)."""
-    cmd = [sys.executable, __file__, "--L", str(a.L), "--mu0", str(a.mu0), "--boundary", a.boundary,
-           "--grains", str(a.grains), "--one-process"]
-    procs = [subprocess.Popen(cmd + [str(seed)], stdout=subprocess.PIPE, text=True) for seed in (1, 2)]
-    return sum(float(p.communicate()[0].split()[-1]) for p in procs)
+@dataclass
+class Runner:
+    tmp: str
+    exe: str | None
+    log: list = field(default_factory=list)
+
+    def project(self, w: Workload, grains: int, threads: int, replicas: int, tag: str) -> dict:
+        out = os.path.join(self.tmp, f"p-{tag}.h5")
+        prof = os.path.join(self.tmp, f"p-{tag}.json")
+        m = w.model
+        argv = ["--L", str(m["L"]), "--mu0", str(m["mu0"]), "--boundary", m.get("boundary", "open"),
+                "--hc", "2", "--sigma-c", "8", "--init", "random", "--transient", str(w.grains // 2),
+                "--grains", str(grains), "--replicas", str(replicas), "--threads", str(threads),
+                "--seed", str(SEED), "--quiet", "--force", "--out", out]
+        r = timed_process([sys.executable, os.path.abspath(__file__), "--child", prof, "--", *argv])
+        with open(prof) as fh:
+            r["parts"] = json.load(fh)
+        r["out"] = out
+        return r
+
+    def c(self, w: Workload, grains: int, tag: str, transient: int | None = None) -> dict:
+        from c_reference import ref
+        from taichi_slides import ModelConfig
+        out = os.path.join(self.tmp, f"c-{tag}.bin")
+        cfg = ModelConfig(hc=2, sigma_c=8, **w.model)
+        cmd = ref.command(self.exe, cfg, 1, SEED, "random",
+                          w.grains // 2 if transient is None else transient, grains, out)
+        r = timed_process(cmd)
+        r["out"] = out
+        return r
+
+    def c_pair(self, w: Workload, grains: int) -> float:
+        """Wall seconds of two 1-thread C processes run at once."""
+        from c_reference import ref
+        from taichi_slides import ModelConfig
+        cfg = ModelConfig(hc=2, sigma_c=8, **w.model)
+        cmds = [ref.command(self.exe, cfg, 1, SEED + k, "random", 0, grains,
+                            os.path.join(self.tmp, f"pair{k}.bin")) for k in (0, 1)]
+        t0 = time.perf_counter()
+        procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL) for c in cmds]
+        for p in procs:
+            p.wait()
+        return time.perf_counter() - t0
 
 
-def best_of(rows):
-    best = max(rows, key=lambda r: r["topplings_per_s"])
-    return {**best, "compile_s": rows[0]["compile_s"], "runs": [r["topplings_per_s"] for r in rows]}
+def records_of_file(path: str) -> dict:
+    import h5py
+    with h5py.File(path, "r") as f:
+        return {k: f["records"][k][()] for k in f["records"]}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--L", type=int, default=128)
-    p.add_argument("--mu0", type=float, default=0.4)
-    p.add_argument("--boundary", default="open")
-    p.add_argument("--grains", type=int, default=40_000, help="grains per replica per timed run")
-    p.add_argument("--dense-grains", type=int, default=300)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", help="also write the results here")
-    p.add_argument("--one-process", type=int, metavar="SEED", help=argparse.SUPPRESS)
-    a = p.parse_args()
-    cfg = ModelConfig(L=a.L, mu0=a.mu0, hc=2, sigma_c=8, boundary=a.boundary)
-    if a.one_process is not None:  # a child of two_processes()
-        print(measure(FastEngine, cfg, 1, 1, a.grains, seed=a.one_process)["topplings_per_s"])
-        return
-    print(f"config: L={cfg.L} W={cfg.W} mu0={cfg.mu0} hc={cfg.hc} sigma_c={cfg.sigma_c} "
-          f"{cfg.boundary} sides, random start")
-    runs = {(1, 1): [], (2, 2): []}
-    for _ in range(a.repeats):
-        for threads, replicas in runs:
-            runs[threads, replicas].append(measure(FastEngine, cfg, threads, replicas, a.grains))
-    rows = [best_of(runs[1, 1]), best_of(runs[2, 2]),
-            measure(DenseEngine, cfg, 2, 1, a.dense_grains)]
-    print(f"{'engine':8s} {'threads':>7s} {'replicas':>8s} {'grains/s':>12s} {'topplings/s':>12s} "
-          f"{'first compile s':>15s}")
+def marginal(short: list[dict], long: list[dict], grains: int, key: str) -> float:
+    """(min cost of the 2G runs - min cost of the G runs) / G, per grain."""
+    return (min(r[key] for r in long) - min(r[key] for r in short)) / grains
+
+
+def part_marginal(short: list[dict], long: list[dict], grains: int) -> dict:
+    """The marginal CPU cost per grain, split into PARTS (from the fastest run of each length)."""
+    def split(r):
+        p = r["parts"]["cpu"]
+        kernel = p.get("kernel", 0.0)
+        records = p.get("engine_run", 0.0) - kernel - p.get("compile", 0.0)
+        hdf5 = p.get("hdf5", 0.0)
+        return {"kernel": kernel, "records": records, "hdf5": hdf5,
+                "python": r["cpu"] - kernel - records - hdf5 - p.get("compile", 0.0)}
+    a = split(min(short, key=lambda r: r["cpu"]))
+    b = split(min(long, key=lambda r: r["cpu"]))
+    return {k: (b[k] - a[k]) / grains for k in PARTS}
+
+
+def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: bool) -> dict:
+    import numpy as np
+    G = w.grains
+    res = {"workload": w.label, "grains": G}
+    p1 = {G: [], 2 * G: []}
+    c1 = {G: [], 2 * G: []}
+    # warm-ups: compile (or load from the cache) every kernel shape before timing
+    for threads, replicas in ((1, 1), (2, 2)) if threads_too else ((1, 1),):
+        run.project(Workload(w.label, w.model, 64), 64, threads, replicas, f"{k}-warm")
+    for rep in range(repeats):
+        for n in (G, 2 * G):
+            p1[n].append(run.project(w, n, 1, 1, f"{k}-{n}"))
+            if run.exe:
+                c1[n].append(run.c(w, n, f"{k}-{n}"))
+    recs = records_of_file(p1[2 * G][-1]["out"])
+    mass = float(recs["mass"][:, G:].mean())
+    res["mass_per_grain"] = mass
+    res["project_cpu"] = marginal(p1[G], p1[2 * G], G, "cpu")
+    res["project_wall"] = marginal(p1[G], p1[2 * G], G, "wall")
+    res["parts"] = part_marginal(p1[G], p1[2 * G], G)
+    if run.exe:
+        from c_reference import ref
+        from taichi_slides import ModelConfig
+        res["c_cpu"] = marginal(c1[G], c1[2 * G], G, "cpu")
+        res["c_wall"] = marginal(c1[G], c1[2 * G], G, "wall")
+        res["ratio"] = res["project_cpu"] / res["c_cpu"]
+        c_recs = ref.read_output(c1[2 * G][-1]["out"], ModelConfig(hc=2, sigma_c=8, **w.model), 1, 2 * G)
+        res["equal"] = all(np.array_equal(recs[n], c_recs[n]) for n in recs)
+    if threads_too:
+        one = {G: [], 2 * G: []}
+        two = {G: [], 2 * G: []}
+        pairs, alone = [], []
+        for rep in range(repeats):
+            for n in (G, 2 * G):
+                one[n].append(run.project(w, n, 1, 1, f"{k}-{n}-1x1"))
+                two[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
+            if run.exe:
+                alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
+                pairs.append(run.c_pair(w, 2 * G))
+        per_grain_1 = marginal(one[G], one[2 * G], G, "wall")
+        per_grain_2 = marginal(two[G], two[2 * G], 2 * G, "wall")  # 2 replicas: 2G grains per G
+        res["speedup_2x2"] = per_grain_1 / per_grain_2
+        res["cpu_efficiency_2x2"] = marginal(one[G], one[2 * G], G, "cpu") / \
+            marginal(two[G], two[2 * G], 2 * G, "cpu")
+        if run.exe:
+            res["two_process_ceiling"] = 2 * min(alone) / min(pairs)
+    return res
+
+
+def print_tables(rows: list[dict]) -> None:
+    print("\nmarginal cost per grain, whole process with recording, 1 thread (CPU us/grain; "
+          f"target project/C <= {TARGET_RATIO})")
+    print(f"{'workload':24s} {'project':>8s} {'C':>8s} {'ratio':>6s} {'grains/s':>10s} "
+          f"{'topplings/s':>11s} {'C topl/s':>9s} {'wall p/C':>8s} {'equal':>5s}")
     for r in rows:
-        comp = f"{r['compile_s']:15.2f}" if r["engine"] == "fast" else f"{'(per step)':>15s}"
-        print(f"{r['engine']:8s} {r['threads']:7d} {r['replicas']:8d} {r['grains_per_s']:12.4g} "
-              f"{r['topplings_per_s']:12.4g} {comp}")
-    one, two, dense = rows
-    scaling = two["topplings_per_s"] / one["topplings_per_s"]
-    ceiling = max(two_processes(a) for _ in range(2)) / one["topplings_per_s"]
-    print(f"2-thread scaling: {scaling:.2f}x   (two independent 1-thread processes at once: "
-          f"{ceiling:.2f}x)   fast/dense (1 replica): {one['topplings_per_s'] / dense['topplings_per_s']:.0f}x")
-    print(f"targets: 1 thread >= 1e7 topplings/s: {'met' if one['topplings_per_s'] >= 1e7 else 'NOT met'};"
-          f" 2 threads >= 1.8x: {'met' if scaling >= 1.8 else 'NOT met'}")
+        c = r.get("c_cpu")
+        print(f"{r['workload']:24s} {1e6 * r['project_cpu']:8.2f} "
+              f"{(1e6 * c if c else float('nan')):8.2f} {r.get('ratio', float('nan')):6.2f} "
+              f"{1 / r['project_cpu']:10.4g} {r['mass_per_grain'] / r['project_cpu']:11.4g} "
+              f"{(r['mass_per_grain'] / c if c else float('nan')):9.3g} "
+              f"{(r['project_wall'] / r['c_wall'] if c else float('nan')):8.2f} "
+              f"{('yes' if r.get('equal') else 'NO') if c else '-':>5s}")
+    print("\nproject's marginal CPU cost per grain by part (us/grain, share)")
+    print(f"{'workload':24s} " + " ".join(f"{PART_NAMES[p]:>22s}" for p in PARTS))
+    for r in rows:
+        tot = sum(r["parts"].values())
+        print(f"{r['workload']:24s} " + " ".join(
+            f"{1e6 * r['parts'][p]:13.2f} ({r['parts'][p] / tot:5.1%})" for p in PARTS))
+    threaded = [r for r in rows if "speedup_2x2" in r]
+    if threaded:
+        print(f"\n2 threads x 2 replicas against 1 x 1 (wall, marginal per grain; target >= {TARGET_SPEEDUP})")
+        print(f"{'workload':24s} {'speed-up':>8s} {'CPU eff.':>8s} {'2-process ceiling':>17s}")
+        for r in threaded:
+            print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['cpu_efficiency_2x2']:8.2f} "
+                  f"{r.get('two_process_ceiling', float('nan')):17.2f}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="smoke run: G/10 grains, one repeat")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--only", help="comma-separated workload numbers (1 .. 6)")
+    p.add_argument("--threads", choices=["target", "all", "none"], default="target",
+                   help="which workloads get the 2-thread runs (default: the target's two)")
+    p.add_argument("--json", help="also write the results here")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    a, rest = p.parse_known_args()
+    if a.child:
+        return child(a.child, rest[1:] if rest[:1] == ["--"] else rest)
+    from c_reference import ref
+    try:
+        exe = ref.build()
+    except ref.NoCompiler as exc:
+        print(f"bench: {exc}")
+        exe = None
+    chosen = range(1, len(WORKLOADS) + 1) if not a.only else [int(x) for x in a.only.split(",")]
+    repeats = 1 if a.quick else a.repeats
+    print(f"bench: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} CPUs, "
+          f"load {os.getloadavg()[0]:.1f}; hc=2 sigma_c=8, random start, transient G/2, seed {SEED}; "
+          f"min of {repeats} interleaved runs")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-") as tmp:
+        run = Runner(tmp, exe)
+        for k in chosen:
+            w = WORKLOADS[k - 1]
+            if a.quick:
+                w = Workload(w.label, w.model, max(w.grains // 10, 500))
+            threads_too = a.threads == "all" or (a.threads == "target" and k in SPEEDUP_WORKLOADS)
+            t0 = time.perf_counter()
+            rows.append(bench_workload(run, k, w, repeats, threads_too))
+            print(f"  {w.label}: G = {w.grains}, {time.perf_counter() - t0:.0f} s", flush=True)
+    print_tables(rows)
+    if exe:
+        ratios = [r["ratio"] for r in rows]
+        print(f"\ntarget project/C <= {TARGET_RATIO}: "
+              f"{'met' if max(ratios) <= TARGET_RATIO else 'NOT met'} (worst {max(ratios):.2f})")
+        if not all(r["equal"] for r in rows):
+            print("ERROR: the project's records differ from the C reference's")
+            return 1
+    sp = [r["speedup_2x2"] for r in rows if "speedup_2x2" in r]
+    if sp:
+        print(f"target 2-thread speed-up >= {TARGET_SPEEDUP}: {'met' if min(sp) >= TARGET_SPEEDUP else 'NOT met'}"
+              f" (worst {min(sp):.2f}; read it against the two-process ceiling)")
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"config": cfg.to_dict(), "rows": rows, "scaling": scaling,
-                       "two_process_ceiling": ceiling}, fh, indent=2)
+            json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": rows}, fh, indent=2)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
