@@ -212,14 +212,21 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     res = {"workload": w.label, "grains": G}
     p1 = {G: [], 2 * G: []}
     c1 = {G: [], 2 * G: []}
+    p2 = {G: [], 2 * G: []}
+    pairs, alone = [], []
     # warm-ups: compile (or load from the cache) every kernel shape before timing
     for threads, replicas in ((1, 1), (2, 2)) if threads_too else ((1, 1),):
         run.project(Workload(w.label, w.model, 64), 64, threads, replicas, f"{k}-warm")
-    for rep in range(repeats):
+    for rep in range(repeats):  # interleaved, so that all meet the same noise
         for n in (G, 2 * G):
             p1[n].append(run.project(w, n, 1, 1, f"{k}-{n}"))
             if run.exe:
                 c1[n].append(run.c(w, n, f"{k}-{n}"))
+            if threads_too:
+                p2[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
+        if threads_too and run.exe:
+            alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
+            pairs.append(run.c_pair(w, 2 * G))
     recs = records_of_file(p1[2 * G][-1]["out"])
     mass = float(recs["mass"][:, G:].mean())
     res["mass_per_grain"] = mass
@@ -235,21 +242,9 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
         c_recs = ref.read_output(c1[2 * G][-1]["out"], ModelConfig(hc=2, sigma_c=8, **w.model), 1, 2 * G)
         res["equal"] = all(np.array_equal(recs[n], c_recs[n]) for n in recs)
     if threads_too:
-        one = {G: [], 2 * G: []}
-        two = {G: [], 2 * G: []}
-        pairs, alone = [], []
-        for rep in range(repeats):
-            for n in (G, 2 * G):
-                one[n].append(run.project(w, n, 1, 1, f"{k}-{n}-1x1"))
-                two[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
-            if run.exe:
-                alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
-                pairs.append(run.c_pair(w, 2 * G))
-        per_grain_1 = marginal(one[G], one[2 * G], G, "wall")
-        per_grain_2 = marginal(two[G], two[2 * G], 2 * G, "wall")  # 2 replicas: 2G grains per G
-        res["speedup_2x2"] = per_grain_1 / per_grain_2
-        res["cpu_efficiency_2x2"] = marginal(one[G], one[2 * G], G, "cpu") / \
-            marginal(two[G], two[2 * G], 2 * G, "cpu")
+        # 2 replicas: 2G more replica-grains between the runs of G and 2G
+        res["speedup_2x2"] = res["project_wall"] / marginal(p2[G], p2[2 * G], 2 * G, "wall")
+        res["cpu_efficiency_2x2"] = res["project_cpu"] / marginal(p2[G], p2[2 * G], 2 * G, "cpu")
         if run.exe:
             res["two_process_ceiling"] = 2 * min(alone) / min(pairs)
     return res
@@ -316,7 +311,10 @@ def main() -> int:
             threads_too = a.threads == "all" or (a.threads == "target" and k in SPEEDUP_WORKLOADS)
             t0 = time.perf_counter()
             rows.append(bench_workload(run, k, w, repeats, threads_too))
-            print(f"  {w.label}: G = {w.grains}, {time.perf_counter() - t0:.0f} s", flush=True)
+            r = rows[-1]
+            print(f"  {w.label}: G = {w.grains}, {time.perf_counter() - t0:.0f} s: project "
+                  f"{1e6 * r['project_cpu']:.2f} us/grain, C {1e6 * r.get('c_cpu', float('nan')):.2f}"
+                  + (f", 2x2 speed-up {r['speedup_2x2']:.2f}" if threads_too else ""), flush=True)
     print_tables(rows)
     if exe:
         ratios = [r["ratio"] for r in rows]
