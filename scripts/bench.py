@@ -250,6 +250,67 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     return res
 
 
+LARGE = ((256, 20_000), (512, 6_000), (1024, 2_000), (2048, 600))  # (L, grains), mu0 = 0.7, open
+
+
+def field_bytes(ws) -> tuple[int, int]:
+    """(bytes per replica, bytes shared by all replicas) of a workspace's Taichi fields."""
+    import numpy as np
+    import taichi as ti
+    per, shared = 0, 0
+    for v in vars(ws).values():
+        if isinstance(v, ti.Field):
+            n = int(np.prod(v.shape)) * np.dtype(ti.lang.util.to_numpy_type(v.dtype)).itemsize
+            if v.shape and v.shape[0] == ws.R:
+                per += n // ws.R
+            else:
+                shared += n
+    return per, shared
+
+
+def bench_large(exe: str | None, quick: bool) -> list[dict]:
+    """Kernel CPU cost per toppling as the lattice outgrows the caches, and memory per replica."""
+    from taichi_slides import ModelConfig, runtime
+    from taichi_slides.engine import FastEngine
+    runtime.init("cpu", threads=1)
+    rows = []
+    for L, grains in LARGE[:2] if quick else LARGE:
+        cfg = ModelConfig(L=L, mu0=0.7)
+        eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(grains, 8192))
+        per, shared = field_bytes(eng._ws)
+        eng.close()
+        eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(grains, 8192))
+        eng.initialize("random")
+        eng.run(grains // 4)
+        c0 = time.process_time()
+        mass = float(eng.run(grains)["mass"].sum())
+        row = {"L": L, "ns_per_toppling": 1e9 * (time.process_time() - c0) / mass,
+               "mass_per_grain": mass / grains, "bytes_per_site_replica": per / cfg.sites,
+               "bytes_per_site_shared": shared / cfg.sites, "MiB_per_replica": per / 2**20}
+        eng.close()
+        if exe:
+            from c_reference import ref
+            out = os.path.join(tempfile.gettempdir(), f"bench-large-{os.getpid()}.bin")
+            proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "random", grains // 4, grains, out),
+                                  capture_output=True, text=True, check=True)
+            os.remove(out)
+            secs, topplings = proc.stdout.split()
+            row["c_ns_per_toppling"] = 1e9 * float(secs) / float(topplings)
+        rows.append(row)
+        print(f"  L={L}: {row['ns_per_toppling']:.0f} ns/toppling", flush=True)
+    return rows
+
+
+def print_large(rows: list[dict]) -> None:
+    print("\nlarge lattices (mu0=0.7, open, random start + G/4 grains; kernel only, 1 thread, CPU)")
+    print(f"{'L':>5s} {'topplings/grain':>15s} {'ns/toppling':>11s} {'C ns/toppling':>13s} "
+          f"{'bytes/site/replica':>18s} {'shared bytes/site':>17s} {'MiB/replica':>11s}")
+    for r in rows:
+        print(f"{r['L']:5d} {r['mass_per_grain']:15.0f} {r['ns_per_toppling']:11.0f} "
+              f"{r.get('c_ns_per_toppling', float('nan')):13.0f} {r['bytes_per_site_replica']:18.1f} "
+              f"{r['bytes_per_site_shared']:17.1f} {r['MiB_per_replica']:11.1f}")
+
+
 def print_tables(rows: list[dict]) -> None:
     print("\nmarginal cost per grain, whole process with recording, 1 thread (CPU us/grain; "
           f"target project/C <= {TARGET_RATIO})")
@@ -285,6 +346,8 @@ def main() -> int:
     p.add_argument("--only", help="comma-separated workload numbers (1 .. 6)")
     p.add_argument("--threads", choices=["target", "all", "none"], default="target",
                    help="which workloads get the 2-thread runs (default: the target's two)")
+    p.add_argument("--large", action="store_true",
+                   help="only the large lattices: cost per toppling and memory per replica, L = 256 .. 2048")
     p.add_argument("--json", help="also write the results here")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a, rest = p.parse_known_args()
@@ -296,6 +359,13 @@ def main() -> int:
     except ref.NoCompiler as exc:
         print(f"bench: {exc}")
         exe = None
+    if a.large:
+        rows = bench_large(exe, a.quick)
+        print_large(rows)
+        if a.json:
+            with open(a.json, "w") as fh:
+                json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "large": rows}, fh, indent=2)
+        return 0
     chosen = range(1, len(WORKLOADS) + 1) if not a.only else [int(x) for x in a.only.split(",")]
     repeats = 1 if a.quick else a.repeats
     print(f"bench: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} CPUs, "

@@ -19,7 +19,7 @@
    OUT holds, replica-major: duration int32[R][G], size int32, mass int64,
    grains_moved int64, outflow_bottom int64, outflow_side int64, length int32,
    width int32, then heights int32[R][L*W] and grains driven int64[R].
-   Prints one line: wall seconds of the recorded grains and their topplings. */
+   Prints one line: CPU seconds of the recorded grains and their topplings. */
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -210,7 +210,7 @@ static Record avalanche(int replica) {
 
 static double now_seconds(void) {
     struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts);  /* CPU time: the host is shared */
     return ts.tv_sec + 1e-9 * ts.tv_nsec;
 }
 
