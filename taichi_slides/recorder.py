@@ -64,6 +64,10 @@ from .schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 MODEL_NAME = "tadic-landslide"
 FORMAT = 2  # 2: checksums, start totals as datasets, target; format 1 files are still read
 LIBVER = ("v110", "v110")  # checksummed metadata, no 64 KiB limit on attributes; HDF5 >= 1.10 reads it
+# Records: gzip level 1 with shuffle, chosen by measurement (README, "Performance"):
+# about 40 % cheaper to write than level 4, files about 15 % larger, and any HDF5
+# reader decodes it (lzf was a little faster but is an h5py-only filter).
+RECORD_GZIP_LEVEL = 1
 CHUNK_VALUES = 1 << 21  # values per chunk (16 MiB of int64): far below HDF5's 4 GiB chunk limit
 STATE_CHUNK_BYTES = 1 << 22
 CLAIM_SUFFIX = ".lock"
@@ -413,7 +417,7 @@ class RunWriter:
         for name in record_fields:
             _dataset(rec, name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
                      chunks=(R, max(1, min(16384, CHUNK_VALUES // R))),
-                     compression="gzip", compression_opts=4, shuffle=True)
+                     compression="gzip", compression_opts=RECORD_GZIP_LEVEL, shuffle=True)
         st = h5.create_group("state")
         rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))
         _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=(rows, model.L, model.W))

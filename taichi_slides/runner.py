@@ -21,7 +21,7 @@ from .dense import DenseEngine
 from .engine import FastEngine
 from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run
 from .replay import replay_largest
-from .schema import TOTAL_FIELDS
+from .schema import TOTAL_FIELDS, concat_records
 from .state import check_heights
 
 # Automatic transient (documented in README, "Transient"): blocks of
@@ -38,6 +38,11 @@ HEIGHT_FLOOR = 1e-3
 OUTFLOW_FLOOR = 0.01
 MAX_TRANSIENT_BLOCKS = 2000
 TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
+# Records and state reach the file at most this often (or when this many bytes of
+# records wait), and at the end or a stop: a run killed without a chance to clean
+# up loses at most that much (README, "Interruption and resume").
+FLUSH_SECONDS = 2.0
+FLUSH_BYTES = 64 << 20
 
 
 @dataclass(frozen=True)
@@ -262,9 +267,29 @@ class _Run:
         return summary
 
     def record(self) -> None:
-        """Record grains in batches until the target (or a stop), checkpointing each batch."""
+        """Record grains in batches until the target (or a stop).
+
+        Batches are kept in memory and written with a checkpoint at most every
+        FLUSH_SECONDS (or FLUSH_BYTES of records), and at the end or a stop: a
+        file cut off without a chance to clean up is consistent up to its last
+        checkpoint and loses at most that interval; few large writes compress
+        each chunk once, and `--batch 1` does not write the file per grain.
+        """
         p, plan, eng = self.progress, self.plan, self.eng
         chunk = min(self.batch, 1024)
+        pending: list[dict[str, np.ndarray]] = []
+        pending_bytes, last_flush = 0, time.perf_counter()
+
+        def flush() -> None:
+            nonlocal pending, pending_bytes, last_flush
+            self.writer.append_records(concat_records(pending, eng.replicas))
+            pending, pending_bytes = [], 0
+            if plan.run.maps:
+                self.writer.update_maps(*eng.largest_map())
+                eng.reset_largest()
+            self.checkpoint()
+            last_flush = time.perf_counter()
+
         with _bar(plan, p.target, "recording", p.recorded) as bar:
             while p.recorded < p.target and not self.stop():
                 n = int(min(chunk, p.target - p.recorded))
@@ -274,14 +299,15 @@ class _Run:
                 # depend on the batch size
                 chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
                                     64, self.batch))
-                self.writer.append_records(recs)
-                p.recorded += n
-                if plan.run.maps:
-                    self.writer.update_maps(*eng.largest_map())
-                    eng.reset_largest()
-                self.checkpoint()
+                pending.append(recs)
+                pending_bytes += sum(v.nbytes for v in recs.values())
+                p.recorded += n  # saved by the next checkpoint, with these records
                 self.stop.batches += 1
                 bar.update(n)
+                if pending_bytes >= FLUSH_BYTES or time.perf_counter() - last_flush >= FLUSH_SECONDS:
+                    flush()
+            if pending:
+                flush()
 
     def movie(self) -> None:
         p = self.progress
@@ -292,7 +318,8 @@ class _Run:
         p.recorded = p.target
 
     def transient(self) -> None:
-        """Drive the transient (continuing the saved trace), checkpointing every block."""
+        """Drive the transient (continuing the saved trace), checkpointing after the block
+        that completes each FLUSH_SECONDS, and at the end."""
         plan, eng, p = self.plan, self.eng, self.progress
         tr = p.transient
         policy = plan.run.transient
@@ -313,6 +340,7 @@ class _Run:
                        "test to see (MODEL.md: at mu0=1, L=128 the mean height is still 0.44 after 10^6 "
                        "grains); prefer --init random or the state of an earlier run", file=sys.stderr)
         over = False
+        last_flush = time.perf_counter()
         with _bar(plan, total, "transient", done) as bar:
             while not over:
                 if policy == "auto" and transient_settled(heights, outflow):
@@ -333,7 +361,9 @@ class _Run:
                     heights.append(float(eng.heights().mean()))
                     outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
                     tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
-                    self.checkpoint(transient=True)
+                    if time.perf_counter() - last_flush >= FLUSH_SECONDS:
+                        self.checkpoint(transient=True)
+                        last_flush = time.perf_counter()
                     bar.update(n)
         tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
         if over:

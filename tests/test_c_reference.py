@@ -14,7 +14,7 @@ import pytest
 
 from taichi_slides import ModelConfig
 from taichi_slides.engine import FastEngine
-from taichi_slides.state import RECORD_DTYPES
+from taichi_slides.schema import RECORD_DTYPES
 from tests.test_golden import CASES
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts"))

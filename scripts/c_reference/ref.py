@@ -16,7 +16,7 @@ import tempfile
 import numpy as np
 
 from taichi_slides.config import ModelConfig
-from taichi_slides.state import RECORD_DTYPES, RECORD_FIELDS
+from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "slides_ref.c")
 CFLAGS = ("-O2",)
