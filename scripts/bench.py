@@ -83,21 +83,31 @@ PART_NAMES = {"kernel": "kernel", "records": "record handling", "hdf5": "HDF5 wr
 # --- the child: the project's command line with timers -------------------------
 
 class _Timers:
+    """CPU and wall seconds spent inside wrapped methods, by part.
+
+    A call inside a call of the same part is not counted twice; everything
+    inside `compile` (which runs the kernels once) counts as compile only."""
+
     def __init__(self):
         self.cpu = {}
         self.wall = {}
+        self.active = set()
 
     def wrap(self, cls, name: str, part: str) -> None:
         inner = getattr(cls, name)
         timers = self
 
         def timed(*args, **kwargs):
-            # the engine compiles its kernel with a call of 0 grains: start-up, not kernel time
+            # the old engine compiled with a kernel call of 0 grains
             key = "compile" if part == "kernel" and args[1] == 0 else part
+            if key in timers.active or "compile" in timers.active:
+                return inner(*args, **kwargs)
+            timers.active.add(key)
             c0, w0 = time.process_time(), time.perf_counter()
             try:
                 return inner(*args, **kwargs)
             finally:
+                timers.active.discard(key)
                 timers.cpu[key] = timers.cpu.get(key, 0.0) + time.process_time() - c0
                 timers.wall[key] = timers.wall.get(key, 0.0) + time.perf_counter() - w0
 
@@ -108,11 +118,15 @@ def child(profile_path: str, argv: list[str]) -> int:
     """Run the command line as `python -m taichi_slides.simulate` would, timing its parts."""
     from taichi_slides import engine, recorder, simulate
     timers = _Timers()
-    timers.wrap(engine.FastEngine, "_run_chunk", "kernel")   # inside engine_run
-    timers.wrap(engine.FastEngine, "run", "engine_run")      # kernel + record handling
+    cls = engine.FastEngine
+    if hasattr(cls, "compile"):
+        timers.wrap(cls, "compile", "compile")
+    timers.wrap(cls, "_run_batch" if hasattr(cls, "_run_batch") else "_run_chunk", "kernel")
+    timers.wrap(cls, "run", "engine_run")      # kernel + record handling
     for name in ("append_records", "write_state", "write_summary", "write_transient", "update_maps",
-                 "flush", "commit"):
-        timers.wrap(recorder.RunWriter, name, "hdf5")
+                 "checkpoint", "flush", "commit"):
+        if hasattr(recorder.RunWriter, name):
+            timers.wrap(recorder.RunWriter, name, "hdf5")
     code = simulate.main(argv)
     with open(profile_path, "w") as fh:
         json.dump({"cpu": timers.cpu, "wall": timers.wall}, fh)
@@ -196,8 +210,8 @@ def part_marginal(short: list[dict], long: list[dict], grains: int) -> dict:
     """The marginal CPU cost per grain, split into PARTS (from the fastest run of each length)."""
     def split(r):
         p = r["parts"]["cpu"]
-        kernel = p.get("kernel", 0.0)
-        records = p.get("engine_run", 0.0) - kernel - p.get("compile", 0.0)
+        kernel = p.get("kernel", 0.0)          # inside engine_run
+        records = p.get("engine_run", 0.0) - kernel
         hdf5 = p.get("hdf5", 0.0)
         return {"kernel": kernel, "records": records, "hdf5": hdf5,
                 "python": r["cpu"] - kernel - records - hdf5 - p.get("compile", 0.0)}
