@@ -17,7 +17,8 @@ import numpy as np
 
 from . import runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
-from .schema import concat_records, records_from_raw, totals_from_rows, totals_to_rows
+from .schema import (RECORD_DTYPES, RECORD_FIELDS, record_buffers, records_from_buffers, totals_from_rows,
+                     totals_to_rows)
 from .state import check_grains, check_heights, random_heights
 from .workspace import POOL, TOTALS_STRIDE, run_params
 
@@ -48,6 +49,7 @@ class EngineBase:
         self._ws.load_neighbours(config)
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
+        self._out = record_buffers(replicas, batch)  # the kernels write each batch's records here
         self.compile_seconds = self.compile()
 
     def compile(self) -> float:
@@ -70,7 +72,7 @@ class EngineBase:
         raise NotImplementedError
 
     def _run_batch(self, n: int, column: int) -> None:
-        """Drive n <= batch grains per replica; their records go to the workspace's `rec`."""
+        """Drive n <= batch grains per replica; their records go to the buffers `self._out`."""
         raise NotImplementedError
 
     def _params(self, column: int) -> tuple:
@@ -151,16 +153,16 @@ class EngineBase:
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
         if column is not None and not (0 <= column < self.config.W):
             raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
-        parts = []
+        records = {k: np.empty((self.replicas, grains), RECORD_DTYPES[k]) for k in RECORD_FIELDS}
         done = 0
         while done < grains and not (should_stop is not None and should_stop()):
             n = int(min(self.batch, grains - done))
             self._run_batch(n, -1 if column is None else int(column))
-            raw = self._ws.rec.to_numpy()[:, :n]
             if self._ws.check:
                 self._content_parts.append(self._ws.content.to_numpy()[:, :n])
-            parts.append(records_from_raw(raw))
+            for k, v in records_from_buffers(*self._out, n).items():  # one copy, no conversion
+                records[k][:, done:done + n] = v
             done += n
             if progress is not None:
                 progress(n)
-        return concat_records(parts, self.replicas)
+        return {k: v[:, :done] for k, v in records.items()} if done < grains else records

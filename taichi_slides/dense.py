@@ -15,8 +15,8 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK, SIDE_SINK
-from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, records_from_raw
-from .workspace import AVALANCHE_TYPES, Avalanche, Workspace, run_params_struct
+from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, record_buffers, records_from_buffers
+from .workspace import AVALANCHE_TYPES, Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
 
 A = AVALANCHE_INDEX  # column of each per-avalanche sum in `acc` (constant subscripts)
 N_SUMS = len(AVALANCHE_FIELDS)
@@ -136,7 +136,7 @@ class DenseWorkspace(Workspace):
                     self.clock[r] = self.start[r] + self.steps[r] + 1
 
     @ti.kernel
-    def finish(self, g: ti.i32):
+    def finish(self, g: ti.i32, out32: RecordBuffer32, out64: RecordBuffer64):
         for r, i in self.row_count:
             self.row_count[r, i] = 0
         for r, s in self.count:
@@ -152,7 +152,7 @@ class DenseWorkspace(Workspace):
             for name in ti.static(AVALANCHE_FIELDS):
                 av[name] = ti.cast(self.acc[r, A[name]], AVALANCHE_TYPES[name])
             self.capture_if_largest(r, av.size)
-            self.finish_record(r, g, av)
+            self.finish_record(r, g, av, out32, out64)
 
 
 class DenseEngine(EngineBase):
@@ -173,7 +173,7 @@ class DenseEngine(EngineBase):
             self._drive(column)
             while self.step():
                 pass
-            self._ws.finish(g)
+            self._ws.finish(g, *self._out)
 
     def _drive(self, column: int) -> None:
         self._ws.drive(*self._params(column))
@@ -206,7 +206,7 @@ class DenseEngine(EngineBase):
                 continue  # this replica stopped; others still run
             sent = ws.to_left.to_numpy()[replica] + ws.to_right.to_numpy()[replica]
             frames.append((ws.count.to_numpy()[replica].reshape(shape), (sent > 0).reshape(shape)))
-        ws.finish(0)
-        raw = ws.rec.to_numpy()[:, :1]
-        record = {k: int(v[replica, 0]) for k, v in records_from_raw(raw).items()}
+        out = record_buffers(self.replicas, 1)
+        ws.finish(0, *out)
+        record = {k: int(v[replica, 0]) for k, v in records_from_buffers(*out, 1).items()}
         return frames, record

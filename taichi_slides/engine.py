@@ -21,7 +21,7 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
-from .workspace import Avalanche, Workspace, run_params_struct
+from .workspace import Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
 
 
 @ti.data_oriented
@@ -162,7 +162,7 @@ class FastWorkspace(Workspace):
         return n_next
 
     @ti.func
-    def close_record(self, r, g, T0, av: ti.template()):
+    def close_record(self, r, g, T0, av: ti.template(), out32: ti.template(), out64: ti.template()):
         """Advance the clock past the avalanche, measure its width, store its record."""
         av.slope_grains = av.grains_moved - 2 * av.diffusion_topplings  # moved by rule (ii)
         self.clock[r] = T0 + av.duration + 1
@@ -175,10 +175,11 @@ class FastWorkspace(Workspace):
         for k in range(av.size):
             self.row_count[r, self.row[self.toppled[r, k]]] = 0
         self.capture_if_largest(r, av.size)
-        self.finish_record(r, g, av)
+        self.finish_record(r, g, av, out32, out64)
 
     @ti.func
-    def avalanche(self, r, g, p: ti.template(), disorder: ti.template()):
+    def avalanche(self, r, g, p: ti.template(), disorder: ti.template(), out32: ti.template(),
+                  out64: ti.template()):
         """Drive grain g of replica r and relax it (docs/MODEL.md, "Relaxation")."""
         grain_k = rng.grain_key(p.seed, r, self.grain_index[r])
         T0 = self.clock[r] + 1
@@ -196,17 +197,18 @@ class FastWorkspace(Workspace):
             n_act = self.carry_active(r, cur, nxt, n_act, n_next, T1, p)
             cur = nxt
             av.duration += 1
-        self.close_record(r, g, T0, av)
+        self.close_record(r, g, T0, av, out32, out64)
 
     @ti.kernel
     def run_batch(self, n: ti.i32, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32,
-                  memory: ti.i64, column: ti.i32, disorder: ti.template()):
+                  memory: ti.i64, column: ti.i32, disorder: ti.template(), out32: RecordBuffer32,
+                  out64: RecordBuffer64):
         """Drive and relax n grains per replica (the arguments after n: `RunParams`)."""
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
                 for g in range(n):
-                    self.avalanche(r, g, p, disorder)
+                    self.avalanche(r, g, p, disorder, out32, out64)
 
 
 class FastEngine(EngineBase):
@@ -220,7 +222,7 @@ class FastEngine(EngineBase):
     workspace_class = FastWorkspace
 
     def _compile(self) -> None:
-        self._ws.run_batch(0, *self._params(-1), self.config.disorder)  # zero grains: compiles only
+        self._ws.run_batch(0, *self._params(-1), self.config.disorder, *self._out)  # zero grains: compiles only
 
     def _run_batch(self, n: int, column: int) -> None:
-        self._ws.run_batch(n, *self._params(column), self.config.disorder)
+        self._ws.run_batch(n, *self._params(column), self.config.disorder, *self._out)

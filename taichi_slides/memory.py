@@ -24,8 +24,8 @@ MAPS_SITE_BYTES = 12         # ... and with --maps, the map read back each batch
 # the largest-avalanche map when maps are kept.
 ENGINE_SITE_BYTES = {"fast": 44, "dense": 28}
 CAPTURE_SITE_BYTES = 4
-RAW_RECORD_BYTES = 8 * 8     # one record in the kernels' buffer: 8 int64 per grain and replica
-HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # on the host: the buffer's copy, the named arrays, their join
+RAW_RECORD_BYTES = 48        # one record in the host buffers the kernels write: 4 int32 + 4 int64
+HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # ... plus the named arrays and the runner's join
 # The record buffer holds `batch` grains of every replica.  With many replicas
 # it is capped to this size (down to MIN_ENGINE_BATCH grains): a smaller batch
 # never changes a record, and the runner's calls stay short anyway.
@@ -40,12 +40,13 @@ def engine_batch(run: RunConfig) -> int:
 
 
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
-    """Bytes of the engine's Taichi fields (an upper bound; the tests check it)."""
+    """Bytes of the engine's Taichi fields (an upper bound; the tests check it).  The
+    record buffers are host arrays (schema.record_buffers), counted in `estimate_bytes`."""
     per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0)
     # + per replica: padded scalars and totals (256 bytes), list slack, per-row and
     # per-avalanche scratch
     return (run.replicas * model.sites * per_site + model.sites * 20
-            + run.replicas * engine_batch(run) * RAW_RECORD_BYTES + run.replicas * (512 + 8 * model.L))
+            + run.replicas * (512 + 8 * model.L))
 
 
 def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:

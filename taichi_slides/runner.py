@@ -40,9 +40,11 @@ MAX_TRANSIENT_BLOCKS = 2000
 TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 # Records and state reach the file at most this often (or when this many bytes of
 # records wait), and at the end or a stop: a run killed without a chance to clean
-# up loses at most that much (README, "Interruption and resume").
+# up loses at most that much (README, "Interruption and resume").  Above about
+# 4 MiB between checkpoints, a full disk (tested with a file size limit) left
+# HDF5 unable to close the file and the process crashed instead of reporting it.
 FLUSH_SECONDS = 2.0
-FLUSH_BYTES = 64 << 20
+FLUSH_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,8 @@
 
 One avalanche (the relaxation after one driven grain) gives one record and
 adds to the running totals.  Everything that reads or writes them takes the
-layout from here: the kernels (column indices, compiled in with `ti.static`),
-`records_from_raw`, the HDF5 writer and reader, and the analysis.  Reordering
+layout from here: the kernels (rows of the record buffers, compiled in with
+`ti.static`), `records_from_buffers`, the HDF5 writer and reader, the analysis.  Reordering
 a tuple here moves a column everywhere at once.  This module imports no
 Taichi, so reading a run file does not start it.
 
@@ -28,8 +28,6 @@ RECORD_FIELDS = ("duration",        # synchronous steps with at least one toppli
 RECORD_DTYPES = {"duration": np.int32, "size": np.int32, "mass": np.int64,
                  "grains_moved": np.int64, "outflow_bottom": np.int64,
                  "outflow_side": np.int64, "length": np.int32, "width": np.int32}
-RECORD_INDEX = {name: k for k, name in enumerate(RECORD_FIELDS)}  # column in the kernels' buffer
-RECORD_RAW_DTYPE = np.int64  # the kernels' (replicas, grains, len(RECORD_FIELDS)) buffer
 
 # --- what an engine measures per avalanche: the record, then two quantities
 # that only feed the totals ---------------------------------------------------
@@ -57,9 +55,22 @@ HEIGHT_DTYPE = np.int32   # /state/height (replicas, L, W)
 GRAINS_DTYPE = np.int64   # /state/grains (replicas,): grains driven so far, the RNG counter
 
 
-def records_from_raw(raw: np.ndarray) -> dict[str, np.ndarray]:
-    """Split the kernels' (replicas, grains, len(RECORD_FIELDS)) buffer into named arrays."""
-    return {name: raw[:, :, RECORD_INDEX[name]].astype(RECORD_DTYPES[name]) for name in RECORD_FIELDS}
+# The kernels write records straight into two host arrays, one per stored dtype,
+# shaped (replicas, len(fields of that dtype), batch): no conversion, no copy
+# through a Taichi field (README, "Performance").
+RECORD_GROUPS = {dt: tuple(n for n in RECORD_FIELDS if RECORD_DTYPES[n] is dt) for dt in (np.int32, np.int64)}
+RECORD_ROW = {n: names.index(n) for names in RECORD_GROUPS.values() for n in names}
+
+
+def record_buffers(replicas: int, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (int32, int64) arrays the kernels write the records of one batch into."""
+    return tuple(np.zeros((replicas, len(RECORD_GROUPS[dt]), batch), dt) for dt in (np.int32, np.int64))
+
+
+def records_from_buffers(out32: np.ndarray, out64: np.ndarray, n: int) -> dict[str, np.ndarray]:
+    """Named (replicas, n) views of the first n grains in the kernels' buffers."""
+    return {name: (out32 if RECORD_DTYPES[name] is np.int32 else out64)[:, RECORD_ROW[name], :n]
+            for name in RECORD_FIELDS}
 
 
 def empty_records(replicas: int) -> dict[str, np.ndarray]:

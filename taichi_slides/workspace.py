@@ -11,12 +11,13 @@ and every kernel takes the disorder kind as a compile-time switch.
 Field shapes: per site (L*W,), per replica and site (R, L*W), per replica (R,).
 """
 
+import numpy as np
 import taichi as ti
 
 from . import runtime
 from .lattice import build_neighbours
 from .rules import Neighbourhood, decide, is_unstable, slope_possible
-from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_INDEX,
+from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_ROW,
                      TOTAL_FIELDS, TOTAL_INDEX, TOTAL_SOURCES)
 
 # The CPU backend hands a range-for to its threads in chunks of about 512
@@ -30,6 +31,11 @@ NO_STAMP = -1
 REPLICA_BLOCK_BYTES = 128
 TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (len(TOTAL_FIELDS) used)
 assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
+
+# The host buffers the kernels write records into (schema.record_buffers).
+RecordBuffer32 = ti.types.ndarray(dtype=ti.i32, ndim=3)
+RecordBuffer64 = ti.types.ndarray(dtype=ti.i64, ndim=3)
+RECORD_IS_INT32 = {name: RECORD_DTYPES[name] is np.int32 for name in RECORD_FIELDS}
 
 # The run's parameters (ModelConfig's values as the kernels use them), handed to
 # every ti.func as one struct.  Kernels take them as scalar arguments, in this
@@ -84,7 +90,6 @@ class Workspace:
         self.clock = self.replica_scalar(ti.i64)        # internal-time stamp, grows across avalanches
         self.grain_index = self.replica_scalar(ti.i64)  # grains driven so far: the RNG counter
         self.totals = ti.field(ti.i64, shape=(replicas, TOTALS_STRIDE))  # running totals, TOTAL_INDEX
-        self.rec = ti.field(ti.i64, shape=(replicas, batch, len(RECORD_FIELDS)))  # records, RECORD_INDEX
         self.content = ti.field(ti.i64, shape=(replicas, batch if check else 1))  # grains on the lattice after each record
         self.best_map = ti.field(ti.i32, shape=(replicas, n if capture else 1))  # counts of the largest avalanche
         self.best_size = self.replica_scalar(ti.i64)    # size of the largest avalanche so far
@@ -156,10 +161,14 @@ class Workspace:
 
     # --- closing an avalanche -------------------------------------------------
     @ti.func
-    def finish_record(self, r, g, av: ti.template()):
-        """Store the record of grain g (an `Avalanche`) and add it to the running totals."""
+    def finish_record(self, r, g, av: ti.template(), out32: ti.template(), out64: ti.template()):
+        """Store the record of grain g (an `Avalanche`) in the host buffers (schema.
+        record_buffers, in their stored dtypes) and add it to the running totals."""
         for name in ti.static(RECORD_FIELDS):
-            self.rec[r, g, ti.static(RECORD_INDEX[name])] = av[name]
+            if ti.static(RECORD_IS_INT32[name]):
+                out32[r, ti.static(RECORD_ROW[name]), g] = av[name]
+            else:
+                out64[r, ti.static(RECORD_ROW[name]), g] = av[name]
         # Plain read-modify-write, not `+=`: Taichi compiles `field[...] += v` to an
         # atomic (a `lock`ed instruction on x64) even inside the serial per-replica
         # loop, and each replica owns its row of every field.
