@@ -38,11 +38,12 @@ HEIGHT_FLOOR = 1e-3
 OUTFLOW_FLOOR = 0.01
 MAX_TRANSIENT_BLOCKS = 2000
 TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
-# Records and state reach the file at most this often (or when this many bytes of
-# records wait), and at the end or a stop: a run killed without a chance to clean
-# up loses at most that much (README, "Interruption and resume").  Above about
-# 4 MiB between checkpoints, a full disk (tested with a file size limit) left
-# HDF5 unable to close the file and the process crashed instead of reporting it.
+# Records and state reach the file at most this often, and at the end or a stop:
+# a run killed without a chance to clean up loses at most that much (README,
+# "Interruption and resume").  Between checkpoints records are appended whenever
+# this many bytes wait: with larger appends a full disk (tested with a file size
+# limit) left HDF5 unable to close the file, and the process crashed instead of
+# reporting it.
 FLUSH_SECONDS = 2.0
 FLUSH_BYTES = 1 << 20
 
@@ -271,21 +272,21 @@ class _Run:
     def record(self) -> None:
         """Record grains in batches until the target (or a stop).
 
-        Batches are kept in memory and written with a checkpoint at most every
-        FLUSH_SECONDS (or FLUSH_BYTES of records), and at the end or a stop: a
-        file cut off without a chance to clean up is consistent up to its last
-        checkpoint and loses at most that interval; few large writes compress
-        each chunk once, and `--batch 1` does not write the file per grain.
+        Batches are kept in memory, appended every FLUSH_BYTES, and saved with a
+        checkpoint every FLUSH_SECONDS and at the end or a stop: a file cut off
+        without a chance to clean up is consistent up to its last checkpoint and
+        loses at most that interval; few large writes compress each chunk once,
+        and `--batch 1` does not write the file per grain.
         """
         p, plan, eng = self.progress, self.plan, self.eng
         chunk = min(self.batch, 1024)
         pending: list[dict[str, np.ndarray]] = []
-        pending_bytes, last_flush = 0, time.perf_counter()
+        pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded
 
         def flush() -> None:
-            nonlocal pending, pending_bytes, last_flush
+            nonlocal pending, pending_bytes, last_flush, saved
             self.writer.append_records(concat_records(pending, eng.replicas))
-            pending, pending_bytes = [], 0
+            pending, pending_bytes, saved = [], 0, p.recorded
             if plan.run.maps:
                 self.writer.update_maps(*eng.largest_map())
                 eng.reset_largest()
@@ -306,9 +307,12 @@ class _Run:
                 p.recorded += n  # saved by the next checkpoint, with these records
                 self.stop.batches += 1
                 bar.update(n)
-                if pending_bytes >= FLUSH_BYTES or time.perf_counter() - last_flush >= FLUSH_SECONDS:
+                if time.perf_counter() - last_flush >= FLUSH_SECONDS:
                     flush()
-            if pending:
+                elif pending_bytes >= FLUSH_BYTES:  # records only; the checkpoint follows
+                    self.writer.append_records(concat_records(pending, eng.replicas))
+                    pending, pending_bytes = [], 0
+            if p.recorded > saved:
                 flush()
 
     def movie(self) -> None:
