@@ -73,6 +73,11 @@ STATE_CHUNK_BYTES = 1 << 22
 CLAIM_SUFFIX = ".lock"
 
 
+def record_chunk(replicas: int) -> int:
+    """Grains per chunk of the /records datasets (the runner appends whole chunks)."""
+    return max(1, min(16384, CHUNK_VALUES // replicas))
+
+
 class RunFileError(ConfigError):
     """A run file is missing, unreadable, damaged or incompatible (a one-line message)."""
 
@@ -416,7 +421,7 @@ class RunWriter:
         rec = h5.create_group("records")
         for name in record_fields:
             _dataset(rec, name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
-                     chunks=(R, max(1, min(16384, CHUNK_VALUES // R))),
+                     chunks=(R, record_chunk(R)),
                      compression="gzip", compression_opts=RECORD_GZIP_LEVEL, shuffle=True)
         st = h5.create_group("state")
         rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))

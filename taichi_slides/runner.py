@@ -19,7 +19,7 @@ from . import memory, runtime
 from .config import ConfigError, ModelConfig, RunConfig
 from .dense import DenseEngine
 from .engine import FastEngine
-from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run
+from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run, record_chunk
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS, concat_records
 from .state import check_heights
@@ -282,6 +282,7 @@ class _Run:
         chunk = min(self.batch, 1024)
         pending: list[dict[str, np.ndarray]] = []
         pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded
+        step = record_chunk(eng.replicas)  # appends end on a chunk boundary: compressed once
 
         def flush() -> None:
             nonlocal pending, pending_bytes, last_flush, saved
@@ -309,9 +310,13 @@ class _Run:
                 bar.update(n)
                 if time.perf_counter() - last_flush >= FLUSH_SECONDS:
                     flush()
-                elif pending_bytes >= FLUSH_BYTES:  # records only; the checkpoint follows
-                    self.writer.append_records(concat_records(pending, eng.replicas))
-                    pending, pending_bytes = [], 0
+                elif pending_bytes >= FLUSH_BYTES:  # whole chunks only; the checkpoint follows
+                    block = concat_records(pending, eng.replicas)
+                    end = (p.recorded // step) * step - (p.recorded - block["size"].shape[1])
+                    if end > 0:
+                        self.writer.append_records({k: v[:, :end] for k, v in block.items()})
+                        block = {k: v[:, end:] for k, v in block.items()}
+                        pending, pending_bytes = [block], sum(v.nbytes for v in block.values())
             if p.recorded > saved:
                 flush()
 
