@@ -30,8 +30,8 @@ def test_flush_interval_changes_when_the_file_is_written_not_what_it_holds(tmp_p
     every, n_every = run(tmp_path, "every.h5", monkeypatch, 0.0, "--batch", batch)
     # when the file is created, when the transient ends, after the last batch, at the end
     assert n_rare == 4
-    # after every transient block and every recorded batch
-    assert n_every >= 4 + (40 + 120) // int(batch)
+    # at creation, after every transient block and recorded batch, at the transient's end, at the end
+    assert n_every >= 3 + (40 + 120) // int(batch)
     for k, v in every.records.items():
         np.testing.assert_array_equal(rare.records[k], v, err_msg=k)
     np.testing.assert_array_equal(rare.state["heights"], every.state["heights"])
