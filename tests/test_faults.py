@@ -279,7 +279,8 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_naming_the_estimate(tmp_path
     model, run = ModelConfig(L=64, mu0=0.7), RunConfig(replicas=65536)
     need = memory.estimate_bytes(model, run)
     assert 16 * memory.GiB < need < 32 * memory.GiB  # 65536 x 64 x 64 sites: tens of GiB
-    assert memory.engine_batch(run) == memory.MIN_ENGINE_BATCH  # the record buffer stays small
+    # the record buffer stays small: the batch is capped for many replicas
+    assert memory.engine_batch(run) * run.replicas * memory.RAW_RECORD_BYTES <= memory.RECORD_BUFFER_BYTES < 8192 * run.replicas * memory.RAW_RECORD_BYTES
     monkeypatch.setattr(memory, "available_bytes", lambda: need - 1)
     with pytest.raises(ValueError, match=f"{need / memory.GiB:.1f} GiB"):
         memory.check(model, run)
