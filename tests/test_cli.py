@@ -1,6 +1,5 @@
 """The command line, the HDF5 file, resume and interruption."""
 import ctypes.util
-import hashlib
 import json
 import os
 import signal
@@ -12,27 +11,12 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides import runtime, simulate
 from taichi_slides.recorder import MODEL_NAME, read_run
 from taichi_slides.schema import RECORD_FIELDS
 
-from .conftest import THREADS
+from .cli_helpers import digest, restore_runtime, run_cli  # noqa: F401 (autouse fixture)
 
 SMALL = ["--L", "16", "--width", "12", "--mu0", "0.6", "--transient", "300", "--quiet", "--batch", "256"]
-
-
-@pytest.fixture(autouse=True)
-def restore_runtime():
-    yield
-    runtime.init("cpu", threads=THREADS)  # main() re-inits Taichi; give later tests theirs back
-
-
-def run_cli(*args):
-    return simulate.main([str(a) for a in args])
-
-
-def digest(path):
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
 SUMMARY_KEYS = ("grains_recorded", "avalanches", "mean_outflow", "mean_mass", "mean_height",

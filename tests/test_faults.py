@@ -4,7 +4,6 @@ Each test checks the exit status, that the message is one line, and that no
 earlier file changed (byte digest).  Runs are tiny; the few that need their
 own process (a file size limit, an unwritable HOME, a concurrent run) say why.
 """
-import hashlib
 import os
 import signal
 import stat
@@ -16,29 +15,15 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides import memory, recorder, runtime, simulate
+from taichi_slides import memory, recorder, simulate
 from taichi_slides.config import ModelConfig, RunConfig
 from taichi_slides.recorder import read_run
 from taichi_slides.schema import TOTAL_FIELDS
 
-from .conftest import THREADS
+from .cli_helpers import digest, restore_runtime, run_cli  # noqa: F401 (autouse fixture)
 
 TINY = ["--L", "8", "--width", "6", "--mu0", "0.6", "--transient", "50", "--quiet", "--batch", "64"]
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(autouse=True)
-def restore_runtime():
-    yield
-    runtime.init("cpu", threads=THREADS)  # main() re-inits Taichi; give later tests theirs back
-
-
-def run_cli(*args):
-    return simulate.main([str(a) for a in args])
-
-
-def digest(path):
-    return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
 
 def digests(folder):
