@@ -129,10 +129,15 @@ def test_flipped_bytes_in_the_state_are_refused_on_resume_and_init(tmp_path, cap
     for k in range(offset, offset + min(size, 16)):
         raw[k] ^= 0x5A
     good.write_bytes(bytes(raw))
+    resume_and_init_refused(tmp_path, capsys, good, "damaged")
+
+
+def resume_and_init_refused(tmp_path, capsys, path, word):
+    """--resume of `path` and --init from it are both refused naming `word`; no file changes."""
     before = digests(tmp_path)
-    refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "resume", "damaged")
-    refused(capsys, run_cli(*TINY, "--init", good, "--grains", 10, "--out", tmp_path / "n.h5"), "init",
-            "damaged")
+    refused(capsys, run_cli("--resume", "--out", path, "--grains", 10, "--quiet"), "resume", word)
+    refused(capsys, run_cli(*TINY, "--init", path, "--grains", 10, "--out", tmp_path / "n.h5"), "init",
+            word)
     assert digests(tmp_path) == before
 
 
@@ -141,11 +146,7 @@ def test_a_consistently_rewritten_state_fails_its_sha256(tmp_path, capsys, good)
         h = f["state/height"][()]
         h[0, 0, 0] += 1
         f["state/height"][...] = h
-    before = digests(tmp_path)
-    refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "resume", "SHA-256")
-    refused(capsys, run_cli(*TINY, "--init", good, "--grains", 10, "--out", tmp_path / "n.h5"), "init",
-            "SHA-256")
-    assert digests(tmp_path) == before
+    resume_and_init_refused(tmp_path, capsys, good, "SHA-256")
 
 
 def test_damaged_metadata_and_renamed_records_are_refused(tmp_path, capsys, good):
