@@ -155,6 +155,9 @@ class ModelConfig:
 ARCH_CHOICES = ("cpu", "gpu")
 ENGINE_CHOICES = ("fast", "dense")
 INIT_CHOICES = ("empty", "random")
+# Where the file is written: auto (a background process when the run leaves a core
+# free, see runner.writer_mode), a process, or inline in the run's own process.
+WRITER_CHOICES = ("auto", "process", "inline")
 
 
 def parse_transient(value: Any) -> int | str:
@@ -185,7 +188,7 @@ def _parse_record(value: Any) -> tuple[str, ...] | None:
 @dataclass(frozen=True)
 class RunConfig:
     """How a run is carried out.  Results depend only on (model, replicas, seed, init,
-    transient, grains): threads, arch, engine and batch never change a record."""
+    transient, grains): threads, arch, engine, batch and writer never change a record."""
 
     grains: int = 200_000
     transient: int | str = "auto"
@@ -199,6 +202,7 @@ class RunConfig:
     record: tuple[str, ...] | None = None  # observables to store; None = all, () = none
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
     movie: bool = False           # replay the largest of `grains` grains step by step (frames)
+    writer: str = "auto"          # auto | process | inline: which process writes the file
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -206,7 +210,7 @@ class RunConfig:
         set_("transient", parse_transient(self.transient))
         if not isinstance(self.init, str) or not self.init:
             raise ConfigError(f"init must be empty, random or a path to an .h5 file, got {self.init!r}")
-        for name in ("arch", "engine"):
+        for name in ("arch", "engine", "writer"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
         set_("replicas", _in_range("replicas", _integer("replicas", self.replicas), 1, MAX_REPLICAS))
@@ -215,6 +219,7 @@ class RunConfig:
             set_("threads", _in_range("threads", _integer("threads", self.threads), 1, MAX_THREADS))
         set_("arch", _choice("arch", self.arch, ARCH_CHOICES))
         set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
+        set_("writer", _choice("writer", self.writer, WRITER_CHOICES))
         set_("batch", _in_range("batch", _integer("batch", self.batch), 1, MAX_BATCH))
         set_("record", _parse_record(self.record))
         for name in ("maps", "movie"):
@@ -237,8 +242,12 @@ class RunConfig:
         return self.init not in INIT_CHOICES
 
     def to_dict(self) -> dict[str, Any]:
+        """The stored run configuration.  Without `writer`: it is kept out of the file's
+        `config` (its leg notes which writer ran), so that a file's configuration, and a
+        sweep point's identity, are the same whichever process wrote it."""
         d = dataclasses.asdict(self)
         d["record"] = None if self.record is None else list(self.record)
+        del d["writer"]
         return d
 
     def replace(self, **changes: Any) -> "RunConfig":

@@ -7,7 +7,7 @@ Layout (format 2; also in README.md, "The HDF5 file"):
                      seed (a decimal string: seeds go up to 2**64-1), created,
                      versions (JSON: python, taichi, numpy, h5py), legs (JSON: one
                      entry per invocation, the first and each resume: when, how
-                     many grains, threads, arch, engine, batch), status
+                     many grains, threads, arch, engine, batch, writer), status
                      ("running" | "interrupted" | "complete")
     /records/NAME    (replicas, grains) integer, one per recorded observable, in
                      driving order; chunked, gzip-compressed, grows along axis 1
@@ -202,7 +202,7 @@ def claimed_by(path: str) -> str | None:
         os.close(fd)
 
 
-def _new_temp(path: str) -> str:
+def new_temp(path: str) -> str:
     """A fresh sibling `NAME.partial-PID`, created exclusively: the file of a killed run
     that had the same pid is never overwritten."""
     for k in range(1000):
@@ -353,11 +353,12 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
     return data
 
 
-def _leg(run: dict[str, Any], resume: bool) -> dict[str, Any]:
-    """Provenance of one invocation (the first, or a resume): how it ran, not what it computes."""
+def _leg(run: dict[str, Any], resume: bool, via: str) -> dict[str, Any]:
+    """Provenance of one invocation (the first, or a resume): how it ran, not what it computes.
+    `via` says which process wrote the file: "inline" (the run's) or "process" (recorder_process)."""
     return {"started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "resume": resume, "taichi_slides_version": __version__, "host": platform.node(),
-            **{k: run[k] for k in ("grains", "threads", "arch", "engine", "batch")}}
+            **{k: run[k] for k in ("grains", "threads", "arch", "engine", "batch")}, "writer": via}
 
 
 def _writing(method):
@@ -398,14 +399,18 @@ class RunWriter:
     # --- opening --------------------------------------------------------------
     @classmethod
     def create(cls, path: str, model: ModelConfig, run: dict[str, Any], scene: str,
-               record_fields: tuple[str, ...], maps: bool) -> "RunWriter":
-        writer = cls(path, _new_temp(path))
-        writer._create(model, run, scene, record_fields, maps)
+               record_fields: tuple[str, ...], maps: bool, *, temp_path: str | None = None,
+               via: str = "inline") -> "RunWriter":
+        """A new run file.  `temp_path`: the sibling to write, already made by `new_temp`
+        (a background writer's parent makes it, so that it is named by the run's pid);
+        `via` ("inline" or "process") is noted in the leg's provenance."""
+        writer = cls(path, temp_path or new_temp(path))
+        writer._create(model, run, scene, record_fields, maps, via)
         return writer
 
     @_writing
     def _create(self, model: ModelConfig, run: dict[str, Any], scene: str,
-                record_fields: tuple[str, ...], maps: bool) -> None:
+                record_fields: tuple[str, ...], maps: bool, via: str) -> None:
         self.h5 = h5 = h5py.File(self.temp_path, "w", libver=LIBVER)
         h5.attrs["model"] = MODEL_NAME
         h5.attrs["format"] = FORMAT
@@ -416,7 +421,7 @@ class RunWriter:
         h5.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         h5.attrs["versions"] = json.dumps(library_versions())
         h5.attrs["status"] = "running"
-        h5.attrs["legs"] = json.dumps([_leg(run, resume=False)])
+        h5.attrs["legs"] = json.dumps([_leg(run, resume=False, via=via)])
         R = run["replicas"]
         rec = h5.create_group("records")
         for name in record_fields:
@@ -439,16 +444,18 @@ class RunWriter:
             _dataset(g, "grain", data=np.full(R, -1, np.int64))
 
     @classmethod
-    def reopen(cls, path: str, run: dict[str, Any], recorded: int) -> "RunWriter":
+    def reopen(cls, path: str, run: dict[str, Any], recorded: int, *, temp_path: str | None = None,
+               via: str = "inline") -> "RunWriter":
         """Continue an existing run file (for --resume), through a copy.
 
         Records beyond the saved state (a run killed between writing a batch's
         records and its state) are dropped, so the file continues exactly.
         Every recorded chunk is read once, so damage is found before any work.
+        `temp_path` and `via` as for `create`.
         """
-        writer = cls(path, _new_temp(path))
+        writer = cls(path, temp_path or new_temp(path))
         try:
-            writer._copy_and_open(run)
+            writer._copy_and_open(run, via)
             damage = writer._verify_records(recorded)
         except BaseException:
             writer.abandon()
@@ -464,7 +471,7 @@ class RunWriter:
         return writer
 
     @_writing
-    def _copy_and_open(self, run: dict[str, Any]) -> None:
+    def _copy_and_open(self, run: dict[str, Any], via: str) -> None:
         with open(self.final_path, "rb") as src, open(self.temp_path, "wb") as dst:
             shutil.copyfileobj(src, dst, 16 << 20)
         self.h5 = h5 = h5py.File(self.temp_path, "r+", libver=LIBVER)
@@ -473,7 +480,7 @@ class RunWriter:
         for k in [k for k in h5["summary"].attrs if k.startswith("start_")]:
             del h5["summary"].attrs[k]  # format 1 kept the start totals there
         legs = json.loads(h5.attrs.get("legs", "[]"))
-        h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True)])
+        h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True, via=via)])
 
     def _verify_records(self, recorded: int) -> str | None:
         try:

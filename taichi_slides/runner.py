@@ -5,6 +5,7 @@ sequences them.  Everything it needs was validated before (see `simulate.plan`).
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -20,6 +21,7 @@ from .config import ConfigError, ModelConfig, RunConfig
 from .dense import DenseEngine
 from .engine import FastEngine
 from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run, record_chunk
+from .recorder_process import BackgroundWriter
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS, concat_records
 from .state import check_heights
@@ -154,6 +156,30 @@ def _bar(plan: Plan, total, desc: str, initial: int = 0):
                 smoothing=0.1)
 
 
+def writer_mode(run: RunConfig) -> str:
+    """"process" or "inline": where the file is written (README, "Performance").
+
+    auto takes a background process only when the run leaves a core free for it:
+    with every core running kernels the child would only take turns with them.
+    """
+    if run.writer != "auto":
+        return run.writer
+    cores = os.cpu_count() or 1
+    return "process" if (run.threads or cores) < cores else "inline"
+
+
+def _open_writer(plan: Plan, recorded: int, claim: OutputClaim):
+    """The run's writer: a RunWriter, or its proxy in a child process that keeps the claim."""
+    if writer_mode(plan.run) == "inline":
+        cls, extra = RunWriter, {}
+    else:
+        cls, extra = BackgroundWriter, {"hold_fd": claim.fd}
+    if plan.resume:
+        return cls.reopen(plan.out, plan.run.to_dict(), recorded, **extra)
+    return cls.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
+                      plan.run.recorded_fields, plan.run.maps, **extra)
+
+
 def execute(plan: Plan) -> dict[str, Any]:
     """Run `plan`; returns the summary.  The output file is complete or cleanly interrupted.
 
@@ -162,7 +188,7 @@ def execute(plan: Plan) -> dict[str, Any]:
     """
     stop = _Stop(plan.stop_after_batches)
     # signals are taken from here on: a SIGTERM while the run sets up still ends it cleanly
-    with _interruptible(stop), OutputClaim(plan.out):
+    with _interruptible(stop), OutputClaim(plan.out) as claim:
         check_output(plan.out, force=plan.force, resume=plan.resume)
         if plan.resume:
             old = read_run(plan.out, records=False)
@@ -178,11 +204,9 @@ def execute(plan: Plan) -> dict[str, Any]:
             if plan.resume:
                 st = old.state
                 eng.set_state(st["heights"], st["grains"], st["totals"])
-                writer = RunWriter.reopen(plan.out, plan.run.to_dict(), progress.recorded)
             else:
                 start_engine(eng, plan.run, plan.init_state)
-                writer = RunWriter.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
-                                          plan.run.recorded_fields, plan.run.maps)
+            writer = _open_writer(plan, progress.recorded, claim)
             return _Run(plan, eng, writer, progress, stop).go()
         finally:
             eng.close()
@@ -227,7 +251,8 @@ def drive_transient(plan: Plan, eng) -> bool:
 class _Run:
     """One invocation: the engine, the writer and the progress, and the steps between them."""
 
-    def __init__(self, plan: Plan, eng, writer: RunWriter, progress: Progress, stop: _Stop):
+    def __init__(self, plan: Plan, eng, writer: RunWriter | BackgroundWriter | None, progress: Progress,
+                 stop: _Stop):
         self.plan, self.eng, self.writer, self.progress, self.stop = plan, eng, writer, progress, stop
         self.batch = memory.engine_batch(plan.run)
         self.wall0 = time.perf_counter()

@@ -18,8 +18,8 @@ except ModuleNotFoundError:  # Python 3.10
 from typing import Any
 
 from . import memory
-from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, ConfigError,
-                     ModelConfig, RunConfig)
+from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, WRITER_CHOICES,
+                     ConfigError, ModelConfig, RunConfig)
 from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
                        unclosed_files)
 from .replay import NothingToReplay, SearchInterrupted
@@ -29,10 +29,10 @@ from .scenes import DEFAULTS, SCENES, get_scene
 
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
-            "batch", "record", "maps", "movie")
+            "batch", "record", "maps", "movie", "writer")
 OTHER_KEYS = ("out",)
 # What --resume may change: how the run is carried out, never what it computes.
-RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch")
+RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch", "writer")
 EXIT_BAD_INPUT = 2
 EXIT_WRITE_FAILED = 1  # the run started and could not write its file (disk full, ...)
 
@@ -84,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--replicas", type=int, help="independent lattices run side by side")
     r.add_argument("--engine", choices=ENGINE_CHOICES, help="candidate-list engine or the dense reference")
     r.add_argument("--batch", type=int, help=f"grains per replica per kernel call, at most (default {DEFAULT_BATCH})")
+    r.add_argument("--writer", choices=WRITER_CHOICES,
+                   help="which process writes and compresses the file: a background process, or the "
+                        "run's own (default auto: a process when --threads leaves a core free)")
     r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
     r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
     r.add_argument("--movie", action="store_true",
