@@ -171,11 +171,16 @@ def test_damaged_metadata_and_renamed_records_are_refused(tmp_path, capsys, good
 
 # --- write failures -------------------------------------------------------------
 
-def test_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path, good):
+WRITERS = ["process", "inline"]  # the background writer process (recorder_process) and RunWriter itself
+
+
+@pytest.mark.parametrize("writer", WRITERS)
+def test_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path, good, writer):
     before = digest(good)
-    # a file size limit makes every write past it fail (EFBIG), as a full disk does
+    # a file size limit makes every write past it fail (EFBIG), as a full disk does; the
+    # writer process inherits it
     cmd = (f"ulimit -f 64; exec {sys.executable} -m taichi_slides.simulate {' '.join(TINY)} "
-           f"--grains 200000 --out {good} --force")
+           f"--grains 200000 --out {good} --force --writer {writer}")
     proc = subprocess.run(["bash", "-c", cmd], env=subprocess_env(), capture_output=True, text=True,
                           timeout=300)
     err = proc.stderr.strip().splitlines()
@@ -195,7 +200,8 @@ def test_a_resume_that_cannot_copy_its_file_keeps_it(tmp_path, capsys, good, mon
     assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
 
 
-def test_no_room_for_the_temporary_file_is_one_line(tmp_path, capsys, good, monkeypatch):
+@pytest.mark.parametrize("writer", WRITERS)
+def test_no_room_for_the_temporary_file_is_one_line(tmp_path, capsys, good, monkeypatch, writer):
     before = digest(good)
     real_open = os.open
 
@@ -204,7 +210,7 @@ def test_no_room_for_the_temporary_file_is_one_line(tmp_path, capsys, good, monk
             raise OSError(28, "No space left on device")
         return real_open(path, *args, **kwargs)
     monkeypatch.setattr(recorder.os, "open", full)
-    refused(capsys, run_cli(*TINY, "--grains", 10, "--out", good, "--force"), "temp",
+    refused(capsys, run_cli(*TINY, "--grains", 10, "--out", good, "--force", "--writer", writer), "temp",
             "No space left on device", status=simulate.EXIT_WRITE_FAILED)
     monkeypatch.undo()
     assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
@@ -293,13 +299,14 @@ def test_ten_thousand_replicas_complete_and_resume(tmp_path):
     assert d.summary["avalanches"] == int((d.records["size"] > 0).sum())
 
 
-def test_resume_without_grains_finishes_the_original_target(tmp_path, capsys):
+@pytest.mark.parametrize("writer", WRITERS)
+def test_resume_without_grains_finishes_the_original_target(tmp_path, capsys, writer):
     one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
-    assert run_cli(*TINY, "--grains", 600, "--out", one) == 0
-    assert run_cli(*TINY, "--grains", 600, "--out", cut, "--stop-after-batches", 2) == 130
+    assert run_cli(*TINY, "--grains", 600, "--out", one, "--writer", "inline") == 0
+    assert run_cli(*TINY, "--grains", 600, "--out", cut, "--stop-after-batches", 2, "--writer", writer) == 130
     assert 0 < read_run(str(cut)).state["recorded"] < 600
     capsys.readouterr()
-    assert run_cli("--resume", "--out", cut) == 0  # with a progress bar
+    assert run_cli("--resume", "--out", cut, "--writer", writer) == 0  # with a progress bar
     err = capsys.readouterr().err  # it counts what --grains counts: grains per replica, not 2 x 600
     assert "recording, per replica" in err and "600/600" in err and "1.20k" not in err
     a, b = read_run(str(one)), read_run(str(cut))

@@ -10,7 +10,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # What reads files or draws: the schema, the reader, the renderer, sweeps, the
 # analysis, and the figure scripts (which read the files the sweeps write).
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
-               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.render",
+               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder_process",
+               "taichi_slides.render",
                "taichi_slides.sweep", "taichi_slides.analysis"]
 FIGURE_SCRIPTS = ["paper", "reproduce", "repro_analysis", "repro_draw", "repro_results"]
 ALL_MODULES = sorted(f"taichi_slides.{f[:-3]}" for f in os.listdir(os.path.join(ROOT, "taichi_slides"))
