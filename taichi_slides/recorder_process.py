@@ -6,9 +6,9 @@ child process compresses and writes on a free core while the kernels go on.
 is the child, which owns a real RunWriter and carries out its calls.
 
 Protocol: the parent writes requests `(method, args)` to the child's stdin,
-the child answers on its stdout; both ways a frame is an 8-byte little-endian
-length and a pickle (protocol 5).  `append_records`, `update_maps` and
-`checkpoint` are sent and not waited for; a checkpoint is answered, and the
+the child answers on its stdout; both ways a frame is a length-prefixed
+pickle (protocol 5, arrays out of band: see `_send_frame`).  `append_records`,
+`update_maps` and `checkpoint` are sent and not waited for; a checkpoint is answered, and the
 parent waits for that answer before it sends the next one, so at most one
 checkpoint is in flight.  Every other call waits for its answer.  A failure
 in the child is answered at once as the exception itself (same class, same
@@ -34,48 +34,66 @@ import signal
 import struct
 import subprocess
 import sys
+import traceback
 from typing import Any
+
+import numpy as np
 
 from . import recorder
 from .recorder import RunWriteError, RunWriter
 
-_HEADER = struct.Struct("<Q")
+_HEADER = struct.Struct("<QI")  # pickle bytes, out-of-band buffers
+_LENGTH = struct.Struct("<Q")
 _ASYNC = ("append_records", "update_maps", "checkpoint")  # sent, not waited for
 _UNANSWERED = ("append_records", "update_maps")           # answered only when they fail
 _PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The child imports taichi_slides from where the parent did, whatever its PYTHONPATH.
 _CHILD_CODE = (f"import sys; sys.path.insert(0, {_PACKAGE_ROOT!r}); "
                "from taichi_slides.recorder_process import serve; serve()")
-PIPE_BYTES = 1 << 22  # a request pipe this large takes a whole 1 MiB append without waiting
+PIPE_BYTES = 1 << 21  # a request pipe this large takes a whole append (runner.FLUSH_BYTES) at once
 REAP_SECONDS = 60.0   # a child that has not exited this long after its input ended is killed
 
 
-def _frame(obj: Any) -> bytes:
-    data = pickle.dumps(obj, protocol=5)
-    return _HEADER.pack(len(data)) + data
+def _send_frame(fd: int, obj: Any) -> None:
+    """One frame: a header (pickle length, buffer count, buffer lengths), the pickle, then
+    the arrays' bytes as they lie in memory (protocol 5 out of band: pickling 1 MiB of
+    record slices in band cost the run about 3 ms)."""
+    buffers: list[pickle.PickleBuffer] = []
+    data = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    views = [b.raw() for b in buffers]
+    header = _HEADER.pack(len(data), len(views)) + b"".join(_LENGTH.pack(v.nbytes) for v in views)
+    for part in (header + data, *views):
+        _write_all(fd, part)
 
 
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
+def _write_all(fd: int, data) -> None:
+    view = memoryview(data).cast("B")
     while view:
         view = view[os.write(fd, view):]
 
 
-def _read_exact(fd: int, n: int) -> bytes:
-    """`n` bytes from `fd`; EOFError if it ends first (the other side is gone)."""
-    parts, left = [], n
-    while left:
-        part = os.read(fd, min(left, 1 << 20))
-        if not part:
+def _read_into(fd: int, buf) -> None:
+    """Fill `buf` from `fd`; EOFError if it ends first (the other side is gone)."""
+    view = memoryview(buf)
+    while view:
+        n = os.readv(fd, [view])
+        if not n:
             raise EOFError
-        parts.append(part)
-        left -= len(part)
-    return b"".join(parts)
+        view = view[n:]
 
 
 def _read_frame(fd: int) -> Any:
-    (n,) = _HEADER.unpack(_read_exact(fd, _HEADER.size))
-    return pickle.loads(_read_exact(fd, n))
+    head = bytearray(_HEADER.size)
+    _read_into(fd, head)
+    size, count = _HEADER.unpack(head)
+    lengths = bytearray(_LENGTH.size * count)
+    _read_into(fd, lengths)
+    data = bytearray(size)
+    _read_into(fd, data)
+    buffers = [bytearray(n) for (n,) in _LENGTH.iter_unpack(lengths)]
+    for buf in buffers:
+        _read_into(fd, buf)
+    return pickle.loads(data, buffers=buffers)
 
 
 # --- the child ----------------------------------------------------------------
@@ -84,62 +102,68 @@ def serve() -> None:
     """The child's main loop: requests on stdin, answers on stdout (see the module doc)."""
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
-    requests, answers = 0, os.dup(1)
+    answers = os.dup(1)
     os.dup2(2, 1)  # anything printed by mistake goes to stderr, not into the answers
-    writer: RunWriter | None = None
-    failed = False
-    closed_cleanly = True
+    child = _Child(answers)
     try:
         while True:
-            try:
-                method, args, kwargs = _read_frame(requests)
-            except EOFError:  # the parent ended (or died in the middle of a request)
-                break
-            if method == "abandon":
-                if writer is not None:
-                    writer.abandon()
-                elif args:  # the file was never opened: remove the parent's empty sibling
-                    _remove(args[0])
-                writer = None
-                _write_all(answers, _frame(("ok", method, None)))
-                continue
-            if failed:
-                continue  # the parent has been told and will abandon
-            try:
-                if method == "create":
-                    writer = RunWriter.create(*args, **kwargs)
-                    result = None
-                elif method == "reopen":
-                    writer = RunWriter.reopen(*args, **kwargs)
-                    result = None
-                else:
-                    result = getattr(writer, method)(*args, **kwargs)
-                    if method == "commit":
-                        writer = None  # closed and renamed
-            except BaseException as exc:  # noqa: BLE001 (every failure goes to the parent)
-                failed = True
-                if method in ("create", "reopen"):
-                    writer = None  # RunWriter removed, or leaves to abandon, its sibling
-                _write_all(answers, _frame(("error", method, _portable(exc))))
-                continue
-            if method not in _UNANSWERED:
-                _write_all(answers, _frame(("ok", method, result)))
+            child.handle(*_read_frame(0))
+    except (EOFError, BrokenPipeError):  # the parent ended, or died (even within a request)
+        pass
+    except BaseException:  # noqa: BLE001 (a bug here: say so; the parent reports the lost child)
+        traceback.print_exc()
     finally:
-        closed_cleanly = _close_as_is(writer)
-    if not closed_cleanly or recorder.unclosed_files():
-        os._exit(0)  # HDF5 would crash at exit retrying a write that failed
+        child.close_as_is()
+        sys.stderr.flush()
+        # Always without the interpreter's teardown: the file is closed (or, after a failed
+        # write, HDF5 could not close it and would crash at exit retrying: unclosed_files),
+        # and the run waits for this exit, which with teardown takes about 0.1 s more.
+        os._exit(0)
 
 
-def _close_as_is(writer: RunWriter | None) -> bool:
-    """The parent is gone without commit or abandon: close the file where it stands and
-    leave it under its temporary name, as a killed run does.  False if HDF5 could not."""
-    if writer is None or writer.h5 is None or not writer.h5.id.valid:
-        return True
-    try:
-        writer.h5.close()
-        return True
-    except Exception:  # noqa: BLE001 (a failed write left data HDF5 cannot flush)
-        return False
+class _Child:
+    """The child's RunWriter and what it has told the parent."""
+
+    def __init__(self, answers: int):
+        self.answers, self.writer, self.failed = answers, None, False
+
+    def handle(self, method: str, args: tuple, kwargs: dict) -> None:
+        if method == "abandon":
+            if self.writer is not None:
+                self.writer.abandon()
+            else:  # the file was never opened (or its opening failed): remove the parent's sibling
+                _remove(args[0])
+            self.writer = None
+            self._answer("ok", method, None)
+            return
+        if self.failed:
+            return  # the parent has been told, and will abandon
+        try:
+            if method in ("create", "reopen"):
+                self.writer, result = getattr(RunWriter, method)(*args, **kwargs), None
+            else:
+                result = getattr(self.writer, method)(*args, **kwargs)
+                if method == "commit":
+                    self.writer = None  # closed and renamed
+        except BaseException as exc:  # noqa: BLE001 (every failure goes to the parent)
+            self.failed = True
+            self._answer("error", method, _portable(exc))
+            return
+        if method not in _UNANSWERED:
+            self._answer("ok", method, result)
+
+    def _answer(self, kind: str, method: str, value: Any) -> None:
+        _send_frame(self.answers, (kind, method, value))
+
+    def close_as_is(self) -> None:
+        """The parent is gone without commit or abandon: close the file where it stands and
+        leave it under its temporary name, as a killed run does."""
+        h5 = self.writer.h5 if self.writer is not None else None
+        if h5 is not None and h5.id.valid:
+            try:
+                h5.close()
+            except Exception:  # noqa: BLE001 (a failed write left data HDF5 cannot flush)
+                pass
 
 
 def _portable(exc: BaseException) -> BaseException:
@@ -149,6 +173,23 @@ def _portable(exc: BaseException) -> BaseException:
         return exc
     except Exception:  # noqa: BLE001
         return RuntimeError(f"{type(exc).__name__}: {recorder.reason(exc)}")
+
+
+def _widen(fd: int) -> None:
+    """Make the pipe `fd` hold PIPE_BYTES, or as much as the system allows (Linux:
+    /proc/sys/fs/pipe-max-size, 1 MiB by default), so that the run hands an append over
+    without waiting for the child to take it.  Elsewhere the pipe stays as it is."""
+    try:
+        with open("/proc/sys/fs/pipe-max-size") as fh:
+            most = int(fh.read())
+    except (OSError, ValueError):
+        most = PIPE_BYTES
+    for size in dict.fromkeys((PIPE_BYTES, min(PIPE_BYTES, most))):
+        try:
+            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+            return
+        except (OSError, AttributeError):
+            continue
 
 
 def _remove(path: str) -> None:
@@ -167,6 +208,8 @@ class BackgroundWriter:
     """
 
     def __init__(self, final_path: str, hold_fd: int | None = None):
+        """Start the child; `open_new` or `open_copy` then opens the file.  (The runner starts
+        it before Taichi, so that the child's imports, about 0.3 s, overlap Taichi's start.)"""
         self.final_path = final_path
         self.temp_path = recorder.new_temp(final_path)  # named by this process's pid, as inline
         self._error: BaseException | None = None
@@ -180,25 +223,31 @@ class BackgroundWriter:
             raise RunWriteError(f"cannot start the writer process ({recorder.reason(exc)}); "
                                 f"{final_path} is unchanged") from None
         self._to, self._from = self._proc.stdin.fileno(), self._proc.stdout.fileno()
-        try:  # room for a whole append: the run does not wait while the child compresses
-            fcntl.fcntl(self._to, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-        except (OSError, AttributeError):
-            pass  # a smaller pipe only makes the run wait for the child more often
+        _widen(self._to)
 
     # --- opening (synchronous) --------------------------------------------------
     @classmethod
     def create(cls, path: str, model, run: dict[str, Any], scene: str, record_fields: tuple[str, ...],
                maps: bool, *, hold_fd: int | None = None) -> "BackgroundWriter":
         writer = cls(path, hold_fd)
-        writer._open("create", path, model, run, scene, record_fields, maps)
+        writer.open_new(model, run, scene, record_fields, maps)
         return writer
 
     @classmethod
     def reopen(cls, path: str, run: dict[str, Any], recorded: int, *,
                hold_fd: int | None = None) -> "BackgroundWriter":
         writer = cls(path, hold_fd)
-        writer._open("reopen", path, run, recorded)
+        writer.open_copy(run, recorded)
         return writer
+
+    def open_new(self, model, run: dict[str, Any], scene: str, record_fields: tuple[str, ...],
+                 maps: bool) -> None:
+        """RunWriter.create in the child."""
+        self._open("create", self.final_path, model, run, scene, record_fields, maps)
+
+    def open_copy(self, run: dict[str, Any], recorded: int) -> None:
+        """RunWriter.reopen in the child."""
+        self._open("reopen", self.final_path, run, recorded)
 
     def _open(self, method: str, *args) -> None:
         try:
@@ -209,7 +258,8 @@ class BackgroundWriter:
 
     # --- writing ------------------------------------------------------------------
     def append_records(self, records) -> None:
-        self._send("append_records", records)
+        # contiguous, so that they go out of band (the runner hands over slices)
+        self._send("append_records", {k: np.ascontiguousarray(v) for k, v in records.items()})
 
     def update_maps(self, maps, sizes, grains) -> None:
         self._send("update_maps", maps, sizes, grains)
@@ -255,7 +305,7 @@ class BackgroundWriter:
             self._raise(self._lost())
 
     def _send_raw(self, request) -> None:
-        _write_all(self._to, _frame(request))
+        _send_frame(self._to, request)
 
     def _raise_pending(self) -> None:
         """Raise a failure the child has reported since the last call, without waiting."""

@@ -168,16 +168,18 @@ def writer_mode(run: RunConfig) -> str:
     return "process" if (run.threads or cores) < cores else "inline"
 
 
-def _open_writer(plan: Plan, recorded: int, claim: OutputClaim):
-    """The run's writer: a RunWriter, or its proxy in a child process that keeps the claim."""
-    if writer_mode(plan.run) == "inline":
-        cls, extra = RunWriter, {}
-    else:
-        cls, extra = BackgroundWriter, {"hold_fd": claim.fd}
+def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None):
+    """The run's writer: a RunWriter, or the started writer process `child` (see execute)."""
+    run = plan.run.to_dict()
+    if child is None:
+        if plan.resume:
+            return RunWriter.reopen(plan.out, run, recorded)
+        return RunWriter.create(plan.out, plan.model, run, plan.scene, plan.run.recorded_fields, plan.run.maps)
     if plan.resume:
-        return cls.reopen(plan.out, plan.run.to_dict(), recorded, **extra)
-    return cls.create(plan.out, plan.model, plan.run.to_dict(), plan.scene,
-                      plan.run.recorded_fields, plan.run.maps, **extra)
+        child.open_copy(run, recorded)
+    else:
+        child.open_new(plan.model, run, plan.scene, plan.run.recorded_fields, plan.run.maps)
+    return child
 
 
 def execute(plan: Plan) -> dict[str, Any]:
@@ -198,18 +200,26 @@ def execute(plan: Plan) -> dict[str, Any]:
             progress = Progress.from_file(old, plan.more)
         else:
             progress = Progress.fresh(plan)
-        runtime.init(plan.run.arch, plan.run.threads)
-        eng = _engine_for(plan)
+        # A writer process is started before Taichi, so that its start (about 0.3 s) overlaps
+        # Taichi's; it keeps the claim until it exits.  It is committed or abandoned, always.
+        child = BackgroundWriter(plan.out, claim.fd) if writer_mode(plan.run) == "process" else None
         try:
-            if plan.resume:
-                st = old.state
-                eng.set_state(st["heights"], st["grains"], st["totals"])
-            else:
-                start_engine(eng, plan.run, plan.init_state)
-            writer = _open_writer(plan, progress.recorded, claim)
-            return _Run(plan, eng, writer, progress, stop).go()
-        finally:
-            eng.close()
+            runtime.init(plan.run.arch, plan.run.threads)
+            eng = _engine_for(plan)
+            try:
+                if plan.resume:
+                    st = old.state
+                    eng.set_state(st["heights"], st["grains"], st["totals"])
+                else:
+                    start_engine(eng, plan.run, plan.init_state)
+                writer = _open_writer(plan, progress.recorded, child)
+                return _Run(plan, eng, writer, progress, stop).go()
+            finally:
+                eng.close()
+        except BaseException:
+            if child is not None:
+                child.abandon()  # a no-op once go() has committed or abandoned it
+            raise
 
 
 def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
