@@ -47,8 +47,11 @@ _LENGTH = struct.Struct("<Q")
 _ASYNC = ("append_records", "update_maps", "checkpoint")  # sent, not waited for
 _UNANSWERED = ("append_records", "update_maps")           # answered only when they fail
 _PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# The child imports taichi_slides from where the parent did, whatever its PYTHONPATH.
-_CHILD_CODE = (f"import sys; sys.path.insert(0, {_PACKAGE_ROOT!r}); "
+# The child ignores Ctrl-C and SIGTERM before anything else (its imports take a while),
+# and imports taichi_slides from where the parent did, whatever its PYTHONPATH.
+_CHILD_CODE = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+               "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+               f"import sys; sys.path.insert(0, {_PACKAGE_ROOT!r}); "
                "from taichi_slides.recorder_process import serve; serve()")
 PIPE_BYTES = 1 << 21  # a request pipe this large takes a whole append (runner.FLUSH_BYTES) at once
 REAP_SECONDS = 60.0   # a child that has not exited this long after its input ended is killed
@@ -100,7 +103,7 @@ def _read_frame(fd: int) -> Any:
 
 def serve() -> None:
     """The child's main loop: requests on stdin, answers on stdout (see the module doc)."""
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in (signal.SIGINT, signal.SIGTERM):  # (again, for a child started otherwise)
         signal.signal(s, signal.SIG_IGN)
     answers = os.dup(1)
     os.dup2(2, 1)  # anything printed by mistake goes to stderr, not into the answers

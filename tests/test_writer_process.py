@@ -84,7 +84,8 @@ def start_run(tmp_path, *args):
     child inherits it, and outlives a killed run for a moment)."""
     err = open(tmp_path / "stderr.txt", "w")
     proc = subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", *map(str, args)],
-                            env={**os.environ, "PYTHONPATH": REPO}, stdout=subprocess.DEVNULL, stderr=err)
+                            env={**os.environ, "PYTHONPATH": REPO}, stdout=subprocess.DEVNULL, stderr=err,
+                            start_new_session=True)  # its own process group, as a shell's job
     err.close()
     return proc
 
@@ -159,7 +160,8 @@ def _tiny_file_args():
     return ModelConfig(L=4, mu0=0.5), run.to_dict(), "default", run.recorded_fields, False
 
 
-def test_sigterm_in_process_mode_leaves_a_valid_file_that_resumes_bit_identically(tmp_path):
+@pytest.mark.parametrize("ctrl_c", [False, True], ids=["sigterm_to_the_run", "sigint_to_the_group"])
+def test_a_stopped_run_in_process_mode_leaves_a_valid_file_that_resumes_bit_identically(tmp_path, ctrl_c):
     out = tmp_path / "long.h5"
     args = ["--L", 12, "--mu0", 0.6, "--transient", 0, "--seed", 3, "--batch", 256]
     proc = start_run(tmp_path, *args, "--grains", 10**9, "--threads", 1, "--writer", "process",
@@ -167,8 +169,12 @@ def test_sigterm_in_process_mode_leaves_a_valid_file_that_resumes_bit_identicall
     try:
         wait_until_recording(tmp_path, proc)
         writers = children_of(proc.pid)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=120) == 128 + signal.SIGTERM, (tmp_path / "stderr.txt").read_text()
+        if ctrl_c:  # the terminal sends it to the whole job: the writer ignores it
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        status = 128 + (signal.SIGINT if ctrl_c else signal.SIGTERM)
+        assert proc.wait(timeout=120) == status, (tmp_path / "stderr.txt").read_text()
     finally:
         if proc.poll() is None:
             proc.kill()
