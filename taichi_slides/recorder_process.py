@@ -44,7 +44,6 @@ from .recorder import RunWriteError, RunWriter
 
 _HEADER = struct.Struct("<QI")  # pickle bytes, out-of-band buffers
 _LENGTH = struct.Struct("<Q")
-_ASYNC = ("append_records", "update_maps", "checkpoint")  # sent, not waited for
 _UNANSWERED = ("append_records", "update_maps")           # answered only when they fail
 _PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The child ignores Ctrl-C and SIGTERM before anything else (its imports take a while),
