@@ -355,14 +355,24 @@ def _worker_host() -> str:
         return platform.node()
 
 
-def run_point(args: list[str], set_threads: bool, slots: dict[str, int]) -> dict[str, Any]:
-    """Executed on a worker: one simulate process.  Its Taichi threads are this host's
-    cores shared among the sweep's workers on it, so workers do not oversubscribe them."""
-    host = _worker_host()
-    threads = max(1, (os.cpu_count() or 1) // max(1, slots.get(host, 1)))
+def point_command(args: list[str], set_threads: bool, workers: int, cores: int) -> tuple[list[str], int]:
+    """The simulate command of one point on a host with `workers` sweep workers and `cores`
+    cores, and its threads.  The workers' kernels fill the cores, so unless the point
+    names a --writer, its file is written inline: a background writer process would
+    find no free core and only take turns with the kernels (README, "Performance")."""
+    threads = max(1, cores // max(1, workers))
     cmd = [sys.executable, "-m", "taichi_slides.simulate", *args, "--quiet"]
     if set_threads:
         cmd += ["--threads", str(threads)]
+        if threads * max(1, workers) >= cores and "writer" not in _flag_names(args):
+            cmd += ["--writer", "inline"]
+    return cmd, threads
+
+
+def run_point(args: list[str], set_threads: bool, slots: dict[str, int]) -> dict[str, Any]:
+    """Executed on a worker: one simulate process.  Its Taichi threads are this host's
+    cores shared among the sweep's workers on it, so workers do not oversubscribe them."""
+    cmd, threads = point_command(args, set_threads, slots.get(_worker_host(), 1), os.cpu_count() or 1)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     return {"returncode": proc.returncode, "log": (proc.stdout + proc.stderr)[-4000:],

@@ -258,3 +258,16 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path, capsys, monke
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--scheduler: cannot reach a Dask scheduler at tcp://127.0.0.1:1" in err[0], err
     assert not (d / sw.INDEX_NAME).exists()
+
+
+def test_point_command_writes_inline_when_the_workers_fill_the_cores():
+    """Workers x threads fill the host: a writer process would find no free core."""
+    from taichi_slides.sweep import point_command
+    cmd, threads = point_command(["--L", "8"], True, workers=2, cores=2)
+    assert threads == 1 and cmd[-4:] == ["--threads", "1", "--writer", "inline"]
+    cmd, threads = point_command(["--L", "8", "--writer", "process"], True, workers=2, cores=2)
+    assert threads == 1 and cmd.count("--writer") == 1 and cmd[cmd.index("--writer") + 1] == "process"
+    cmd, threads = point_command(["--L", "8"], True, workers=3, cores=8)  # 3 x 2 threads: 2 cores free
+    assert threads == 2 and "--writer" not in cmd
+    cmd, _ = point_command(["--L", "8", "--threads", "1"], False, workers=2, cores=2)  # the user's threads
+    assert "--writer" not in cmd
