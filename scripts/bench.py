@@ -3,6 +3,7 @@
     python scripts/bench.py              # the six workloads of issue 10, 3 repeats
     python scripts/bench.py --quick      # a smoke run: small runs, one repeat
     python scripts/bench.py --only 1,3   # some of the workloads (numbers of the table)
+    python scripts/bench.py --floor      # only the floor table (kernel and C, part by part)
 
 For each workload (hc = 2, sigma_c = 8, random start, a fixed transient of
 G/2 grains) it runs whole processes: the project's command line with
@@ -264,6 +265,87 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     return res
 
 
+def null_model(model: dict) -> dict:
+    """The workload's lattice with thresholds so high that no grain topples: a run of it
+    costs exactly the per-grain work (drive, record, totals, RNG), no per-toppling work."""
+    L = model["L"]
+    return {**model, "hc": 10**6, "sigma_c": 10**6 // (L + 3)}
+
+
+def kernel_costs(cfg, grains: int, null: bool) -> tuple[float, float]:
+    """(CPU seconds per grain, topplings per grain) of the fast engine alone (no file, no
+    Python beyond one call per batch), one thread, after a transient of grains / 2."""
+    from taichi_slides.engine import FastEngine
+    eng = FastEngine(cfg, replicas=1, seed=SEED, batch=16384)
+    try:
+        eng.initialize("empty" if null else "random")
+        eng.run(grains // 2)
+        best, mass = float("inf"), 0.0
+        for _ in range(3):
+            c0 = time.process_time()
+            recs = eng.run(grains)
+            best = min(best, time.process_time() - c0)
+            mass = float(recs["mass"].sum())
+        if null and mass:
+            raise RuntimeError("the null model toppled")
+        return best / grains, mass / grains
+    finally:
+        eng.close()
+
+
+def c_costs(exe: str, cfg, grains: int, null: bool) -> float:
+    """C's CPU seconds per grain for the same grains (its own timer: the recorded loop only)."""
+    from c_reference import ref
+    out = os.path.join(tempfile.gettempdir(), f"bench-floor-{os.getpid()}.bin")
+    best = float("inf")
+    for _ in range(3):
+        proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "empty" if null else "random", grains // 2,
+                                          grains, out), capture_output=True, text=True, check=True)
+        best = min(best, float(proc.stdout.split()[0]))
+    os.remove(out)
+    return best / grains
+
+
+def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
+    """What sets each workload's floor, part by part: the kernel's fixed cost per grain
+    (a null model: same lattice, no toppling), its cost per toppling (the rest, divided
+    by the topplings), for the project's kernel and for C's loop."""
+    from taichi_slides import ModelConfig, runtime
+    runtime.init("cpu", threads=1)
+    rows = []
+    for k in chosen:
+        w = WORKLOADS[k - 1]
+        G = max(w.grains // (10 if quick else 2), 500)
+        cfg = ModelConfig(hc=2, sigma_c=8, **w.model)
+        null_cfg = ModelConfig(**null_model(w.model))
+        per_grain, mass = kernel_costs(cfg, G, null=False)
+        fixed, _ = kernel_costs(null_cfg, min(G, 100_000), null=True)
+        row = {"workload": w.label, "mass_per_grain": mass, "kernel": per_grain, "fixed": fixed,
+               "per_toppling": (per_grain - fixed) / mass}
+        if exe:
+            row["c"] = c_costs(exe, cfg, G, null=False)
+            row["c_fixed"] = c_costs(exe, null_cfg, min(G, 100_000), null=True)
+            row["c_per_toppling"] = (row["c"] - row["c_fixed"]) / mass
+        rows.append(row)
+    return rows
+
+
+def print_floor(rows: list[dict], whole: list[dict]) -> None:
+    """The floor table; `whole` (the whole-process rows, may be empty) adds recording."""
+    rec = {r["workload"]: r["parts"]["records"] + r["parts"]["hdf5"] for r in whole}
+    print("\nfloor, part by part (1 thread, CPU; kernel = the engine alone, no file; fixed = a null "
+          "model of the same lattice in which nothing topples; per toppling = (kernel - fixed) / topplings)")
+    print(f"{'workload':24s} {'topl/grain':>10s} {'fixed ns':>8s} {'C fixed':>7s} {'ns/topl':>7s} "
+          f"{'C ns/topl':>9s} {'kernel us':>9s} {'C us':>6s} {'kernel/C':>8s} {'rec us':>6s} {'(k+rec)/C':>9s}")
+    for r in rows:
+        c = r.get("c", float("nan"))
+        recording = rec.get(r["workload"], float("nan"))
+        print(f"{r['workload']:24s} {r['mass_per_grain']:10.1f} {1e9 * r['fixed']:8.0f} "
+              f"{1e9 * r.get('c_fixed', float('nan')):7.0f} {1e9 * r['per_toppling']:7.1f} "
+              f"{1e9 * r.get('c_per_toppling', float('nan')):9.1f} {1e6 * r['kernel']:9.2f} {1e6 * c:6.2f} "
+              f"{r['kernel'] / c:8.2f} {1e6 * recording:6.2f} {(r['kernel'] + recording) / c:9.2f}")
+
+
 LARGE = ((256, 20_000), (512, 6_000), (1024, 2_000), (2048, 600))  # (L, grains), mu0 = 0.7, open
 
 
@@ -362,6 +444,9 @@ def main() -> int:
                    help="which workloads get the 2-thread runs (default: the target's two)")
     p.add_argument("--large", action="store_true",
                    help="only the large lattices: cost per toppling and memory per replica, L = 256 .. 2048")
+    p.add_argument("--floor", action="store_true",
+                   help="only the floor table: the kernel's fixed cost per grain and cost per toppling, and C's")
+    p.add_argument("--no-floor", action="store_true", help="skip the floor table")
     p.add_argument("--json", help="also write the results here")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a, rest = p.parse_known_args()
@@ -382,6 +467,13 @@ def main() -> int:
         return 0
     chosen = range(1, len(WORKLOADS) + 1) if not a.only else [int(x) for x in a.only.split(",")]
     repeats = 1 if a.quick else a.repeats
+    if a.floor:
+        floor = bench_floor(exe, chosen, a.quick)
+        print_floor(floor, [])
+        if a.json:
+            with open(a.json, "w") as fh:
+                json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "floor": floor}, fh, indent=2)
+        return 0
     print(f"bench: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; hc=2 sigma_c=8, random start, transient G/2, seed {SEED}; "
           f"min of {repeats} interleaved runs")
@@ -400,6 +492,9 @@ def main() -> int:
                   f"{1e6 * r['project_cpu']:.2f} us/grain, C {1e6 * r.get('c_cpu', float('nan')):.2f}"
                   + (f", 2x2 speed-up {r['speedup_2x2']:.2f}" if threads_too else ""), flush=True)
     print_tables(rows)
+    floor = [] if a.no_floor else bench_floor(exe, chosen, a.quick)
+    if floor:
+        print_floor(floor, rows)
     if exe:
         ratios = [r["ratio"] for r in rows]
         print(f"\ntarget project/C <= {TARGET_RATIO}: "
@@ -413,7 +508,8 @@ def main() -> int:
               f" (worst {min(sp):.2f}; read it against the two-process ceiling)")
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": rows}, fh, indent=2)
+            json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": rows, "floor": floor},
+                      fh, indent=2)
     return 0
 
 
