@@ -76,9 +76,9 @@ SEED = 1
 # processes, sometimes fails and the kernel is then compiled from scratch.
 CHILD_ENV = {**os.environ, "TI_OFFLINE_CACHE_FILE_PATH": os.path.join(
     tempfile.gettempdir(), f"taichi_slides_bench_ticache-{os.getuid()}")}
-PARTS = ("kernel", "records", "hdf5", "python")
-PART_NAMES = {"kernel": "kernel", "records": "record handling", "hdf5": "HDF5 write+compress",
-              "python": "Python overhead"}
+PARTS = ("kernel", "records", "hdf5", "writer", "python")
+PART_NAMES = {"kernel": "kernel", "records": "record handling", "hdf5": "HDF5 / hand-off",
+              "writer": "writer process", "python": "Python overhead"}
 
 
 # --- the child: the project's command line with timers -------------------------
@@ -124,11 +124,21 @@ def child(profile_path: str, argv: list[str]) -> int:
         timers.wrap(cls, "compile", "compile")
     timers.wrap(cls, "_run_batch" if hasattr(cls, "_run_batch") else "_run_chunk", "kernel")
     timers.wrap(cls, "run", "engine_run")      # kernel + record handling
-    for name in ("append_records", "write_state", "write_summary", "write_transient", "update_maps",
-                 "checkpoint", "flush", "commit"):
-        if hasattr(recorder.RunWriter, name):
-            timers.wrap(recorder.RunWriter, name, "hdf5")
+    writers = [recorder.RunWriter]
+    try:  # the background writer: in this process only the hand-off is timed
+        from taichi_slides import recorder_process
+        writers.append(recorder_process.BackgroundWriter)
+    except ImportError:
+        pass
+    for cls in writers:
+        for name in ("append_records", "write_state", "write_summary", "write_transient", "update_maps",
+                     "checkpoint", "flush", "commit"):
+            if hasattr(cls, name):
+                timers.wrap(cls, name, "hdf5")
     code = simulate.main(argv)
+    # the writer process (if any) has been reaped: its CPU time is this process's children's
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    timers.cpu["writer"] = kids.ru_utime + kids.ru_stime
     with open(profile_path, "w") as fh:
         json.dump({"cpu": timers.cpu, "wall": timers.wall}, fh)
     return code
@@ -214,8 +224,9 @@ def part_marginal(short: list[dict], long: list[dict], grains: int) -> dict:
         kernel = p.get("kernel", 0.0)          # inside engine_run
         records = p.get("engine_run", 0.0) - kernel
         hdf5 = p.get("hdf5", 0.0)
-        return {"kernel": kernel, "records": records, "hdf5": hdf5,
-                "python": r["cpu"] - kernel - records - hdf5 - p.get("compile", 0.0)}
+        writer = p.get("writer", 0.0)
+        return {"kernel": kernel, "records": records, "hdf5": hdf5, "writer": writer,
+                "python": r["cpu"] - kernel - records - hdf5 - writer - p.get("compile", 0.0)}
     a = split(min(short, key=lambda r: r["cpu"]))
     b = split(min(long, key=lambda r: r["cpu"]))
     return {k: (b[k] - a[k]) / grains for k in PARTS}
@@ -337,6 +348,7 @@ def print_floor(rows: list[dict], whole: list[dict]) -> None:
           "model of the same lattice in which nothing topples; per toppling = (kernel - fixed) / topplings)")
     print(f"{'workload':24s} {'topl/grain':>10s} {'fixed ns':>8s} {'C fixed':>7s} {'ns/topl':>7s} "
           f"{'C ns/topl':>9s} {'kernel us':>9s} {'C us':>6s} {'kernel/C':>8s} {'rec us':>6s} {'(k+rec)/C':>9s}")
+    print("  (rec us: recording on the critical path, i.e. in the simulating process, from the whole-process runs)")
     for r in rows:
         c = r.get("c", float("nan"))
         recording = rec.get(r["workload"], float("nan"))
@@ -497,8 +509,11 @@ def main() -> int:
         print_floor(floor, rows)
     if exe:
         ratios = [r["ratio"] for r in rows]
-        print(f"\ntarget project/C <= {TARGET_RATIO}: "
-              f"{'met' if max(ratios) <= TARGET_RATIO else 'NOT met'} (worst {max(ratios):.2f})")
+        walls = [r["project_wall"] / r["c_wall"] for r in rows]
+        print(f"\ntarget project/C <= {TARGET_RATIO}, CPU (all the work, the writer process's too): "
+              f"{'met' if max(ratios) <= TARGET_RATIO else 'NOT met'} (worst {max(ratios):.2f}); "
+              f"wall (the critical path): {'met' if max(walls) <= TARGET_RATIO else 'NOT met'} "
+              f"(worst {max(walls):.2f})")
         if not all(r["equal"] for r in rows):
             print("ERROR: the project's records differ from the C reference's")
             return 1
