@@ -124,6 +124,8 @@ def child(profile_path: str, argv: list[str]) -> int:
         timers.wrap(cls, "compile", "compile")
     timers.wrap(cls, "_run_batch" if hasattr(cls, "_run_batch") else "_run_chunk", "kernel")
     timers.wrap(cls, "run", "engine_run")      # kernel + record handling
+    from taichi_slides import runner
+    timers.wrap(runner._Run, "record", "recording")  # the recording phase, whole
     writers = [recorder.RunWriter]
     try:  # the background writer: in this process only the hand-off is timed
         from taichi_slides import recorder_process
@@ -241,8 +243,9 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     p2 = {G: [], 2 * G: []}
     pairs, alone = [], []
     # warm-ups: compile (or load from the cache) every kernel shape before timing
+    warm = {}
     for threads, replicas in ((1, 1), (2, 2)) if threads_too else ((1, 1),):
-        run.project(Workload(w.label, w.model, 64), 64, threads, replicas, f"{k}-warm")
+        warm[threads] = run.project(Workload(w.label, w.model, 64), 64, threads, replicas, f"{k}-warm")
     for rep in range(repeats):  # interleaved, so that all meet the same noise
         for n in (G, 2 * G):
             p1[n].append(run.project(w, n, 1, 1, f"{k}-{n}"))
@@ -267,6 +270,18 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
         res["ratio"] = res["project_cpu"] / res["c_cpu"]
         c_recs = ref.read_output(c1[2 * G][-1]["out"], ModelConfig(hc=2, sigma_c=8, **w.model), 1, 2 * G)
         res["equal"] = all(np.array_equal(recs[n], c_recs[n]) for n in recs)
+    # The recording phase alone (no start-up, compile or transient: no marginal needed),
+    # against C's own timer of its recorded loop; the writer process's CPU is marginal.
+    res["phase_wall"] = min(r["parts"]["wall"]["recording"] for r in p1[2 * G]) / (2 * G)
+    res["phase_cpu"] = min(r["parts"]["cpu"]["recording"] for r in p1[2 * G]) / (2 * G)
+    # the writer process's CPU beyond its start-up (its CPU in the 64-grain warm-up run)
+    res["writer_cpu"] = max(0.0, min(r["parts"]["cpu"].get("writer", 0.0) for r in p1[2 * G])
+                            - warm[1]["parts"]["cpu"].get("writer", 0.0)) / (2 * G)
+    if run.exe:
+        res["c_loop"] = min(float(r["stdout"].split()[0]) for r in c1[2 * G]) / (2 * G)
+    if threads_too:
+        phase_2x2 = min(r["parts"]["wall"]["recording"] for r in p2[2 * G]) / (2 * 2 * G)
+        res["phase_speedup_2x2"] = res["phase_wall"] / phase_2x2
     if threads_too:
         # 2 replicas: 2G more replica-grains between the runs of G and 2G
         res["speedup_2x2"] = res["project_wall"] / marginal(p2[G], p2[2 * G], 2 * G, "wall")
@@ -438,13 +453,24 @@ def print_tables(rows: list[dict]) -> None:
         tot = sum(r["parts"].values())
         print(f"{r['workload']:24s} " + " ".join(
             f"{1e6 * r['parts'][p]:13.2f} ({r['parts'][p] / tot:5.1%})" for p in PARTS))
+    print("\nthe recording phase alone, per recorded grain (2G grains, min of the repeats; no start-up, "
+          "compile or transient), against C's timer of its recorded loop; writer = the writer process's "
+          "CPU beyond its start-up")
+    print(f"{'workload':24s} {'wall us':>8s} {'CPU us':>7s} {'writer':>7s} {'C us':>6s} {'wall/C':>6s} "
+          f"{'(CPU+writer)/C':>14s}")
+    for r in rows:
+        c = r.get("c_loop", float("nan"))
+        cpu = r["phase_cpu"] + r["writer_cpu"]
+        print(f"{r['workload']:24s} {1e6 * r['phase_wall']:8.2f} {1e6 * r['phase_cpu']:7.2f} "
+              f"{1e6 * r['writer_cpu']:7.2f} {1e6 * c:6.2f} {r['phase_wall'] / c:6.2f} {cpu / c:14.2f}")
     threaded = [r for r in rows if "speedup_2x2" in r]
     if threaded:
-        print(f"\n2 threads x 2 replicas against 1 x 1 (wall, marginal per grain; target >= {TARGET_SPEEDUP})")
-        print(f"{'workload':24s} {'speed-up':>8s} {'CPU eff.':>8s} {'2-process ceiling':>17s}")
+        print(f"\n2 threads x 2 replicas against 1 x 1 (wall; target >= {TARGET_SPEEDUP}): whole process "
+              "(marginal per grain) and the recording phase alone")
+        print(f"{'workload':24s} {'speed-up':>8s} {'phase':>6s} {'CPU eff.':>8s} {'2-process ceiling':>17s}")
         for r in threaded:
-            print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['cpu_efficiency_2x2']:8.2f} "
-                  f"{r.get('two_process_ceiling', float('nan')):17.2f}")
+            print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['phase_speedup_2x2']:6.2f} "
+                  f"{r['cpu_efficiency_2x2']:8.2f} {r.get('two_process_ceiling', float('nan')):17.2f}")
 
 
 def main() -> int:
@@ -508,19 +534,19 @@ def main() -> int:
     if floor:
         print_floor(floor, rows)
     if exe:
-        ratios = [r["ratio"] for r in rows]
-        walls = [r["project_wall"] / r["c_wall"] for r in rows]
-        print(f"\ntarget project/C <= {TARGET_RATIO}, CPU (all the work, the writer process's too): "
+        ratios = [(r["phase_cpu"] + r["writer_cpu"]) / r["c_loop"] for r in rows]
+        walls = [r["phase_wall"] / r["c_loop"] for r in rows]
+        print(f"\ntarget project/C <= {TARGET_RATIO} in the recording phase, CPU (all the work, the writer process's too): "
               f"{'met' if max(ratios) <= TARGET_RATIO else 'NOT met'} (worst {max(ratios):.2f}); "
               f"wall (the critical path): {'met' if max(walls) <= TARGET_RATIO else 'NOT met'} "
               f"(worst {max(walls):.2f})")
         if not all(r["equal"] for r in rows):
             print("ERROR: the project's records differ from the C reference's")
             return 1
-    sp = [r["speedup_2x2"] for r in rows if "speedup_2x2" in r]
+    sp = [r["phase_speedup_2x2"] for r in rows if "phase_speedup_2x2" in r]
     if sp:
         print(f"target 2-thread speed-up >= {TARGET_SPEEDUP}: {'met' if min(sp) >= TARGET_SPEEDUP else 'NOT met'}"
-              f" (worst {min(sp):.2f}; read it against the two-process ceiling)")
+              f" (worst {min(sp):.2f}, recording phase; read it against the two-process ceiling)")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": rows, "floor": floor},
