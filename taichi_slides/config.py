@@ -28,7 +28,13 @@ MAX_SIDE = 65536   # L and W, each
 # per run (`taichi_slides.memory`), so these bound only what the code handles.
 MAX_REPLICAS = 1 << 20
 MAX_BATCH = 1 << 20
-DEFAULT_BATCH = 8192
+DEFAULT_BATCH = 8192          # an engine made from Python (its record buffers: 48 bytes x batch x replicas)
+# A run's batch (`--batch`): larger, because each kernel call costs about 0.3 ms to
+# launch and about as much again while the first grains of the call run cold
+# (measured: 7 to 16 % more grains/s at L = 32 with 65536 than with 8192).  A run
+# caps it for many replicas (memory.engine_batch) and sizes each call to about
+# 0.5 s (runner.TARGET_CALL_SECONDS), so it only bounds the calls of small lattices.
+DEFAULT_RUN_BATCH = 65536
 MAX_THREADS = 1024
 
 
@@ -198,7 +204,7 @@ class RunConfig:
     threads: int | None = None    # None: all cores
     arch: str = "cpu"
     engine: str = "fast"
-    batch: int = DEFAULT_BATCH    # grains per replica per kernel call, at most
+    batch: int = DEFAULT_RUN_BATCH  # grains per replica per kernel call, at most
     record: tuple[str, ...] | None = None  # observables to store; None = all, () = none
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
     movie: bool = False           # replay the largest of `grains` grains step by step (frames)

@@ -18,7 +18,7 @@ except ModuleNotFoundError:  # Python 3.10
 from typing import Any
 
 from . import memory
-from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_BATCH, DISORDERS, ENGINE_CHOICES, WRITER_CHOICES,
+from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_RUN_BATCH, DISORDERS, ENGINE_CHOICES, WRITER_CHOICES,
                      ConfigError, ModelConfig, RunConfig)
 from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
                        unclosed_files)
@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--grains", type=int, help="recorded grains per replica")
     r.add_argument("--replicas", type=int, help="independent lattices run side by side")
     r.add_argument("--engine", choices=ENGINE_CHOICES, help="candidate-list engine or the dense reference")
-    r.add_argument("--batch", type=int, help=f"grains per replica per kernel call, at most (default {DEFAULT_BATCH})")
+    r.add_argument("--batch", type=int, help=f"grains per replica per kernel call, at most (default {DEFAULT_RUN_BATCH})")
     r.add_argument("--writer", choices=WRITER_CHOICES,
                    help="which process writes and compresses the file: a background process, or the "
                         "run's own (default auto: a process when --threads leaves a core free)")
