@@ -13,6 +13,12 @@ recording the eight observables into memory and writing them out), each for G
 and 2G recorded grains.  The marginal cost per grain, (cost(2G) - cost(G)) / G,
 cancels start-up, imports and compilation.  It prints:
 
+- the recording phase alone (the project's, timed inside the child from the first to
+  the last recorded grain, wall and CPU, plus the writer process's CPU beyond its
+  start-up) against C's own timer of its recorded loop: the targets are read here,
+  since the marginal costs below are differences of two noisy runs;
+- the floor, part by part: the engine alone against C's loop, as a fixed cost per
+  grain (a null model in which nothing topples) and a cost per toppling;
 - per grain, project and C, and their ratio (target: <= 0.6 on one thread);
 - grains/s and topplings/s of both;
 - the speed-up of 2 threads with 2 replicas over 1 thread with 1 replica
