@@ -2,7 +2,7 @@
 
 Taichi holds the GIL while a kernel runs, so a writer thread barely runs; a
 child process compresses and writes on a free core while the kernels go on.
-`BackgroundWriter` is the parent's proxy, with RunWriter's interface; `serve`
+`BackgroundWriter` is the parent's proxy, with RunWriter's writing interface; `serve`
 is the child, which owns a real RunWriter and carries out its calls.
 
 Protocol: the parent writes requests `(method, args)` to the child's stdin,
@@ -204,7 +204,9 @@ def _remove(path: str) -> None:
 # --- the parent -----------------------------------------------------------------
 
 class BackgroundWriter:
-    """RunWriter's interface, carried out by a child process (see the module doc).
+    """RunWriter's writing and finishing interface, carried out by a child process (see
+    the module doc).  The child starts with the object; `open_new` and `open_copy` are
+    RunWriter's `create` and `reopen`, called once it runs.
 
     `hold_fd` (the run's claim on NAME) is kept open by the child until it exits.
     """
@@ -228,20 +230,6 @@ class BackgroundWriter:
         _widen(self._to)
 
     # --- opening (synchronous) --------------------------------------------------
-    @classmethod
-    def create(cls, path: str, model, run: dict[str, Any], scene: str, record_fields: tuple[str, ...],
-               maps: bool, *, hold_fd: int | None = None) -> "BackgroundWriter":
-        writer = cls(path, hold_fd)
-        writer.open_new(model, run, scene, record_fields, maps)
-        return writer
-
-    @classmethod
-    def reopen(cls, path: str, run: dict[str, Any], recorded: int, *,
-               hold_fd: int | None = None) -> "BackgroundWriter":
-        writer = cls(path, hold_fd)
-        writer.open_copy(run, recorded)
-        return writer
-
     def open_new(self, model, run: dict[str, Any], scene: str, record_fields: tuple[str, ...],
                  maps: bool) -> None:
         """RunWriter.create in the child."""

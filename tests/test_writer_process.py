@@ -143,8 +143,9 @@ def test_a_bad_writer_is_refused_in_one_line(tmp_path, capsys):
 
 
 def test_the_writer_child_imports_no_taichi(tmp_path):
-    writer = BackgroundWriter.create(str(tmp_path / "f.h5"), *_tiny_file_args())
+    writer = BackgroundWriter(str(tmp_path / "f.h5"))
     try:
+        writer.open_new(*_tiny_file_args())
         with open(f"/proc/{writer.pid}/maps") as fh:
             libraries = {line.split()[-1] for line in fh if "/" in line}
         assert any("h5py" in lib for lib in libraries)  # it has loaded what it writes with
