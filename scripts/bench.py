@@ -277,7 +277,7 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
         c_recs = ref.read_output(c1[2 * G][-1]["out"], ModelConfig(hc=2, sigma_c=8, **w.model), 1, 2 * G)
         res["equal"] = all(np.array_equal(recs[n], c_recs[n]) for n in recs)
     # The recording phase alone (no start-up, compile or transient: no marginal needed),
-    # against C's own timer of its recorded loop; the writer process's CPU is marginal.
+    # against C's own timer of its recorded loop.
     res["phase_wall"] = min(r["parts"]["wall"]["recording"] for r in p1[2 * G]) / (2 * G)
     res["phase_cpu"] = min(r["parts"]["cpu"]["recording"] for r in p1[2 * G]) / (2 * G)
     # the writer process's CPU beyond its start-up (its CPU in the 64-grain warm-up run)
@@ -288,7 +288,6 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     if threads_too:
         phase_2x2 = min(r["parts"]["wall"]["recording"] for r in p2[2 * G]) / (2 * 2 * G)
         res["phase_speedup_2x2"] = res["phase_wall"] / phase_2x2
-    if threads_too:
         # 2 replicas: 2G more replica-grains between the runs of G and 2G
         res["speedup_2x2"] = res["project_wall"] / marginal(p2[G], p2[2 * G], 2 * G, "wall")
         res["cpu_efficiency_2x2"] = res["project_cpu"] / marginal(p2[G], p2[2 * G], 2 * G, "cpu")
@@ -479,6 +478,13 @@ def print_tables(rows: list[dict]) -> None:
                   f"{r['cpu_efficiency_2x2']:8.2f} {r.get('two_process_ceiling', float('nan')):17.2f}")
 
 
+def write_json(path: str | None, **results) -> None:
+    """The --json file (if asked for): the results, dated."""
+    if path:
+        with open(path, "w") as fh:
+            json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **results}, fh, indent=2)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="smoke run: G/10 grains, one repeat")
@@ -505,18 +511,14 @@ def main() -> int:
     if a.large:
         rows = bench_large(exe, a.quick)
         print_large(rows)
-        if a.json:
-            with open(a.json, "w") as fh:
-                json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "large": rows}, fh, indent=2)
+        write_json(a.json, large=rows)
         return 0
     chosen = range(1, len(WORKLOADS) + 1) if not a.only else [int(x) for x in a.only.split(",")]
     repeats = 1 if a.quick else a.repeats
     if a.floor:
         floor = bench_floor(exe, chosen, a.quick)
         print_floor(floor, [])
-        if a.json:
-            with open(a.json, "w") as fh:
-                json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "floor": floor}, fh, indent=2)
+        write_json(a.json, floor=floor)
         return 0
     print(f"bench: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; hc=2 sigma_c=8, random start, transient G/2, seed {SEED}; "
@@ -553,10 +555,7 @@ def main() -> int:
     if sp:
         print(f"target 2-thread speed-up >= {TARGET_SPEEDUP}: {'met' if min(sp) >= TARGET_SPEEDUP else 'NOT met'}"
               f" (worst {min(sp):.2f}, recording phase; read it against the two-process ceiling)")
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rows": rows, "floor": floor},
-                      fh, indent=2)
+    write_json(a.json, rows=rows, floor=floor)
     return 0
 
 
