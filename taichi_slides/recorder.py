@@ -5,7 +5,8 @@ Layout (format 2; also in README.md, "The HDF5 file"):
     /                attrs: model="tadic-landslide", format, taichi_slides_version,
                      config (resolved configuration of the first leg, JSON), scene,
                      seed (a decimal string: seeds go up to 2**64-1), created,
-                     versions (JSON: python, taichi, numpy, h5py), legs (JSON: one
+                     versions (JSON: python, taichi, numpy, h5py, hdf5,
+                     record_deflate: the compressor of the record chunks), legs (JSON: one
                      entry per invocation, the first and each resume: when, how
                      many grains, threads, arch, engine, batch, writer), status
                      ("running" | "interrupted" | "complete")
@@ -57,7 +58,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from . import __version__
+from . import __version__, h5chunk
 from .config import ConfigError, ModelConfig
 from .schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 
@@ -221,7 +222,8 @@ def library_versions() -> dict[str, str]:
     # Taichi's version from its package metadata: importing taichi here would
     # start it in every reader (render, sweep, figure scripts).
     return {"python": platform.python_version(), "taichi": importlib.metadata.version("taichi"),
-            "numpy": np.__version__, "h5py": h5py.__version__}
+            "numpy": np.__version__, "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version,
+            "record_deflate": h5chunk.compressor_version()}
 
 
 @dataclass
@@ -395,6 +397,7 @@ class RunWriter:
 
     def __init__(self, final_path: str, temp_path: str, h5: h5py.File | None = None):
         self.final_path, self.temp_path, self.h5 = final_path, temp_path, h5
+        self._direct: dict[str, bool] = {}  # dataset name -> whole chunks written as stored
 
     # --- opening --------------------------------------------------------------
     @classmethod
@@ -500,11 +503,34 @@ class RunWriter:
     # --- writing --------------------------------------------------------------
     @_writing
     def append_records(self, records: dict[str, np.ndarray]) -> None:
+        """Append (R, n) blocks.  The whole chunks among them are encoded here and
+        written as stored (`h5chunk`: the same bytes HDF5's filters would decode, made
+        about 4x faster); a partial chunk at either end goes through HDF5's filters."""
         for name, ds in self.h5["records"].items():
             block = records[name]
-            start = ds.shape[1]
-            ds.resize(start + block.shape[1], axis=1)
-            ds[:, start:] = block
+            start, n = ds.shape[1], block.shape[1]
+            ds.resize(start + n, axis=1)
+            if not self._direct_ok(ds):
+                ds[:, start:] = block
+                continue
+            step, end = ds.chunks[1], start + n
+            first = min(end, -(-start // step) * step)  # the first chunk boundary at or after start
+            last = max(first, end // step * step)        # the last one at or before end
+            if first > start:
+                ds[:, start:first] = block[:, :first - start]
+            for c0 in range(first, last, step):
+                chunk = np.ascontiguousarray(block[:, c0 - start:c0 - start + step], dtype=ds.dtype)
+                ds.id.write_direct_chunk((0, c0), h5chunk.encode(chunk, RECORD_GZIP_LEVEL))
+            if end > last:
+                ds[:, last:] = block[:, last - start:]
+
+    def _direct_ok(self, ds) -> bool:
+        """Whole chunks may be written as stored only under the pipeline `h5chunk`
+        encodes, with all replicas in one chunk (files of other versions fall back)."""
+        if ds.name not in self._direct:
+            self._direct[ds.name] = (h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
+                                     and ds.chunks is not None and ds.chunks[0] == ds.shape[0])
+        return self._direct[ds.name]
 
     @_writing
     def checkpoint(self, state: dict[str, Any], summary: dict[str, Any],

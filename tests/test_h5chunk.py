@@ -1,0 +1,138 @@
+"""Whole record chunks written as stored (taichi_slides.h5chunk) are what HDF5 would store.
+
+The checksum must equal HDF5's own, bit for bit (HDF5 verifies it on every read),
+and files written through the direct path must decode to exactly the records
+appended, whatever the alignment of the appends, with either compressor.
+"""
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from taichi_slides import ModelConfig, RunConfig, h5chunk, recorder
+from taichi_slides.recorder import RunWriter, read_run
+from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
+
+
+def stored_chunk(f, name, data, chunks, **filters):
+    """The bytes HDF5 stores for the first chunk of `data` (checksum included)."""
+    ds = f.create_dataset(name, data=data, chunks=chunks, fletcher32=True, **filters)
+    return ds.id.read_direct_chunk((0,) * data.ndim)[1]
+
+
+def test_fletcher32_equals_hdf5s_on_raw_bytes(tmp_path):
+    """Lengths around the 360-word block and odd lengths; all-0xff bytes are the largest
+    sums (the 32-bit wrap of the C code); random bytes."""
+    rng = np.random.default_rng(3)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        lengths = [1, 2, 3, 718, 719, 720, 721, 722, 1439, 1440, 1441, 4321, 100_001]
+        for k, n in enumerate(lengths):
+            for fill in ("ff", "random", "zeros"):
+                data = {"ff": np.full(n, 255, np.uint8), "zeros": np.zeros(n, np.uint8),
+                        "random": rng.integers(0, 256, n).astype(np.uint8)}[fill]
+                stored = stored_chunk(f, f"{fill}{k}", data, (n,))
+                assert stored[:-4] == data.tobytes()
+                assert h5chunk.fletcher32(data.tobytes()) == int.from_bytes(stored[-4:], "little"), (n, fill)
+
+
+def test_fletcher32_equals_hdf5s_on_deflated_chunks(tmp_path):
+    """HDF5's checksum of its own shuffled, deflated chunks (any length, odd included)."""
+    rng = np.random.default_rng(4)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        for k in range(40):
+            dtype = (np.int32, np.int64)[k % 2]
+            n = int(rng.integers(1, 20_000))
+            data = rng.integers(0, [3, 100, 2**31 - 1][k % 3], (2, n)).astype(dtype)
+            stored = stored_chunk(f, f"x{k}", data, (2, n), compression="gzip", compression_opts=1,
+                                  shuffle=True)
+            assert h5chunk.fletcher32(stored[:-4]) == int.from_bytes(stored[-4:], "little")
+
+
+@pytest.fixture(params=["isal", "zlib"])
+def compressor(request, monkeypatch):
+    """Both compressors: ISA-L (when installed) and zlib."""
+    if request.param == "zlib":
+        monkeypatch.setattr(h5chunk, "_fast_zlib", None)
+    elif h5chunk._fast_zlib is None:
+        pytest.skip("isal is not installed")
+    return request.param
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64])
+@pytest.mark.parametrize("replicas", [1, 3])
+def test_encoded_chunks_decode_to_the_data(tmp_path, compressor, dtype, replicas):
+    rng = np.random.default_rng(5)
+    step = 1000
+    data = rng.integers(-5, 60, (replicas, 4 * step)).astype(dtype)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        ds = f.create_dataset("x", shape=(replicas, 4 * step), dtype=dtype, chunks=(replicas, step),
+                              compression="gzip", compression_opts=1, shuffle=True, fletcher32=True)
+        assert h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
+        for c0 in range(0, 4 * step, step):
+            ds.id.write_direct_chunk((0, c0), h5chunk.encode(data[:, c0:c0 + step], 1))
+    with h5py.File(tmp_path / "f.h5", "r") as f:  # a fresh open: HDF5 decodes and checks each chunk
+        assert np.array_equal(f["x"][()], data)
+
+
+def new_writer(path, replicas=2, L=8):
+    model = ModelConfig(L=L, mu0=0.7)
+    run = RunConfig(grains=1, replicas=replicas, seed=1).to_dict()
+    return RunWriter.create(str(path), model, run, "test", RECORD_FIELDS, maps=False)
+
+
+def finish(w, replicas, recorded, L=8):
+    totals = {k: np.zeros(replicas, np.int64) for k in TOTAL_FIELDS}
+    w.checkpoint({"heights": np.zeros((replicas, L, L), np.int32), "grains": np.full(replicas, recorded, np.int64),
+                  "totals": totals, "start_totals": None, "recorded": recorded, "target": recorded,
+                  "transient_done": True}, summary={})
+    w.commit("complete")
+
+
+def random_records(rng, replicas, n):
+    return {k: rng.integers(0, 1 << (40 if np.dtype(RECORD_DTYPES[k]).itemsize == 8 else 20),
+                            (replicas, n)).astype(RECORD_DTYPES[k]) for k in RECORD_FIELDS}
+
+
+def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor, monkeypatch):
+    """Appends that start and end inside chunks, span several whole chunks, or fit in one
+    chunk: the file holds exactly the records, and the whole chunks took the direct path."""
+    step = recorder.record_chunk(2)
+    rng = np.random.default_rng(6)
+    sizes = [100, step - 100, 3 * step + 17, 5, step, 2 * step - 22, 1]
+    blocks = [random_records(rng, 2, n) for n in sizes]
+    encoded = []
+    real_encode = h5chunk.encode
+    monkeypatch.setattr(h5chunk, "encode", lambda chunk, level: encoded.append(chunk.shape) or
+                        real_encode(chunk, level))
+    w = new_writer(tmp_path / "run.h5")
+    for b in blocks:
+        w.append_records(b)
+    finish(w, 2, sum(sizes))
+    data = read_run(str(tmp_path / "run.h5"))
+    for k in RECORD_FIELDS:
+        want = np.concatenate([b[k] for b in blocks], axis=1)
+        assert data.records[k].dtype == RECORD_DTYPES[k]
+        assert np.array_equal(data.records[k], want), k
+    # whole chunks inside an append: [step, 4 step) of the third and [6 step, 7 step) of the sixth
+    # (the fifth, [4 step + 22, 5 step + 22), contains no whole chunk)
+    assert len(encoded) == 4 * len(RECORD_FIELDS)
+    assert all(shape == (2, step) for shape in encoded)
+
+
+def test_other_pipelines_fall_back_to_hdf5s_filters(tmp_path, monkeypatch):
+    """A records dataset made without shuffle (as by another version) is written by HDF5."""
+    step = recorder.record_chunk(1)
+    w = new_writer(tmp_path / "run.h5", replicas=1)
+    del w.h5["records"]["mass"]
+    w.h5["records"].create_dataset("mass", shape=(1, 0), maxshape=(1, None), dtype=np.int64,
+                                   chunks=(1, step), compression="gzip", fletcher32=True)
+    calls = []
+    real_encode = h5chunk.encode
+    monkeypatch.setattr(h5chunk, "encode", lambda chunk, level: calls.append(1) or real_encode(chunk, level))
+    recs = random_records(np.random.default_rng(7), 1, 2 * step)
+    w.append_records(recs)
+    finish(w, 1, 2 * step)
+    assert len(calls) == 2 * (len(RECORD_FIELDS) - 1)  # every dataset but mass
+    data = read_run(str(tmp_path / "run.h5"))
+    assert all(np.array_equal(data.records[k], recs[k]) for k in RECORD_FIELDS)
