@@ -25,7 +25,8 @@ cancels start-up, imports and compilation.  It prints:
   (target: >= 1.8 at L = 64, mu0 = 0.7 and L = 128, mu0 = 0.4), beside the
   machine's two-process ceiling: two 1-thread C processes at once against one
   alone, measured in the same invocation, so a busy host can be told apart
-  from a regression;
+  from a regression, and the speed-up of the engine alone (no file), the ceiling of
+  the recording phase's, with what the recording adds per replica-grain;
 - the project's marginal cost split into kernel, host-side record handling,
   HDF5 writing and compression, and Python overhead (the rest);
 - whether the project's records equal C's bit for bit (they must: same hash).
@@ -152,6 +153,26 @@ def child(profile_path: str, argv: list[str]) -> int:
     return code
 
 
+def engine_child(spec: str) -> int:
+    """Print the wall seconds per replica-grain of the fast engine alone (no file), with
+    THREADS threads and as many replicas, after a transient; spec = JSON of
+    {"threads", "model", "grains"}.  A process of its own: the thread count is fixed
+    when Taichi starts."""
+    from taichi_slides import ModelConfig, runtime
+    from taichi_slides.engine import FastEngine
+    a = json.loads(spec)
+    runtime.init("cpu", threads=a["threads"])
+    eng = FastEngine(ModelConfig(hc=2, sigma_c=8, **a["model"]), replicas=a["threads"], seed=SEED,
+                     batch=16384)
+    eng.initialize("random")
+    eng.run(a["grains"] // 2)
+    t0 = time.perf_counter()
+    eng.run(a["grains"])
+    print(json.dumps({"wall": (time.perf_counter() - t0) / (a["grains"] * a["threads"])}))
+    eng.close()
+    return 0
+
+
 # --- running whole processes ----------------------------------------------------
 
 def timed_process(cmd: list[str]) -> dict:
@@ -188,6 +209,12 @@ class Runner:
             r["parts"] = json.load(fh)
         r["out"] = out
         return r
+
+    def engine_alone(self, w: Workload, grains: int, threads: int) -> float:
+        """Wall seconds per replica-grain of the engine alone, THREADS threads x THREADS replicas."""
+        spec = json.dumps({"threads": threads, "model": w.model, "grains": grains})
+        r = timed_process([sys.executable, os.path.abspath(__file__), "--engine-child", spec])
+        return json.loads(r["stdout"].strip().splitlines()[-1])["wall"]
 
     def c(self, w: Workload, grains: int, tag: str, transient: int | None = None) -> dict:
         from c_reference import ref
@@ -248,6 +275,7 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     c1 = {G: [], 2 * G: []}
     p2 = {G: [], 2 * G: []}
     pairs, alone = [], []
+    engine = {1: [], 2: []}  # the engine alone, 1 x 1 and 2 x 2: the ceiling of the phase's speed-up
     # warm-ups: compile (or load from the cache) every kernel shape before timing
     warm = {}
     for threads, replicas in ((1, 1), (2, 2)) if threads_too else ((1, 1),):
@@ -259,6 +287,9 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
                 c1[n].append(run.c(w, n, f"{k}-{n}"))
             if threads_too:
                 p2[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
+        if threads_too:
+            for threads in (1, 2):
+                engine[threads].append(run.engine_alone(w, 2 * G, threads))
         if threads_too and run.exe:
             alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
             pairs.append(run.c_pair(w, 2 * G))
@@ -288,6 +319,10 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     if threads_too:
         phase_2x2 = min(r["parts"]["wall"]["recording"] for r in p2[2 * G]) / (2 * 2 * G)
         res["phase_speedup_2x2"] = res["phase_wall"] / phase_2x2
+        res["engine_speedup_2x2"] = min(engine[1]) / min(engine[2])
+        # what the 2 x 2 recording phase spends beyond the engine alone, per replica-grain:
+        # recording on the critical path (the inline writer: no core is free for a process)
+        res["recording_2x2"] = phase_2x2 - min(engine[2])
         # 2 replicas: 2G more replica-grains between the runs of G and 2G
         res["speedup_2x2"] = res["project_wall"] / marginal(p2[G], p2[2 * G], 2 * G, "wall")
         res["cpu_efficiency_2x2"] = res["project_cpu"] / marginal(p2[G], p2[2 * G], 2 * G, "cpu")
@@ -472,9 +507,13 @@ def print_tables(rows: list[dict]) -> None:
     if threaded:
         print(f"\n2 threads x 2 replicas against 1 x 1 (wall; target >= {TARGET_SPEEDUP}): whole process "
               "(marginal per grain) and the recording phase alone")
-        print(f"{'workload':24s} {'speed-up':>8s} {'phase':>6s} {'CPU eff.':>8s} {'2-process ceiling':>17s}")
+        print("  engine alone: the same, without any file (its ceiling); recording us: what the 2 x 2 phase "
+              "spends beyond the engine alone, per replica-grain (wall)")
+        print(f"{'workload':24s} {'speed-up':>8s} {'phase':>6s} {'engine alone':>12s} {'recording us':>12s} "
+              f"{'CPU eff.':>8s} {'2-process ceiling':>17s}")
         for r in threaded:
             print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['phase_speedup_2x2']:6.2f} "
+                  f"{r['engine_speedup_2x2']:12.2f} {1e6 * r['recording_2x2']:12.3f} "
                   f"{r['cpu_efficiency_2x2']:8.2f} {r.get('two_process_ceiling', float('nan')):17.2f}")
 
 
@@ -499,9 +538,12 @@ def main() -> int:
     p.add_argument("--no-floor", action="store_true", help="skip the floor table")
     p.add_argument("--json", help="also write the results here")
     p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--engine-child", help=argparse.SUPPRESS)
     a, rest = p.parse_known_args()
     if a.child:
         return child(a.child, rest[1:] if rest[:1] == ["--"] else rest)
+    if a.engine_child:
+        return engine_child(a.engine_child)
     from c_reference import ref
     try:
         exe = ref.build()
