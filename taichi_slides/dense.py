@@ -15,6 +15,7 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK, SIDE_SINK
+from .rules import RULE_I_DRAWN
 from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, record_buffers, records_from_buffers
 from .workspace import AVALANCHE_TYPES, Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
 
@@ -78,7 +79,8 @@ class DenseWorkspace(Workspace):
                 a = self.last_affected[r, s]
                 if a >= self.start[r] and now - a < p.memory:  # a candidate
                     step_k = rng.step_key(self.grain_k[r], self.steps[r])
-                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder)
+                    # always the drawn rule: the reference does not use the fast engine's shortcut
+                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, RULE_I_DRAWN)
                     self.to_left[r, s] = to_left
                     self.to_right[r, s] = to_right
                     if to_left + to_right > 0:

@@ -21,6 +21,7 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
+from .rules import rule_i_mode
 from .workspace import Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
 
 
@@ -80,14 +81,14 @@ class FastWorkspace(Workspace):
 
     @ti.func
     def decide(self, r, cur, n_act, step_k, p: ti.template(), disorder: ti.template(),
-               av: ti.template()):
+               rule_i: ti.template(), av: ti.template()):
         """Every active candidate decides from the heights at time t; returns the topplers.
 
         Appends are branch-free: the outcome of a draw is unpredictable."""
         n_top = 0
         for k in range(n_act):
             s = self.active[r, cur, k]
-            to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder)
+            to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, rule_i)
             self.top_site[r, n_top] = s
             self.top_left[r, n_top] = to_left
             self.top_right[r, n_top] = to_right
@@ -178,8 +179,8 @@ class FastWorkspace(Workspace):
         self.finish_record(r, g, av, out32, out64)
 
     @ti.func
-    def avalanche(self, r, g, p: ti.template(), disorder: ti.template(), out32: ti.template(),
-                  out64: ti.template()):
+    def avalanche(self, r, g, p: ti.template(), disorder: ti.template(), rule_i: ti.template(),
+                  out32: ti.template(), out64: ti.template()):
         """Drive grain g of replica r and relax it (docs/MODEL.md, "Relaxation")."""
         grain_k = rng.grain_key(p.seed, r, self.grain_index[r])
         T0 = self.clock[r] + 1
@@ -188,7 +189,7 @@ class FastWorkspace(Workspace):
         cur = 0
         while n_act > 0:
             T1 = T0 + av.duration + 1
-            n_top = self.decide(r, cur, n_act, rng.step_key(grain_k, av.duration), p, disorder, av)
+            n_top = self.decide(r, cur, n_act, rng.step_key(grain_k, av.duration), p, disorder, rule_i, av)
             if n_top == 0:
                 break
             self.apply_moves(r, n_top, av)
@@ -201,14 +202,14 @@ class FastWorkspace(Workspace):
 
     @ti.kernel
     def run_batch(self, n: ti.i32, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32,
-                  memory: ti.i64, column: ti.i32, disorder: ti.template(), out32: RecordBuffer32,
-                  out64: RecordBuffer64):
+                  memory: ti.i64, column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
+                  out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax n grains per replica (the arguments after n: `RunParams`)."""
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
                 for g in range(n):
-                    self.avalanche(r, g, p, disorder, out32, out64)
+                    self.avalanche(r, g, p, disorder, rule_i, out32, out64)
 
 
 class FastEngine(EngineBase):
@@ -222,7 +223,11 @@ class FastEngine(EngineBase):
     workspace_class = FastWorkspace
 
     def _compile(self) -> None:
-        self._ws.run_batch(0, *self._params(-1), self.config.disorder, *self._out)  # zero grains: compiles only
+        self._ws.run_batch(0, *self._params(-1), *self._switches(), *self._out)  # zero grains: compiles only
 
     def _run_batch(self, n: int, column: int) -> None:
-        self._ws.run_batch(n, *self._params(column), self.config.disorder, *self._out)
+        self._ws.run_batch(n, *self._params(column), *self._switches(), *self._out)
+
+    def _switches(self) -> tuple[str, str]:
+        """The compile-time switches: the disorder kind and rule (i)'s mode (`rules.rule_i_mode`)."""
+        return self.config.disorder, rule_i_mode(self.config.mu0_threshold)

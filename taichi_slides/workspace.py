@@ -142,7 +142,7 @@ class Workspace:
         return u
 
     @ti.func
-    def decide_site(self, r, s, step_k, p: ti.template(), disorder: ti.template()):
+    def decide_site(self, r, s, step_k, p: ti.template(), disorder: ti.template(), rule_i: ti.template()):
         """`rules.decide` for site s of replica r, with its neighbourhood read from the lattice."""
         # The neighbours matter only if rule (ii) can fire; otherwise any heights
         # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
@@ -157,7 +157,7 @@ class Workspace:
             view.right_is_sink = ti.i32(dr < 0)
             if ti.static(self.W == 1):  # one site below: only possible for W == 1
                 view.same_site = ti.i32(dl == dr and dl >= 0)
-        return decide(view, p, disorder, step_k, s)
+        return decide(view, p, disorder, rule_i, step_k, s)
 
     # --- closing an avalanche -------------------------------------------------
     @ti.func

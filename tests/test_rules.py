@@ -3,20 +3,23 @@ import numpy as np
 import taichi as ti
 
 from taichi_slides import rng
-from taichi_slides.rules import DISORDER_GLOBAL, DISORDER_SITE, Neighbourhood, decide
+from taichi_slides import ModelConfig
+from taichi_slides.rules import (DISORDER_GLOBAL, DISORDER_SITE, RULE_I_ALWAYS, RULE_I_DRAWN, RULE_I_NEVER,
+                                 Neighbourhood, decide, rule_i_mode)
 from taichi_slides.workspace import RunParams
 
 _out = {}
 
 
 def run_decide(h, hl, hr, left_sink=0, right_sink=0, same=0, hc=2, sigma_c=8, mu0=1.0,
-               disorder=DISORDER_SITE, step_k=12345, site=7):
+               disorder=DISORDER_SITE, step_k=12345, site=7, rule_i=RULE_I_DRAWN):
     if "f" not in _out:
         _out["f"] = ti.field(ti.i32, shape=3)
 
         @ti.kernel
-        def k(v: Neighbourhood, p: RunParams, disorder: ti.template(), step_k: ti.u64, site: ti.i32):
-            a, b, d = decide(v, p, disorder, step_k, site)
+        def k(v: Neighbourhood, p: RunParams, disorder: ti.template(), rule_i: ti.template(), step_k: ti.u64,
+              site: ti.i32):
+            a, b, d = decide(v, p, disorder, rule_i, step_k, site)
             _out["f"][0] = a
             _out["f"][1] = b
             _out["f"][2] = d
@@ -25,7 +28,7 @@ def run_decide(h, hl, hr, left_sink=0, right_sink=0, same=0, hc=2, sigma_c=8, mu
     view = Neighbourhood(h=h, h_left=hl, h_right=hr, left_is_sink=left_sink, right_is_sink=right_sink,
                          same_site=same)
     params = RunParams(seed=0, mu0_threshold=thr, hc=hc, sigma_c=sigma_c, memory=1, column=-1)
-    _out["k"](view, params, disorder, step_k, site)
+    _out["k"](view, params, disorder, rule_i, step_k, site)
     return tuple(int(v) for v in _out["f"].to_numpy())
 
 
@@ -114,3 +117,25 @@ def test_same_site_neighbour_gets_both_shares():
     # no diffusion, h = 3, nb 0, sigma_c = 2: the tie repeats; own 3 -> 2 (nb 1) slope 1: stable.
     tl, tr, d = run_decide(3, 0, 0, same=1, sigma_c=2, hc=10, mu0=0.0)
     assert tl + tr == 1 and d == 0
+
+
+def test_rule_i_mode_is_certain_only_at_mu0_0_and_1():
+    assert rule_i_mode(ModelConfig(L=8, mu0=1.0).mu0_threshold) == RULE_I_ALWAYS
+    assert rule_i_mode(ModelConfig(L=8, mu0=0.0).mu0_threshold) == RULE_I_NEVER
+    for mu0 in (2.0**-32, 0.4, 1 - 2.0**-33, 1 - 1e-12):  # thresholds 1 .. 2**32 - 1: drawn
+        assert rule_i_mode(ModelConfig(L=8, mu0=mu0).mu0_threshold) == RULE_I_DRAWN, mu0
+    # below 2**-32 the 32-bit draw never fires (threshold 0): certain as well
+    assert rule_i_mode(ModelConfig(L=8, mu0=1e-12).mu0_threshold) == RULE_I_NEVER
+
+
+def test_certain_rule_i_decides_as_the_drawn_rule():
+    """The shortcut at mu0 = 1 and 0 (no draw for rule (i)) gives the drawn rule's outcome,
+    slope moves and tie draws included, on neighbourhoods where both rules fire."""
+    cases = [(1, 0, 0, 0, 0), (2, 0, 0, 0, 0), (3, 2, 2, 0, 0), (9, 0, 2, 0, 0), (6, 0, 3, 0, 0),
+             (5, 1, 0, 0, 0), (4, 99, 3, 1, 0), (4, 0, 0, 0, 0), (7, 7, 0, 0, 1), (8, 0, 0, 1, 1)]
+    for mu0, mode in ((1.0, RULE_I_ALWAYS), (0.0, RULE_I_NEVER)):
+        for h, hl, hr, ls, rs in cases:
+            for sigma_c in (2, 3, 4):
+                for step_k in range(20):
+                    kw = dict(left_sink=ls, right_sink=rs, sigma_c=sigma_c, mu0=mu0, step_k=step_k, site=3)
+                    assert run_decide(h, hl, hr, rule_i=mode, **kw) == run_decide(h, hl, hr, **kw)
