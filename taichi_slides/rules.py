@@ -59,13 +59,13 @@ def decide(v: ti.template(), p: ti.template(), disorder: ti.template(), rule_i: 
     draw_site = ti.u64(site)
     if ti.static(disorder == DISORDER_GLOBAL):
         draw_site = ti.u64(rng.GLOBAL_SITE)
-    d = ti.i32(v.h >= p.hc)
-    if ti.static(rule_i == RULE_I_NEVER):
-        d = 0
-    elif ti.static(rule_i == RULE_I_DRAWN):
+    d = 0
+    if ti.static(rule_i == RULE_I_DRAWN):
         u_bits = ti.i64(rng.site_draw(step_k, draw_site, 0) >> ti.u64(32))
         # u < mu0 with u = u_bits / 2**32; sites with h < hc draw nothing (the value is unused)
-        d = d * ti.i32(u_bits < p.mu0_threshold)
+        d = ti.i32(v.h >= p.hc) * ti.i32(u_bits < p.mu0_threshold)
+    elif ti.static(rule_i == RULE_I_ALWAYS):
+        d = ti.i32(v.h >= p.hc)
     # Rule (ii), deterministic slope, on the local view after rule (i).
     own = v.h - 2 * d
     left = 0 if v.left_is_sink else v.h_left + d
