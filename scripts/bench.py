@@ -338,38 +338,51 @@ def null_model(model: dict) -> dict:
     return {**model, "hc": 10**6, "sigma_c": 10**6 // (L + 3)}
 
 
-def kernel_costs(cfg, grains: int, null: bool) -> tuple[float, float]:
-    """(CPU seconds per grain, topplings per grain) of the fast engine alone (no file, no
-    Python beyond one call per batch), one thread, after a transient of grains / 2."""
+def floor_engine(cfg, grains: int, null: bool):
+    """The fast engine alone (no file, one call per batch), one thread, after a transient
+    of grains / 2: the kernel of the floor table."""
     from taichi_slides.engine import FastEngine
     eng = FastEngine(cfg, replicas=1, seed=SEED, batch=16384)
-    try:
-        eng.initialize("empty" if null else "random")
-        eng.run(grains // 2)
-        best, mass = float("inf"), 0.0
-        for _ in range(3):
-            c0 = time.process_time()
-            recs = eng.run(grains)
-            best = min(best, time.process_time() - c0)
-            mass = float(recs["mass"].sum())
-        if null and mass:
-            raise RuntimeError("the null model toppled")
-        return best / grains, mass / grains
-    finally:
-        eng.close()
+    eng.initialize("empty" if null else "random")
+    eng.run(grains // 2)
+    return eng
 
 
-def c_costs(exe: str, cfg, grains: int, null: bool) -> float:
+def kernel_once(eng, grains: int, null: bool) -> tuple[float, float]:
+    """(CPU seconds per grain, topplings per grain) of one run of the engine."""
+    c0 = time.process_time()
+    recs = eng.run(grains)
+    cpu = time.process_time() - c0
+    mass = float(recs["mass"].sum())
+    if null and mass:
+        raise RuntimeError("the null model toppled")
+    return cpu / grains, mass / grains
+
+
+def c_once(exe: str, cfg, grains: int, null: bool) -> float:
     """C's CPU seconds per grain for the same grains (its own timer: the recorded loop only)."""
     from c_reference import ref
     out = os.path.join(tempfile.gettempdir(), f"bench-floor-{os.getpid()}.bin")
-    best = float("inf")
-    for _ in range(3):
-        proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "empty" if null else "random", grains // 2,
-                                          grains, out), capture_output=True, text=True, check=True)
-        best = min(best, float(proc.stdout.split()[0]))
+    proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "empty" if null else "random", grains // 2,
+                                      grains, out), capture_output=True, text=True, check=True)
     os.remove(out)
-    return best / grains
+    return float(proc.stdout.split()[0]) / grains
+
+
+def interleaved_costs(exe: str | None, cfg, grains: int, null: bool, repeats: int = 3) -> dict:
+    """Kernel and C, alternating run by run so that both meet the host's swings (it moves
+    by tens of per cent within minutes); the minimum of each."""
+    eng = floor_engine(cfg, grains, null)
+    try:
+        kernel, c, mass = [], [], 0.0
+        for _ in range(repeats):
+            cpu, mass = kernel_once(eng, grains, null)
+            kernel.append(cpu)
+            if exe:
+                c.append(c_once(exe, cfg, grains, null))
+    finally:
+        eng.close()
+    return {"kernel": min(kernel), "c": min(c) if c else None, "mass": mass}
 
 
 def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
@@ -384,13 +397,14 @@ def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
         G = max(w.grains // (10 if quick else 2), 500)
         cfg = ModelConfig(hc=2, sigma_c=8, **w.model)
         null_cfg = ModelConfig(**null_model(w.model))
-        per_grain, mass = kernel_costs(cfg, G, null=False)
-        fixed, _ = kernel_costs(null_cfg, min(G, 100_000), null=True)
-        row = {"workload": w.label, "mass_per_grain": mass, "kernel": per_grain, "fixed": fixed,
-               "per_toppling": (per_grain - fixed) / mass}
+        full = interleaved_costs(exe, cfg, G, null=False)
+        null = interleaved_costs(exe, null_cfg, min(G, 100_000), null=True)
+        mass = full["mass"]
+        row = {"workload": w.label, "mass_per_grain": mass, "kernel": full["kernel"], "fixed": null["kernel"],
+               "per_toppling": (full["kernel"] - null["kernel"]) / mass}
         if exe:
-            row["c"] = c_costs(exe, cfg, G, null=False)
-            row["c_fixed"] = c_costs(exe, null_cfg, min(G, 100_000), null=True)
+            row["c"] = full["c"]
+            row["c_fixed"] = null["c"]
             row["c_per_toppling"] = (row["c"] - row["c_fixed"]) / mass
         rows.append(row)
     return rows
