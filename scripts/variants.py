@@ -35,7 +35,7 @@ import taichi as ti
 from taichi_slides import rng, runtime
 from taichi_slides.config import ConfigError, ModelConfig
 from taichi_slides.lattice import BOTTOM_SINK, build_neighbours
-from taichi_slides.rules import Neighbourhood, decide, is_unstable
+from taichi_slides.rules import RULE_I_DRAWN, Neighbourhood, decide, is_unstable
 from taichi_slides.state import random_heights
 from taichi_slides.workspace import CPU_REPLICA_PAD
 
@@ -116,13 +116,14 @@ class _Workspace:
         view = Neighbourhood(h=self.h[r, s], h_left=self.height(r, dl), h_right=self.height(r, dr),
                              left_is_sink=ti.i32(dl < 0), right_is_sink=ti.i32(dr < 0),
                              same_site=ti.i32(dl == dr and dl >= 0))
-        to_left, to_right, d = decide(view, p, disorder, step_k, s)
+        to_left, to_right, d = decide(view, p, disorder, RULE_I_DRAWN, step_k, s)  # always drawn: switches vary p
         if ti.static(self.slope_first):
             # rule (ii) alone on the heights at t (no diffusion: threshold 0), then rule (i)
             # alone (no slope rule: a critical slope never reached), from the same draws
-            sl, sr, _ = decide(view, Params(mu0_threshold=0, hc=p.hc, sigma_c=p.sigma_c), disorder, step_k, s)
+            sl, sr, _ = decide(view, Params(mu0_threshold=0, hc=p.hc, sigma_c=p.sigma_c), disorder, RULE_I_DRAWN,
+                               step_k, s)
             _, _, d2 = decide(view, Params(mu0_threshold=p.mu0_threshold, hc=p.hc, sigma_c=NEVER), disorder,
-                              step_k, s)
+                              RULE_I_DRAWN, step_k, s)
             to_left, to_right, d = sl + d2, sr + d2, d2
         return to_left, to_right, d
 
