@@ -136,3 +136,27 @@ def test_other_pipelines_fall_back_to_hdf5s_filters(tmp_path, monkeypatch):
     assert len(calls) == 2 * (len(RECORD_FIELDS) - 1)  # every dataset but mass
     data = read_run(str(tmp_path / "run.h5"))
     assert all(np.array_equal(data.records[k], recs[k]) for k in RECORD_FIELDS)
+
+
+def test_resume_that_trims_records_then_appends_whole_chunks(tmp_path):
+    """A resume reads every chunk (into HDF5's chunk cache) and drops records beyond the
+    saved state; whole chunks written as stored over the dropped ones must win over any
+    cached copy, in this session and in the file."""
+    step = recorder.record_chunk(2)
+    rng = np.random.default_rng(8)
+    first = random_records(rng, 2, 3 * step + 5)
+    path = tmp_path / "run.h5"
+    w = new_writer(path)
+    w.append_records(first)
+    finish(w, 2, 3 * step + 5)
+    kept = step + 7  # the saved state says this many: the rest is dropped on resume
+    run = RunConfig(grains=1, replicas=2, seed=1).to_dict()
+    w = RunWriter.reopen(str(path), run, kept)
+    more = random_records(rng, 2, 3 * step)
+    w.append_records(more)
+    want = {k: np.concatenate([first[k][:, :kept], more[k]], axis=1) for k in RECORD_FIELDS}
+    for k in RECORD_FIELDS:  # read back through the open file's cache
+        assert np.array_equal(w.h5["records"][k][()], want[k]), k
+    finish(w, 2, kept + 3 * step)
+    data = read_run(str(path))
+    assert all(np.array_equal(data.records[k], want[k]) for k in RECORD_FIELDS)
