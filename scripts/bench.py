@@ -159,13 +159,10 @@ def engine_child(spec: str) -> int:
     {"threads", "model", "grains"}.  A process of its own: the thread count is fixed
     when Taichi starts."""
     from taichi_slides import ModelConfig, runtime
-    from taichi_slides.engine import FastEngine
     a = json.loads(spec)
     runtime.init("cpu", threads=a["threads"])
-    eng = FastEngine(ModelConfig(hc=2, sigma_c=8, **a["model"]), replicas=a["threads"], seed=SEED,
-                     batch=16384)
-    eng.initialize("random")
-    eng.run(a["grains"] // 2)
+    eng = floor_engine(ModelConfig(hc=2, sigma_c=8, **a["model"]), a["grains"], null=False,
+                       replicas=a["threads"])
     t0 = time.perf_counter()
     eng.run(a["grains"])
     print(json.dumps({"wall": (time.perf_counter() - t0) / (a["grains"] * a["threads"])}))
@@ -338,11 +335,11 @@ def null_model(model: dict) -> dict:
     return {**model, "hc": 10**6, "sigma_c": 10**6 // (L + 3)}
 
 
-def floor_engine(cfg, grains: int, null: bool):
-    """The fast engine alone (no file, one call per batch), one thread, after a transient
-    of grains / 2: the kernel of the floor table."""
+def floor_engine(cfg, grains: int, null: bool, replicas: int = 1):
+    """The fast engine alone (no file, one call per batch) after a transient of grains / 2:
+    the kernel of the floor table (one replica) and of the engine-alone speed-up."""
     from taichi_slides.engine import FastEngine
-    eng = FastEngine(cfg, replicas=1, seed=SEED, batch=16384)
+    eng = FastEngine(cfg, replicas=replicas, seed=SEED, batch=16384)
     eng.initialize("empty" if null else "random")
     eng.run(grains // 2)
     return eng
