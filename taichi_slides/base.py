@@ -28,9 +28,10 @@ class EngineBase:
 
     name: str                 # "fast" | "dense" (config.ENGINE_CHOICES)
     workspace_class: type     # a workspace.Workspace subclass
+    can_run_ahead = False     # does `_run_ahead_batch` exist (see `run_ahead`)
 
     def __init__(self, config: ModelConfig, replicas: int = 1, seed: int = 0, batch: int = DEFAULT_BATCH,
-                 capture_largest: bool = False, check_conservation: bool = False):
+                 capture_largest: bool = False, check_conservation: bool = False, ahead: bool = False):
         runtime.ensure_initialized()
         if not isinstance(config, ModelConfig):
             raise TypeError("config must be a ModelConfig")
@@ -40,16 +41,26 @@ class EngineBase:
             raise ConfigError(f"seed must be an integer in 0 .. 2**64-1, got {seed!r}")
         if not (isinstance(batch, int) and 1 <= batch <= MAX_BATCH):
             raise ConfigError(f"batch must be in 1 .. {MAX_BATCH}, got {batch!r}")
+        if ahead and not self.can_run_ahead:
+            raise ConfigError(f"ahead: the {self.name} engine cannot run ahead; use the fast engine")
+        if ahead and (capture_largest or check_conservation):
+            raise ConfigError("ahead: not with capture_largest or check_conservation (their per-grain "
+                              "results would need to be held back too)")
         self.config, self.replicas, self.seed, self.batch = config, replicas, int(seed), batch
+        self.ahead = bool(ahead)
         self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
-                     bool(capture_largest), bool(check_conservation))
+                     bool(capture_largest), bool(check_conservation), self.ahead)
         start = time.perf_counter()
         self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
-            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation)))
+            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead))
         self._ws.load_neighbours(config)
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
         self._out = record_buffers(replicas, batch)  # the kernels write each batch's records here
+        # Running ahead: grains each replica has driven beyond the records returned, and
+        # their records, held for the next call (record_buffers' layout).
+        self._lead = np.zeros(replicas, np.int64)
+        self._held = record_buffers(replicas, batch) if self.ahead else None
         self.compile_seconds = self.compile()
 
     def compile(self) -> float:
@@ -75,6 +86,11 @@ class EngineBase:
         """Drive n <= batch grains per replica; their records go to the buffers `self._out`."""
         raise NotImplementedError
 
+    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
+        """Drive need[r] grains of replica r, and up to cap[r] while another is short of its
+        need; save each state after its need (for `state`).  Returns the grains driven."""
+        raise NotImplementedError
+
     def _params(self, column: int) -> tuple:
         """The kernels' run parameters, `workspace.RunParams` in order (column -1: random)."""
         return run_params(self.config, self.seed, column)
@@ -94,6 +110,7 @@ class EngineBase:
     # --- state --------------------------------------------------------------
     def set_state(self, heights=None, grains=None, totals=None) -> None:
         """Load heights (replicas, L, W) or (L, W); None means an empty lattice."""
+        self._lead[:] = 0  # grains driven ahead are forgotten with the state they led to
         cfg = self.config
         h = np.zeros((self.replicas, cfg.L, cfg.W), np.int32) if heights is None \
             else check_heights(heights, cfg, self.replicas)
@@ -107,20 +124,32 @@ class EngineBase:
             raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)}, got {kind!r}")
         self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 
+    def _state_field(self, name: str):
+        """The field holding state `name` at the last records returned: the live one, or
+        while replicas lead, the state `run_ahead` saved there."""
+        if self._lead.any():
+            return getattr(self._ws, {"h": "snap_h", "grain_index": "snap_grain", "totals": "snap_totals"}[name])
+        return getattr(self._ws, name)
+
     def heights(self) -> np.ndarray:
-        return self._ws.h.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+        return self._state_field("h").to_numpy().reshape(self.replicas, self.config.L, self.config.W)
 
     def grains(self) -> np.ndarray:
-        return self._ws.grain_index.to_numpy()
+        return self._state_field("grain_index").to_numpy()
 
     def totals(self) -> dict[str, np.ndarray]:
-        return totals_from_rows(self._ws.totals.to_numpy())
+        return totals_from_rows(self._state_field("totals").to_numpy())
+
+    def leads(self) -> np.ndarray:
+        """Grains each replica has driven beyond the records returned (see `run_ahead`)."""
+        return self._lead.copy()
 
     def state(self) -> dict:
         return {"heights": self.heights(), "grains": self.grains(), "totals": self.totals()}
 
     def toppling_map(self) -> np.ndarray:
         """Per-site topplings of each replica's most recent grain, (replicas, L, W)."""
+        self._refuse_lead("toppling_map")
         return self._ws.count.to_numpy().reshape(self.replicas, self.config.L, self.config.W)
 
     def largest_map(self):
@@ -139,6 +168,11 @@ class EngineBase:
         parts, self._content_parts = self._content_parts, []
         return np.concatenate(parts, axis=1) if parts else np.zeros((self.replicas, 0), np.int64)
 
+    def _refuse_lead(self, what: str) -> None:
+        if self._lead.any():
+            raise RuntimeError(f"{what}: replicas lead their records (run_ahead); bring them level "
+                               "with run_ahead(0, 0) first")
+
     # --- running ------------------------------------------------------------
     def run(self, grains: int, column: int | None = None, progress=None,
             should_stop=None) -> dict[str, np.ndarray]:
@@ -153,6 +187,7 @@ class EngineBase:
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
         if column is not None and not (0 <= column < self.config.W):
             raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
+        self._refuse_lead("run")
         records = {k: np.empty((self.replicas, grains), RECORD_DTYPES[k]) for k in RECORD_FIELDS}
         done = 0
         while done < grains and not (should_stop is not None and should_stop()):
@@ -166,3 +201,36 @@ class EngineBase:
             if progress is not None:
                 progress(n)
         return {k: v[:, :done] for k, v in records.items()} if done < grains else records
+
+    def run_ahead(self, grains: int, lead: int) -> dict[str, np.ndarray]:
+        """Records of the next max(grains, leads().max()) grains of every replica, in one
+        kernel call (grains <= batch), for engines built with ahead=True.
+
+        A replica that has driven its share while another is still short of its own
+        goes on, up to `lead` grains past the records returned (and within the batch),
+        so that no thread waits at the end of the call; it keeps those records for the
+        next call.  Records never depend on how grains fall into calls.  `state()` is
+        the state at the records returned (saved by the kernel); `run` refuses while
+        a replica leads.  `run_ahead(0, 0)` brings every replica level.
+        """
+        if not self.ahead:
+            raise RuntimeError("run_ahead: create the engine with ahead=True")
+        if not (isinstance(grains, (int, np.integer)) and 0 <= grains <= self.batch):
+            raise ConfigError(f"grains must be in 0 .. {self.batch} (the batch), got {grains!r}")
+        if not (isinstance(lead, (int, np.integer)) and lead >= 0):
+            raise ConfigError(f"lead must be an integer >= 0, got {lead!r}")
+        had = self._lead
+        m = int(max(grains, had.max()))
+        need = m - had  # <= batch: m <= batch
+        done = self._run_ahead_batch(need, np.minimum(self.batch, need + lead)).astype(np.int64)
+        parts = []
+        for held, out in zip(self._held, self._out):  # the int32 and the int64 rows
+            rows = np.empty(held.shape[:2] + (m,), held.dtype)
+            for r in range(self.replicas):
+                a, n_new = int(had[r]), int(need[r])
+                rows[r, :, :a] = held[r, :, :a]
+                rows[r, :, a:] = out[r, :, :n_new]
+                held[r, :, :done[r] - n_new] = out[r, :, n_new:done[r]]
+            parts.append(rows)
+        self._lead = done - need
+        return records_from_buffers(*parts, m)

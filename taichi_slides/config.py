@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -242,6 +243,16 @@ class RunConfig:
     @property
     def recorded_fields(self) -> tuple[str, ...]:
         return RECORD_FIELDS if self.record is None else self.record
+
+    @property
+    def runs_ahead(self) -> bool:
+        """Do the replicas run ahead of each other inside a kernel call (README, "Two
+        threads")?  Where each replica has a CPU thread of its own (2 <= replicas <=
+        threads), with the fast engine, without maps (their per-grain captures would have
+        to be held back too) and not for a movie."""
+        threads = self.threads or os.cpu_count() or 1
+        return (self.engine == "fast" and self.arch == "cpu" and not self.maps and not self.movie
+                and 2 <= self.replicas <= threads)
 
     @property
     def init_is_file(self) -> bool:

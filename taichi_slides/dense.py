@@ -25,8 +25,9 @@ N_SUMS = len(AVALANCHE_FIELDS)
 
 @ti.data_oriented
 class DenseWorkspace(Workspace):
-    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
-        super().__init__(replicas, L, W, batch, capture, check)
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
+                 ahead: bool = False):
+        super().__init__(replicas, L, W, batch, capture, check, ahead)
         n = self.N
         self.to_left = ti.field(ti.i32, shape=(replicas, n))   # grains each site sends left this step
         self.to_right = ti.field(ti.i32, shape=(replicas, n))  # ... and right

@@ -14,23 +14,30 @@ still a candidate and could topple}.
 
 One avalanche, in phases (each a `ti.func` below):
   drop_grain -> repeat { decide, apply_moves, mark_affected, carry_active } -> close_record
+
+Running ahead (`EngineBase.run_ahead`): a replica that has driven its share of a
+call while another still works goes on driving grains, so that no thread idles
+at the end of a call; its state at its share's end is kept (`save_snapshot`).
 """
 
+import numpy as np
 import taichi as ti
 
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
 from .rules import rule_i_mode
-from .workspace import Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
+from .workspace import (TOTALS_STRIDE, Avalanche, RecordBuffer32, RecordBuffer64, ReplicaCounts, Workspace,
+                        run_params_struct)
 
 
 @ti.data_oriented
 class FastWorkspace(Workspace):
     """Fields and kernels of the candidate-list engine (one compile per shape)."""
 
-    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
-        super().__init__(replicas, L, W, batch, capture, check)
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
+                 ahead: bool = False):
+        super().__init__(replicas, L, W, batch, capture, check, ahead)
         n = self.N
         # Lists get one slack slot: branch-free appends write one past the last entry.
         self.active = ti.field(ti.i32, shape=(replicas, 2, n + 1))   # active sites, two buffers (now, next)
@@ -41,6 +48,12 @@ class FastWorkspace(Workspace):
         self.delta = ti.field(ti.i32, shape=(replicas, n))  # net height change in this step (all 0 between steps)
         self.n_toppled = self.replica_scalar(ti.i32)  # distinct sites toppled in the last avalanche
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`
+        # Running ahead: replicas that finished their share (counted atomically), and each
+        # replica's state at its share's end (heights, totals, grains driven).
+        self.finished = ti.field(ti.i32, shape=())
+        self.snap_h = ti.field(ti.i32, shape=(replicas, n if ahead else 1))
+        self.snap_totals = ti.field(ti.i64, shape=(replicas, TOTALS_STRIDE if ahead else 1))
+        self.snap_grain = self.replica_scalar(ti.i64)
         self.place_replica_scalars()
 
     def reset(self) -> None:
@@ -200,16 +213,41 @@ class FastWorkspace(Workspace):
             av.duration += 1
         self.close_record(r, g, T0, av, out32, out64)
 
+    @ti.func
+    def save_snapshot(self, r):
+        """Keep replica r's state (what `EngineBase.state` returns) while it runs ahead."""
+        if ti.static(self.ahead):
+            for s in range(self.N):
+                self.snap_h[r, s] = self.h[r, s]
+            for col in ti.static(range(TOTALS_STRIDE)):
+                self.snap_totals[r, col] = self.totals[r, col]
+            self.snap_grain[r] = self.grain_index[r]
+
     @ti.kernel
-    def run_batch(self, n: ti.i32, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32,
-                  memory: ti.i64, column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
+    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, done: ReplicaCounts, snapshot: ti.i32,
+                  seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
+                  column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
-        """Drive and relax n grains per replica (the arguments after n: `RunParams`)."""
+        """Drive and relax need[r] grains of replica r, then more while another replica is
+        still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
+        says how many.  snapshot: save each state after its need[r] grains.  (The
+        arguments after snapshot: `RunParams`.)"""
+        self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
-                for g in range(n):
+                g, n_need, n_cap = 0, need[r], cap[r]
+                while g < n_need:
                     self.avalanche(r, g, p, disorder, rule_i, out32, out64)
+                    g += 1
+                if snapshot:
+                    self.save_snapshot(r)
+                ti.atomic_add(self.finished[None], 1)
+                # an atomic read: the other threads' count, not a value hoisted out of the loop
+                while g < n_cap and ti.atomic_add(self.finished[None], 0) < self.R:
+                    self.avalanche(r, g, p, disorder, rule_i, out32, out64)
+                    g += 1
+                done[r] = g
 
 
 class FastEngine(EngineBase):
@@ -221,12 +259,25 @@ class FastEngine(EngineBase):
 
     name = "fast"
     workspace_class = FastWorkspace
+    can_run_ahead = True
 
     def _compile(self) -> None:
-        self._ws.run_batch(0, *self._params(-1), *self._switches(), *self._out)  # zero grains: compiles only
+        self._call(0, 0, -1)  # zero grains: compiles only
 
     def _run_batch(self, n: int, column: int) -> None:
-        self._ws.run_batch(n, *self._params(column), *self._switches(), *self._out)
+        self._call(n, n, column)
+
+    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
+        return self._call(need, cap, -1, snapshot=True)
+
+    def _call(self, need, cap, column: int, snapshot: bool = False) -> np.ndarray:
+        """One kernel call (need and cap: per replica, or one count for all); returns done."""
+        R = self.replicas
+        need = np.broadcast_to(np.asarray(need, np.int32), (R,)).copy()
+        cap = np.broadcast_to(np.asarray(cap, np.int32), (R,)).copy()
+        done = np.zeros(R, np.int32)
+        self._ws.run_batch(need, cap, done, int(snapshot), *self._params(column), *self._switches(), *self._out)
+        return done
 
     def _switches(self) -> tuple[str, str]:
         """The compile-time switches: the disorder kind and rule (i)'s mode (`rules.rule_i_mode`)."""

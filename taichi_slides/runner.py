@@ -146,7 +146,7 @@ def transient_settled(mean_height: list[float], mean_outflow: list[float]) -> bo
 def _engine_for(plan: Plan):
     cls = FastEngine if plan.run.engine == "fast" else DenseEngine
     return cls(plan.model, replicas=plan.run.replicas, seed=plan.run.seed,
-               batch=memory.engine_batch(plan.run), capture_largest=plan.run.maps)
+               batch=memory.engine_batch(plan.run), capture_largest=plan.run.maps, ahead=plan.run.runs_ahead)
 
 
 def _bar(plan: Plan, total, desc: str, initial: int = 0):
@@ -314,7 +314,10 @@ class _Run:
         and `--batch 1` does not write the file per grain.
         """
         p, plan, eng = self.progress, self.plan, self.eng
-        chunk = min(self.batch, 1024)
+        # Running ahead (RunConfig.runs_ahead), a call asks for at most half the batch:
+        # the other half is room for the replicas that finish their share first.
+        most = max(1, self.batch // 2) if eng.ahead else self.batch
+        chunk = min(most, 1024)
         pending: list[dict[str, np.ndarray]] = []
         pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded
         step = record_chunk(eng.replicas)  # appends end on a chunk boundary: compressed once
@@ -333,11 +336,15 @@ class _Run:
             while p.recorded < p.target and not self.stop():
                 n = int(min(chunk, p.target - p.recorded))
                 t0 = time.perf_counter()
-                recs = eng.run(n)
+                if eng.ahead:  # n grains or more (what a replica led by); none past the target
+                    recs = eng.run_ahead(n, int(min(most, p.target - p.recorded - max(n, eng.leads().max()))))
+                    n = recs["size"].shape[1]
+                else:
+                    recs = eng.run(n)
                 # batches of about TARGET_CALL_SECONDS keep Ctrl-C responsive; records do not
                 # depend on the batch size
                 chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
-                                    64, self.batch))
+                                    64, most))
                 pending.append(recs)
                 pending_bytes += sum(v.nbytes for v in recs.values())
                 p.recorded += n  # saved by the next checkpoint, with these records

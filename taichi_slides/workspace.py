@@ -33,6 +33,7 @@ TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (len(TOTAL_FIELDS)
 assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
 
 # The host buffers the kernels write records into (schema.record_buffers).
+ReplicaCounts = ti.types.ndarray(dtype=ti.i32, ndim=1)  # one grain count per replica
 RecordBuffer32 = ti.types.ndarray(dtype=ti.i32, ndim=3)
 RecordBuffer64 = ti.types.ndarray(dtype=ti.i64, ndim=3)
 RECORD_IS_INT32 = {name: RECORD_DTYPES[name] is np.int32 for name in RECORD_FIELDS}
@@ -73,10 +74,11 @@ def run_params_struct(seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: 
 class Workspace:
     """Fields both engines own, with the same names and meanings."""
 
-    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool):
+    def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
+                 ahead: bool = False):
         n = L * W
         self.R, self.L, self.W, self.N, self.G = replicas, L, W, n, batch
-        self.capture, self.check = capture, check
+        self.capture, self.check, self.ahead = capture, check, ahead
         self.pad = 1 if runtime.is_gpu() else CPU_REPLICA_PAD
         self.down_left = ti.field(ti.i32, shape=n)    # site index, or a sink code (< 0)
         self.down_right = ti.field(ti.i32, shape=n)

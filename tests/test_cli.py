@@ -266,14 +266,17 @@ def test_force_overwrites_but_a_failing_run_keeps_the_old_file(tmp_path, monkeyp
     assert run_cli(*SMALL, "--grains", 300, "--out", out) == 0
     before = digest(out)
     from taichi_slides import engine
-    real_run, calls = engine.FastEngine.run, []
+    calls = []
 
-    def failing_run(self, *a, **k):  # fails in the middle of recording
-        calls.append(1)
-        if len(calls) > 3:
-            raise RuntimeError("simulated failure")
-        return real_run(self, *a, **k)
-    monkeypatch.setattr(engine.FastEngine, "run", failing_run)
+    def failing(real):  # fails in the middle of recording (2 replicas on 2 threads run ahead)
+        def run(self, *a, **k):
+            calls.append(1)
+            if len(calls) > 3:
+                raise RuntimeError("simulated failure")
+            return real(self, *a, **k)
+        return run
+    for name in ("run", "run_ahead"):
+        monkeypatch.setattr(engine.FastEngine, name, failing(getattr(engine.FastEngine, name)))
     with pytest.raises(RuntimeError):
         run_cli(*SMALL, "--grains", 300, "--out", out, "--force")
     assert digest(out) == before
