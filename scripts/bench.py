@@ -107,7 +107,7 @@ class _Timers:
 
         def timed(*args, **kwargs):
             # the old engine compiled with a kernel call of 0 grains
-            key = "compile" if part == "kernel" and args[1] == 0 else part
+            key = "compile" if part == "kernel" and isinstance(args[1], int) and args[1] == 0 else part
             if key in timers.active or "compile" in timers.active:
                 return inner(*args, **kwargs)
             timers.active.add(key)
@@ -131,6 +131,9 @@ def child(profile_path: str, argv: list[str]) -> int:
         timers.wrap(cls, "compile", "compile")
     timers.wrap(cls, "_run_batch" if hasattr(cls, "_run_batch") else "_run_chunk", "kernel")
     timers.wrap(cls, "run", "engine_run")      # kernel + record handling
+    if hasattr(cls, "run_ahead"):              # replicas that run ahead (2 x 2)
+        timers.wrap(cls, "_run_ahead_batch", "kernel")
+        timers.wrap(cls, "run_ahead", "engine_run")
     from taichi_slides import runner
     timers.wrap(runner._Run, "record", "recording")  # the recording phase, whole
     writers = [recorder.RunWriter]
@@ -157,14 +160,24 @@ def engine_child(spec: str) -> int:
     """Print the wall seconds per replica-grain of the fast engine alone (no file), with
     THREADS threads and as many replicas, after a transient; spec = JSON of
     {"threads", "model", "grains"}.  A process of its own: the thread count is fixed
-    when Taichi starts."""
+    when Taichi starts.  Calls as the recording phase makes them: the run's batch, and
+    with more than one replica, replicas that run ahead (calls of half the batch)."""
     from taichi_slides import ModelConfig, runtime
+    from taichi_slides.config import DEFAULT_RUN_BATCH
     a = json.loads(spec)
     runtime.init("cpu", threads=a["threads"])
+    ahead = a["threads"] > 1
     eng = floor_engine(ModelConfig(hc=2, sigma_c=8, **a["model"]), a["grains"], null=False,
-                       replicas=a["threads"])
+                       replicas=a["threads"], batch=DEFAULT_RUN_BATCH, ahead=ahead)
     t0 = time.perf_counter()
-    eng.run(a["grains"])
+    if ahead:
+        done, most = 0, DEFAULT_RUN_BATCH // 2
+        while done < a["grains"]:
+            n = min(most, a["grains"] - done)
+            done += eng.run_ahead(n, min(most, a["grains"] - done - max(n, int(eng.leads().max()))))[
+                "size"].shape[1]
+    else:
+        eng.run(a["grains"])
     print(json.dumps({"wall": (time.perf_counter() - t0) / (a["grains"] * a["threads"])}))
     eng.close()
     return 0
@@ -335,11 +348,11 @@ def null_model(model: dict) -> dict:
     return {**model, "hc": 10**6, "sigma_c": 10**6 // (L + 3)}
 
 
-def floor_engine(cfg, grains: int, null: bool, replicas: int = 1):
+def floor_engine(cfg, grains: int, null: bool, replicas: int = 1, batch: int = 16384, ahead: bool = False):
     """The fast engine alone (no file, one call per batch) after a transient of grains / 2:
     the kernel of the floor table (one replica) and of the engine-alone speed-up."""
     from taichi_slides.engine import FastEngine
-    eng = FastEngine(cfg, replicas=replicas, seed=SEED, batch=16384)
+    eng = FastEngine(cfg, replicas=replicas, seed=SEED, batch=batch, ahead=ahead)
     eng.initialize("empty" if null else "random")
     eng.run(grains // 2)
     return eng
