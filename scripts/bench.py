@@ -161,7 +161,7 @@ def engine_child(spec: str) -> int:
     THREADS threads and as many replicas, after a transient; spec = JSON of
     {"threads", "model", "grains"}.  A process of its own: the thread count is fixed
     when Taichi starts.  Calls as the recording phase makes them: the run's batch, and
-    with more than one replica, replicas that run ahead (calls of half the batch)."""
+    with more than one replica, replicas that run ahead (by up to a batch)."""
     from taichi_slides import ModelConfig, runtime
     from taichi_slides.config import DEFAULT_RUN_BATCH
     a = json.loads(spec)
@@ -171,7 +171,7 @@ def engine_child(spec: str) -> int:
                        replicas=a["threads"], batch=DEFAULT_RUN_BATCH, ahead=ahead)
     t0 = time.perf_counter()
     if ahead:
-        done, most = 0, DEFAULT_RUN_BATCH // 2
+        done, most = 0, DEFAULT_RUN_BATCH
         while done < a["grains"]:
             n = min(most, a["grains"] - done)
             done += eng.run_ahead(n, min(most, a["grains"] - done - max(n, int(eng.leads().max()))))[

@@ -23,6 +23,11 @@ from .state import check_grains, check_heights, random_heights
 from .workspace import POOL, TOTALS_STRIDE, run_params
 
 
+# Running ahead, a replica may drive up to this many batches in one kernel call (its
+# share and its lead): the record buffers hold that much.
+AHEAD_BATCHES = 2
+
+
 class EngineBase:
     """Drive and relax grains on `replicas` independent lattices of one ModelConfig."""
 
@@ -56,11 +61,14 @@ class EngineBase:
         self._ws.load_neighbours(config)
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
-        self._out = record_buffers(replicas, batch)  # the kernels write each batch's records here
+        # the kernels write each batch's records here; running ahead, a replica may drive up
+        # to AHEAD_BATCHES batches in one call
+        self._capacity = batch * (AHEAD_BATCHES if self.ahead else 1)
+        self._out = record_buffers(replicas, self._capacity)
         # Running ahead: grains each replica has driven beyond the records returned, and
         # their records, held for the next call (record_buffers' layout).
         self._lead = np.zeros(replicas, np.int64)
-        self._held = record_buffers(replicas, batch) if self.ahead else None
+        self._held = record_buffers(replicas, self._capacity) if self.ahead else None
         self.compile_seconds = self.compile()
 
     def compile(self) -> float:
@@ -207,7 +215,8 @@ class EngineBase:
         kernel call (grains <= batch), for engines built with ahead=True.
 
         A replica that has driven its share while another is still short of its own
-        goes on, up to `lead` grains past the records returned (and within the batch),
+        goes on, up to `lead` grains past the records returned (and within AHEAD_BATCHES
+        batches in all),
         so that no thread waits at the end of the call; it keeps those records for the
         next call.  Records never depend on how grains fall into calls.  `state()` is
         the state at the records returned (saved by the kernel); `run` refuses while
@@ -222,7 +231,7 @@ class EngineBase:
         had = self._lead
         m = int(max(grains, had.max()))
         need = m - had  # <= batch: m <= batch
-        done = self._run_ahead_batch(need, np.minimum(self.batch, need + lead)).astype(np.int64)
+        done = self._run_ahead_batch(need, np.minimum(self._capacity, need + lead)).astype(np.int64)
         parts = []
         for held, out in zip(self._held, self._out):  # the int32 and the int64 rows
             rows = np.empty(held.shape[:2] + (m,), held.dtype)

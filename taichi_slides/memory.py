@@ -55,7 +55,8 @@ def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Peak memory of the whole run, about (an upper estimate)."""
     R, n, batch = run.replicas, model.sites, engine_batch(run)
     host_site = HOST_SITE_BYTES + (MAPS_SITE_BYTES if run.maps else 0)
-    held = RAW_RECORD_BYTES if run.runs_ahead else 0  # records held while a replica leads
+    # running ahead: the kernels' buffers hold two batches, and the records held back as many
+    held = 3 * RAW_RECORD_BYTES if run.runs_ahead else 0
     return (BASE_BYTES + engine_bytes(model, run) + n * LATTICE_SITE_BYTES + R * n * host_site
             + R * batch * (HOST_RECORD_BYTES + held))
 

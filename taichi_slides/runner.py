@@ -314,9 +314,9 @@ class _Run:
         and `--batch 1` does not write the file per grain.
         """
         p, plan, eng = self.progress, self.plan, self.eng
-        # Running ahead (RunConfig.runs_ahead), a call asks for at most half the batch:
-        # the other half is room for the replicas that finish their share first.
-        most = max(1, self.batch // 2) if eng.ahead else self.batch
+        # Running ahead (RunConfig.runs_ahead), the replicas that finish their share of a
+        # call first may lead by up to a batch (the engine's buffers hold two).
+        most = self.batch
         chunk = min(most, 1024)
         pending: list[dict[str, np.ndarray]] = []
         pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded

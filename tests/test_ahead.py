@@ -73,8 +73,8 @@ def plain():
 
 
 @pytest.mark.parametrize("threads", [1, THREADS])
-# (grains, lead) per call; the last: leads capped by the batch (50)
-@pytest.mark.parametrize("calls", [[(20, 25)], [(13, 7), (0, 40), (30, 0), (5, 50)], [(25, 50)]])
+# (grains, lead) per call; the last: leads capped by the buffers (two batches of 50)
+@pytest.mark.parametrize("calls", [[(20, 25)], [(13, 7), (0, 40), (30, 0), (5, 50)], [(50, 80)]])
 def test_running_ahead_gives_the_records_and_states_of_a_plain_run(plain, threads, calls):
     ref, ref_states = plain
     try:
@@ -112,6 +112,21 @@ def test_a_call_returns_what_the_leading_replicas_hold_and_levels_with_no_lead()
         runtime.init("cpu", threads=THREADS)
     for k in RECORD_FIELDS:
         np.testing.assert_array_equal(np.concatenate([first[k], level[k], after[k]], axis=1), ref[k])
+
+
+def test_a_lead_is_held_within_two_batches():
+    try:
+        runtime.init("cpu", threads=1)
+        with FastEngine(CFG, replicas=2, seed=9, batch=64, ahead=True) as eng:
+            eng.initialize("random")
+            assert eng.run_ahead(60, 1000)["size"].shape == (2, 60)
+            assert eng.leads().tolist() == [2 * 64 - 60, 0]
+            assert eng.run_ahead(0, 1000)["size"].shape == (2, 68)
+            assert eng.leads().tolist() == [128, 0]  # its share was 0: it drove two batches
+            assert eng.run_ahead(0, 0)["size"].shape == (2, 128)  # more than a batch: all it held
+            assert eng.leads().tolist() == [0, 0]
+    finally:
+        runtime.init("cpu", threads=THREADS)
 
 
 def test_a_leading_engine_refuses_what_would_mix_states():
