@@ -69,6 +69,10 @@ class EngineBase:
         # their records, held for the next call (record_buffers' layout).
         self._lead = np.zeros(replicas, np.int64)
         self._held = record_buffers(replicas, self._capacity) if self.ahead else None
+        # ... and the state at the records returned, saved there by the kernel (a stub of
+        # one column without running ahead)
+        self._saved = (np.zeros((replicas, config.sites if self.ahead else 1), np.int32),
+                       np.zeros((replicas, TOTALS_STRIDE + 1), np.int64))
         self.compile_seconds = self.compile()
 
     def compile(self) -> float:
@@ -132,21 +136,15 @@ class EngineBase:
             raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)}, got {kind!r}")
         self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 
-    def _state_field(self, name: str):
-        """The field holding state `name` at the last records returned: the live one, or
-        while replicas lead, the state `run_ahead` saved there."""
-        if self._lead.any():
-            return getattr(self._ws, {"h": "snap_h", "grain_index": "snap_grain", "totals": "snap_totals"}[name])
-        return getattr(self._ws, name)
-
     def heights(self) -> np.ndarray:
-        return self._state_field("h").to_numpy().reshape(self.replicas, self.config.L, self.config.W)
+        h = self._saved[0] if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead
+        return h.reshape(self.replicas, self.config.L, self.config.W).copy()
 
     def grains(self) -> np.ndarray:
-        return self._state_field("grain_index").to_numpy()
+        return self._saved[1][:, TOTALS_STRIDE].copy() if self._lead.any() else self._ws.grain_index.to_numpy()
 
     def totals(self) -> dict[str, np.ndarray]:
-        return totals_from_rows(self._state_field("totals").to_numpy())
+        return totals_from_rows(self._saved[1][:, :TOTALS_STRIDE] if self._lead.any() else self._ws.totals.to_numpy())
 
     def leads(self) -> np.ndarray:
         """Grains each replica has driven beyond the records returned (see `run_ahead`)."""

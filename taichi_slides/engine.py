@@ -17,7 +17,7 @@ One avalanche, in phases (each a `ti.func` below):
 
 Running ahead (`EngineBase.run_ahead`): a replica that has driven its share of a
 call while another still works goes on driving grains, so that no thread idles
-at the end of a call; its state at its share's end is kept (`save_snapshot`).
+at the end of a call; its state at its share's end is kept (`save_state`).
 """
 
 import numpy as np
@@ -27,8 +27,8 @@ from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
 from .rules import rule_i_mode
-from .workspace import (TOTALS_STRIDE, Avalanche, RecordBuffer32, RecordBuffer64, ReplicaCounts, Workspace,
-                        run_params_struct)
+from .workspace import (TOTALS_STRIDE, Avalanche, RecordBuffer32, RecordBuffer64, ReplicaCounts, SavedHeights,
+                        SavedRows, Workspace, run_params_struct)
 
 
 @ti.data_oriented
@@ -48,12 +48,8 @@ class FastWorkspace(Workspace):
         self.delta = ti.field(ti.i32, shape=(replicas, n))  # net height change in this step (all 0 between steps)
         self.n_toppled = self.replica_scalar(ti.i32)  # distinct sites toppled in the last avalanche
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # scratch for `width`
-        # Running ahead: replicas that finished their share (counted atomically), and each
-        # replica's state at its share's end (heights, totals, grains driven).
+        # Running ahead: replicas that have driven their share, counted atomically.
         self.finished = ti.field(ti.i32, shape=())
-        self.snap_h = ti.field(ti.i32, shape=(replicas, n if ahead else 1))
-        self.snap_totals = ti.field(ti.i64, shape=(replicas, TOTALS_STRIDE if ahead else 1))
-        self.snap_grain = self.replica_scalar(ti.i64)
         self.place_replica_scalars()
 
     def reset(self) -> None:
@@ -214,37 +210,43 @@ class FastWorkspace(Workspace):
         self.close_record(r, g, T0, av, out32, out64)
 
     @ti.func
-    def save_snapshot(self, r):
-        """Keep replica r's state (what `EngineBase.state` returns) while it runs ahead."""
+    def save_state(self, r, saved_h: ti.template(), saved_rows: ti.template()):
+        """Copy replica r's state (what `EngineBase.state` returns) to the host arrays
+        `saved_h` (heights) and `saved_rows` (totals, then the grains driven): it leads."""
         if ti.static(self.ahead):
             for s in range(self.N):
-                self.snap_h[r, s] = self.h[r, s]
+                saved_h[r, s] = self.h[r, s]
             for col in ti.static(range(TOTALS_STRIDE)):
-                self.snap_totals[r, col] = self.totals[r, col]
-            self.snap_grain[r] = self.grain_index[r]
+                saved_rows[r, col] = self.totals[r, col]
+            saved_rows[r, TOTALS_STRIDE] = self.grain_index[r]
 
     @ti.kernel
     def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, done: ReplicaCounts, snapshot: ti.i32,
+                  saved_h: SavedHeights, saved_rows: SavedRows,
                   seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
                   column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
-        says how many.  snapshot: save each state after its need[r] grains.  (The
-        arguments after snapshot: `RunParams`.)"""
+        says how many.  snapshot: save each state after its need[r] grains (`save_state`).
+        (The arguments from seed to column: `RunParams`.)"""
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
                 g, n_need, n_cap = 0, need[r], cap[r]
-                while g < n_need:
-                    self.avalanche(r, g, p, disorder, rule_i, out32, out64)
-                    g += 1
-                if snapshot:
-                    self.save_snapshot(r)
-                ti.atomic_add(self.finished[None], 1)
-                # an atomic read: the other threads' count, not a value hoisted out of the loop
-                while g < n_cap and ti.atomic_add(self.finished[None], 0) < self.R:
+                # one loop, one inlined avalanche: a second call site doubles the compile time
+                while True:
+                    if g == n_need:  # the share is driven
+                        if snapshot:
+                            self.save_state(r, saved_h, saved_rows)
+                        ti.atomic_add(self.finished[None], 1)
+                    if g >= n_cap:
+                        break
+                    # past its share: go on while another replica is short of its own (an
+                    # atomic read: the other threads' count, not a value hoisted out of the loop)
+                    if g >= n_need and ti.atomic_add(self.finished[None], 0) >= self.R:
+                        break
                     self.avalanche(r, g, p, disorder, rule_i, out32, out64)
                     g += 1
                 done[r] = g
@@ -276,7 +278,8 @@ class FastEngine(EngineBase):
         need = np.broadcast_to(np.asarray(need, np.int32), (R,)).copy()
         cap = np.broadcast_to(np.asarray(cap, np.int32), (R,)).copy()
         done = np.zeros(R, np.int32)
-        self._ws.run_batch(need, cap, done, int(snapshot), *self._params(column), *self._switches(), *self._out)
+        self._ws.run_batch(need, cap, done, int(snapshot), *self._saved, *self._params(column), *self._switches(),
+                           *self._out)
         return done
 
     def _switches(self) -> tuple[str, str]:

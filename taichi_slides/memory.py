@@ -19,12 +19,12 @@ BASE_BYTES = 300 * MiB       # Python, NumPy, h5py, Taichi and LLVM with compile
 LATTICE_SITE_BYTES = 160     # per site: neighbour tables (built with int64 temporaries) and their fields
 HOST_SITE_BYTES = 40         # per site and replica: the start state (hash draws, slope check in int64)
 MAPS_SITE_BYTES = 12         # ... and with --maps, the map read back each batch
+AHEAD_SITE_BYTES = 4         # ... and running ahead, the heights at the records returned
 # Taichi fields per site and replica: heights, counts, stamps (all engines);
 # active lists, topplers and net changes (fast) or moves and changes (dense);
 # the largest-avalanche map when maps are kept.
 ENGINE_SITE_BYTES = {"fast": 44, "dense": 28}
 CAPTURE_SITE_BYTES = 4
-AHEAD_SITE_BYTES = 4         # running ahead: the heights at the records returned
 RAW_RECORD_BYTES = 48        # one record in the host buffers the kernels write: 4 int32 + 4 int64
 HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # ... plus the named arrays and the runner's join
 # The record buffer holds `batch` grains of every replica.  With many replicas
@@ -43,8 +43,7 @@ def engine_batch(run: RunConfig) -> int:
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Bytes of the engine's Taichi fields (an upper bound; the tests check it).  The
     record buffers are host arrays (schema.record_buffers), counted in `estimate_bytes`."""
-    per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0) \
-        + (AHEAD_SITE_BYTES if run.runs_ahead else 0)
+    per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0)
     # + per replica: padded scalars and totals (256 bytes), list slack, per-row and
     # per-avalanche scratch
     return (run.replicas * model.sites * per_site + model.sites * 20
@@ -54,7 +53,8 @@ def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
 def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Peak memory of the whole run, about (an upper estimate)."""
     R, n, batch = run.replicas, model.sites, engine_batch(run)
-    host_site = HOST_SITE_BYTES + (MAPS_SITE_BYTES if run.maps else 0)
+    host_site = HOST_SITE_BYTES + (MAPS_SITE_BYTES if run.maps else 0) \
+        + (AHEAD_SITE_BYTES if run.runs_ahead else 0)
     # running ahead: the kernels' buffers hold two batches, and the records held back as many
     held = 3 * RAW_RECORD_BYTES if run.runs_ahead else 0
     return (BASE_BYTES + engine_bytes(model, run) + n * LATTICE_SITE_BYTES + R * n * host_site

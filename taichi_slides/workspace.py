@@ -34,6 +34,10 @@ assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
 
 # The host buffers the kernels write records into (schema.record_buffers).
 ReplicaCounts = ti.types.ndarray(dtype=ti.i32, ndim=1)  # one grain count per replica
+# The state kept while replicas run ahead (host arrays, `EngineBase._saved`): heights
+# (R, N), and per replica the totals' row then the grains driven (R, TOTALS_STRIDE + 1).
+SavedHeights = ti.types.ndarray(dtype=ti.i32, ndim=2)
+SavedRows = ti.types.ndarray(dtype=ti.i64, ndim=2)
 RecordBuffer32 = ti.types.ndarray(dtype=ti.i32, ndim=3)
 RecordBuffer64 = ti.types.ndarray(dtype=ti.i64, ndim=3)
 RECORD_IS_INT32 = {name: RECORD_DTYPES[name] is np.int32 for name in RECORD_FIELDS}
