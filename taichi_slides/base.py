@@ -141,10 +141,13 @@ class EngineBase:
         return h.reshape(self.replicas, self.config.L, self.config.W).copy()
 
     def grains(self) -> np.ndarray:
-        return self._saved[1][:, TOTALS_STRIDE].copy() if self._lead.any() else self._ws.grain_index.to_numpy()
+        if self._lead.any():
+            return self._saved[1][:, TOTALS_STRIDE].copy()
+        return self._ws.grain_index.to_numpy()
 
     def totals(self) -> dict[str, np.ndarray]:
-        return totals_from_rows(self._saved[1][:, :TOTALS_STRIDE] if self._lead.any() else self._ws.totals.to_numpy())
+        rows = self._saved[1][:, :TOTALS_STRIDE] if self._lead.any() else self._ws.totals.to_numpy()
+        return totals_from_rows(rows)
 
     def leads(self) -> np.ndarray:
         """Grains each replica has driven beyond the records returned (see `run_ahead`)."""
@@ -213,12 +216,12 @@ class EngineBase:
         kernel call (grains <= batch), for engines built with ahead=True.
 
         A replica that has driven its share while another is still short of its own
-        goes on, up to `lead` grains past the records returned (and within AHEAD_BATCHES
-        batches in all),
-        so that no thread waits at the end of the call; it keeps those records for the
-        next call.  Records never depend on how grains fall into calls.  `state()` is
-        the state at the records returned (saved by the kernel); `run` refuses while
-        a replica leads.  `run_ahead(0, 0)` brings every replica level.
+        goes on, up to `lead` grains past the records returned (and AHEAD_BATCHES
+        batches in the call at most), so that no thread waits at the end of the call;
+        it keeps those records for the next call.  Records never depend on how grains
+        fall into calls.  `state()` is the state at the records returned (saved by the
+        kernel); `run` refuses while a replica leads.  `run_ahead(0, 0)` brings every
+        replica level.
         """
         if not self.ahead:
             raise RuntimeError("run_ahead: create the engine with ahead=True")
@@ -228,7 +231,7 @@ class EngineBase:
             raise ConfigError(f"lead must be an integer >= 0, got {lead!r}")
         had = self._lead
         m = int(max(grains, had.max()))
-        need = m - had  # <= batch: m <= batch
+        need = m - had  # <= capacity, as every lead is
         done = self._run_ahead_batch(need, np.minimum(self._capacity, need + lead)).astype(np.int64)
         parts = []
         for held, out in zip(self._held, self._out):  # the int32 and the int64 rows

@@ -314,10 +314,7 @@ class _Run:
         and `--batch 1` does not write the file per grain.
         """
         p, plan, eng = self.progress, self.plan, self.eng
-        # Running ahead (RunConfig.runs_ahead), the replicas that finish their share of a
-        # call first may lead by up to a batch (the engine's buffers hold two).
-        most = self.batch
-        chunk = min(most, 1024)
+        chunk = min(self.batch, 1024)
         pending: list[dict[str, np.ndarray]] = []
         pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded
         step = record_chunk(eng.replicas)  # appends end on a chunk boundary: compressed once
@@ -336,15 +333,17 @@ class _Run:
             while p.recorded < p.target and not self.stop():
                 n = int(min(chunk, p.target - p.recorded))
                 t0 = time.perf_counter()
-                if eng.ahead:  # n grains or more (what a replica led by); none past the target
-                    recs = eng.run_ahead(n, int(min(most, p.target - p.recorded - max(n, eng.leads().max()))))
+                if eng.ahead:  # RunConfig.runs_ahead: n grains or more (what a replica led by);
+                    # the replicas that finish first may lead by a batch, never past the target
+                    lead = min(self.batch, p.target - p.recorded - max(n, int(eng.leads().max())))
+                    recs = eng.run_ahead(n, int(lead))
                     n = recs["size"].shape[1]
                 else:
                     recs = eng.run(n)
                 # batches of about TARGET_CALL_SECONDS keep Ctrl-C responsive; records do not
                 # depend on the batch size
                 chunk = int(np.clip(n / max(time.perf_counter() - t0, 1e-6) * TARGET_CALL_SECONDS,
-                                    64, most))
+                                    64, self.batch))
                 pending.append(recs)
                 pending_bytes += sum(v.nbytes for v in recs.values())
                 p.recorded += n  # saved by the next checkpoint, with these records
