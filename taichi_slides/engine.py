@@ -244,9 +244,11 @@ class FastWorkspace(Workspace):
                     if g >= n_cap:
                         break
                     # past its share: go on while another replica is short of its own (an
-                    # atomic read: the other threads' count, not a value hoisted out of the loop)
-                    if g >= n_need and ti.atomic_add(self.finished[None], 0) >= self.R:
-                        break
+                    # atomic read: the other threads' count, not a value hoisted out of the
+                    # loop; nested, because Taichi's `and` evaluates both sides)
+                    if g >= n_need:
+                        if ti.atomic_add(self.finished[None], 0) >= self.R:
+                            break
                     self.avalanche(r, g, p, disorder, rule_i, out32, out64)
                     g += 1
                 done[r] = g
