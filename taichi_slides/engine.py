@@ -211,8 +211,9 @@ class FastWorkspace(Workspace):
 
     @ti.func
     def save_state(self, r, saved_h: ti.template(), saved_rows: ti.template()):
-        """Copy replica r's state (what `EngineBase.state` returns) to the host arrays
-        `saved_h` (heights) and `saved_rows` (totals, then the grains driven): it leads."""
+        """Copy replica r's state (what `EngineBase.state` returns while it leads) to the
+        host arrays `saved_h` (heights) and `saved_rows` (totals, then the grains driven).
+        Only an engine built to run ahead copies (at every share's end, plain calls too)."""
         if ti.static(self.ahead):
             for s in range(self.N):
                 saved_h[r, s] = self.h[r, s]
@@ -221,15 +222,15 @@ class FastWorkspace(Workspace):
             saved_rows[r, TOTALS_STRIDE] = self.grain_index[r]
 
     @ti.kernel
-    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, done: ReplicaCounts, snapshot: ti.i32,
+    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, done: ReplicaCounts,
                   saved_h: SavedHeights, saved_rows: SavedRows,
                   seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
                   column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
-        says how many.  snapshot: save each state after its need[r] grains (`save_state`).
-        (The arguments from seed to column: `RunParams`.)"""
+        says how many.  Running ahead, each state after its need[r] grains is saved
+        (`save_state`).  (The arguments from seed to column: `RunParams`.)"""
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
@@ -238,8 +239,7 @@ class FastWorkspace(Workspace):
                 # one loop, one inlined avalanche: a second call site doubles the compile time
                 while True:
                     if g == n_need:  # the share is driven
-                        if snapshot:
-                            self.save_state(r, saved_h, saved_rows)
+                        self.save_state(r, saved_h, saved_rows)
                         ti.atomic_add(self.finished[None], 1)
                     if g >= n_cap:
                         break
@@ -272,16 +272,15 @@ class FastEngine(EngineBase):
         self._call(n, n, column)
 
     def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
-        return self._call(need, cap, -1, snapshot=True)
+        return self._call(need, cap, -1)
 
-    def _call(self, need, cap, column: int, snapshot: bool = False) -> np.ndarray:
+    def _call(self, need, cap, column: int) -> np.ndarray:
         """One kernel call (need and cap: per replica, or one count for all); returns done."""
         R = self.replicas
         need = np.broadcast_to(np.asarray(need, np.int32), (R,)).copy()
         cap = np.broadcast_to(np.asarray(cap, np.int32), (R,)).copy()
         done = np.zeros(R, np.int32)
-        self._ws.run_batch(need, cap, done, int(snapshot), *self._saved, *self._params(column), *self._switches(),
-                           *self._out)
+        self._ws.run_batch(need, cap, done, *self._saved, *self._params(column), *self._switches(), *self._out)
         return done
 
     def _switches(self) -> tuple[str, str]:
