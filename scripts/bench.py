@@ -174,8 +174,7 @@ def engine_child(spec: str) -> int:
         done, most = 0, DEFAULT_RUN_BATCH
         while done < a["grains"]:
             n = min(most, a["grains"] - done)
-            done += eng.run_ahead(n, min(most, a["grains"] - done - max(n, int(eng.leads().max()))))[
-                "size"].shape[1]
+            done += eng.run_ahead(n, most, until=a["grains"] - done)["size"].shape[1]
     else:
         eng.run(a["grains"])
     print(json.dumps({"wall": (time.perf_counter() - t0) / (a["grains"] * a["threads"])}))

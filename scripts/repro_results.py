@@ -226,7 +226,7 @@ def fig8_rows(data):
         o = from_fit(late.mean)
         ref = paper.FIG8_MEANS.get(m)
         if ref is not None:
-            rows.append(row(f"fig8:mean:{m}", f"late-time mean of J(t), t > 40 000 grains", f"mu0 = {m}, "
+            rows.append(row(f"fig8:mean:{m}", "late-time mean of J(t), t > 40 000 grains", f"mu0 = {m}, "
                             f"L = {st['L']}, periodic", ref, o, st, verdict(o, ref), "fig8",
                             checked="" if verdict(o, ref) == "agrees" else
                             f"the steady state forces <J> = 1 exactly; ours is 1 within "
@@ -550,7 +550,7 @@ def _fmt_ours(o):
 
 
 def markdown(result) -> str:
-    lines = [f"# Does taichi_slides reproduce Tadić's paper?", "",
+    lines = ["# Does taichi_slides reproduce Tadić's paper?", "",
              f"Mode `{result['mode']}`, made {result['made']} on {result['machine']}: {result['wall_seconds']:.0f} s "
              f"wall (this call), load average {result['load']} on this shared host. Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
              "states an error only for tau_l, D_par, zeta (±0.03).", "",

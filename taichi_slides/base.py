@@ -211,15 +211,17 @@ class EngineBase:
                 progress(n)
         return {k: v[:, :done] for k, v in records.items()} if done < grains else records
 
-    def run_ahead(self, grains: int, lead: int) -> dict[str, np.ndarray]:
+    def run_ahead(self, grains: int, lead: int, until: int | None = None) -> dict[str, np.ndarray]:
         """Records of the next max(grains, leads().max()) grains of every replica, in one
         kernel call (grains <= batch), for engines built with ahead=True.
 
         A replica that has driven its share while another is still short of its own
         goes on, up to `lead` grains past the records returned (and AHEAD_BATCHES
         batches in the call at most), so that no thread waits at the end of the call;
-        it keeps those records for the next call.  Records never depend on how grains
-        fall into calls.  `state()` is the state at the records returned (saved by the
+        it keeps those records for the next call.  until: the grains still wanted from
+        here (a run's target less its records): no replica drives past them, so a run
+        that ends there holds nothing back.  Records never depend on how grains fall
+        into calls.  `state()` is the state at the records returned (saved by the
         kernel); `run` refuses while a replica leads.  `run_ahead(0, 0)` brings every
         replica level.
         """
@@ -231,6 +233,11 @@ class EngineBase:
             raise ConfigError(f"lead must be an integer >= 0, got {lead!r}")
         had = self._lead
         m = int(max(grains, had.max()))
+        if until is not None:
+            if not (isinstance(until, (int, np.integer)) and until >= m):
+                raise ConfigError(f"until must be an integer >= {m} (the grains of this call), "
+                                  f"got {until!r}")
+            lead = min(lead, int(until) - m)
         need = m - had  # <= capacity, as every lead is
         done = self._run_ahead_batch(need, np.minimum(self._capacity, need + lead)).astype(np.int64)
         parts = []

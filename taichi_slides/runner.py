@@ -335,8 +335,7 @@ class _Run:
                 t0 = time.perf_counter()
                 if eng.ahead:  # RunConfig.runs_ahead: n grains or more (what a replica led by);
                     # the replicas that finish first may lead by a batch, never past the target
-                    lead = min(self.batch, p.target - p.recorded - max(n, int(eng.leads().max())))
-                    recs = eng.run_ahead(n, int(lead))
+                    recs = eng.run_ahead(n, self.batch, until=p.target - p.recorded)
                     n = recs["size"].shape[1]
                 else:
                     recs = eng.run(n)

@@ -51,7 +51,7 @@ def ahead_run(calls):
             n, lead = calls[i % len(calls)]
             i += 1
             n = min(n, GRAINS - got)
-            recs = eng.run_ahead(n, min(lead, GRAINS - got - max(n, int(eng.leads().max()))))
+            recs = eng.run_ahead(n, lead, until=GRAINS - got)
             got += recs["size"].shape[1]
             parts.append({k: v.copy() for k, v in recs.items()})
             states.append((got, eng.state()))
@@ -129,6 +129,24 @@ def test_a_lead_is_held_within_two_batches():
         runtime.init("cpu", threads=THREADS)
 
 
+def test_no_replica_drives_past_until():
+    """`until` bounds every lead: a run that stops there holds no grain back."""
+    try:
+        runtime.init("cpu", threads=1)  # every replica but the last leads on every call
+        with FastEngine(CFG, replicas=3, seed=5, batch=64, ahead=True) as eng:
+            eng.initialize("random")
+            got = 0
+            for n, lead, until in ((10, 64, 25), (10, 64, 15), (0, 64, 5)):
+                recs = eng.run_ahead(n, lead, until=until)
+                got += recs["size"].shape[1]
+                assert eng.leads().max() + recs["size"].shape[1] <= until
+            assert got == 25 and eng.leads().tolist() == [5, 5, 0]
+            assert eng.run_ahead(0, 0, until=5)["size"].shape == (3, 5)
+            assert not eng.leads().any() and eng.grains().tolist() == [30, 30, 30]
+    finally:
+        runtime.init("cpu", threads=THREADS)
+
+
 def test_a_leading_engine_refuses_what_would_mix_states():
     try:
         runtime.init("cpu", threads=1)
@@ -143,6 +161,8 @@ def test_a_leading_engine_refuses_what_would_mix_states():
                 eng.run_ahead(65, 0)
             with pytest.raises(ConfigError, match="lead must be"):
                 eng.run_ahead(1, -1)
+            with pytest.raises(ConfigError, match=r"until must be an integer >= 30"):
+                eng.run_ahead(5, 0, until=29)  # replica 0 already holds 30 grains
             eng.set_state(eng.heights(), eng.grains(), eng.totals())  # a new state forgets the leads
             assert not eng.leads().any()
             eng.run(1)
