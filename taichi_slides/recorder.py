@@ -65,7 +65,7 @@ from .schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 MODEL_NAME = "tadic-landslide"
 FORMAT = 2  # 2: checksums, start totals as datasets, target; format 1 files are still read
 LIBVER = ("v110", "v110")  # checksummed metadata, no 64 KiB limit on attributes; HDF5 >= 1.10 reads it
-# Records: gzip level 1 with shuffle, chosen by measurement (README, "Performance"):
+# Records: gzip level 1 with shuffle, chosen by measurement (docs/PERFORMANCE.md):
 # about 40 % cheaper to write than level 4, files about 15 % larger, and any HDF5
 # reader decodes it (lzf was a little faster but is an h5py-only filter).
 RECORD_GZIP_LEVEL = 1

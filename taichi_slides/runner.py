@@ -157,7 +157,7 @@ def _bar(plan: Plan, total, desc: str, initial: int = 0):
 
 
 def writer_mode(run: RunConfig) -> str:
-    """"process" or "inline": where the file is written (README, "Performance").
+    """"process" or "inline": where the file is written (docs/PERFORMANCE.md).
 
     auto takes a background process only when the run leaves a core free for it:
     with every core running kernels the child would only take turns with them.

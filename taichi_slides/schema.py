@@ -57,7 +57,7 @@ GRAINS_DTYPE = np.int64   # /state/grains (replicas,): grains driven so far, the
 
 # The kernels write records straight into two host arrays, one per stored dtype,
 # shaped (replicas, len(fields of that dtype), batch): no conversion, no copy
-# through a Taichi field (README, "Performance").
+# through a Taichi field (docs/PERFORMANCE.md).
 RECORD_GROUPS = {dt: tuple(n for n in RECORD_FIELDS if RECORD_DTYPES[n] is dt) for dt in (np.int32, np.int64)}
 RECORD_ROW = {n: names.index(n) for names in RECORD_GROUPS.values() for n in names}
 

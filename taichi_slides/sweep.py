@@ -359,7 +359,7 @@ def point_command(args: list[str], set_threads: bool, workers: int, cores: int) 
     """The simulate command of one point on a host with `workers` sweep workers and `cores`
     cores, and its threads.  The workers' kernels fill the cores, so unless the point
     names a --writer, its file is written inline: a background writer process would
-    find no free core and only take turns with the kernels (README, "Performance")."""
+    find no free core and only take turns with the kernels (docs/PERFORMANCE.md)."""
     threads = max(1, cores // max(1, workers))
     cmd = [sys.executable, "-m", "taichi_slides.simulate", *args, "--quiet"]
     if set_threads:
