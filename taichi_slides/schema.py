@@ -78,8 +78,11 @@ def empty_records(replicas: int) -> dict[str, np.ndarray]:
 
 
 def concat_records(parts: list[dict[str, np.ndarray]], replicas: int) -> dict[str, np.ndarray]:
+    """The parts joined along the grains (one part: its own arrays, not a copy)."""
     if not parts:
         return empty_records(replicas)
+    if len(parts) == 1:
+        return {n: parts[0][n] for n in RECORD_FIELDS}
     return {n: np.concatenate([p[n] for p in parts], axis=1) for n in RECORD_FIELDS}
 
 
