@@ -26,7 +26,9 @@ cancels start-up, imports and compilation.  It prints:
   machine's two-process ceiling: two 1-thread C processes at once against one
   alone, measured in the same invocation, so a busy host can be told apart
   from a regression, and the speed-up of the engine alone (no file), the ceiling of
-  the recording phase's, with what the recording adds per replica-grain;
+  the recording phase's, with what the recording adds per replica-grain; the
+  target is read on the median of --rounds per-round ratios (a 1 x 1 and a 2 x 2
+  run back to back), the steadiest figure on a host whose speed swings for minutes;
 - the project's marginal cost split into kernel, host-side record handling,
   HDF5 writing and compression, and Python overhead (the rest);
 - whether the project's records equal C's bit for bit (they must: same hash).
@@ -276,7 +278,12 @@ def part_marginal(short: list[dict], long: list[dict], grains: int) -> dict:
     return {k: (b[k] - a[k]) / grains for k in PARTS}
 
 
-def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: bool) -> dict:
+def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: bool,
+                   rounds: int = 0) -> dict:
+    """One workload's figures.  rounds: for the 2-thread speed-up, rounds of a 1 x 1 and a
+    2 x 2 run of 2G grains back to back (the repeats' own pairs count as rounds), whose
+    per-round ratios give a median and a range: the host's swings last minutes, so a
+    ratio of two runs made seconds apart is steadier than one of two minima."""
     import numpy as np
     G = w.grains
     res = {"workload": w.label, "grains": G}
@@ -302,6 +309,12 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
         if threads_too and run.exe:
             alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
             pairs.append(run.c_pair(w, 2 * G))
+    phase = lambda r, replicas: r["parts"]["wall"]["recording"] / (replicas * 2 * G)  # noqa: E731
+    round_ratios = [phase(a, 1) / phase(b, 2) for a, b in zip(p1[2 * G], p2[2 * G])] if threads_too else []
+    for rep in range(max(0, rounds - repeats) if threads_too else 0):
+        one = run.project(w, 2 * G, 1, 1, f"{k}-round")
+        two = run.project(w, 2 * G, 2, 2, f"{k}-round-2x2")
+        round_ratios.append(phase(one, 1) / phase(two, 2))
     recs = records_of_file(p1[2 * G][-1]["out"])
     mass = float(recs["mass"][:, G:].mean())
     res["mass_per_grain"] = mass
@@ -328,6 +341,8 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     if threads_too:
         phase_2x2 = min(r["parts"]["wall"]["recording"] for r in p2[2 * G]) / (2 * 2 * G)
         res["phase_speedup_2x2"] = res["phase_wall"] / phase_2x2
+        res["phase_speedup_rounds"] = round_ratios
+        res["phase_speedup_median"] = float(np.median(round_ratios))
         res["engine_speedup_2x2"] = min(engine[1]) / min(engine[2])
         # what the 2 x 2 recording phase spends beyond the engine alone, per replica-grain:
         # recording on the critical path (the inline writer: no core is free for a process)
@@ -532,10 +547,13 @@ def print_tables(rows: list[dict]) -> None:
               "(marginal per grain) and the recording phase alone")
         print("  engine alone: the same, without any file (its ceiling); recording us: what the 2 x 2 phase "
               "spends beyond the engine alone, per replica-grain (wall)")
-        print(f"{'workload':24s} {'speed-up':>8s} {'phase':>6s} {'engine alone':>12s} {'recording us':>12s} "
-              f"{'CPU eff.':>8s} {'2-process ceiling':>17s}")
+        print("  phase rounds: the median (range) of per-round ratios of the phase, over the rounds")
+        print(f"{'workload':24s} {'speed-up':>8s} {'phase':>6s} {'phase rounds':>22s} {'engine alone':>12s} "
+              f"{'recording us':>12s} {'CPU eff.':>8s} {'2-process ceiling':>17s}")
         for r in threaded:
-            print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['phase_speedup_2x2']:6.2f} "
+            rr = r["phase_speedup_rounds"]
+            rounds = f"{r['phase_speedup_median']:.2f} ({min(rr):.2f}-{max(rr):.2f}, {len(rr)})"
+            print(f"{r['workload']:24s} {r['speedup_2x2']:8.2f} {r['phase_speedup_2x2']:6.2f} {rounds:>22s} "
                   f"{r['engine_speedup_2x2']:12.2f} {1e6 * r['recording_2x2']:12.3f} "
                   f"{r['cpu_efficiency_2x2']:8.2f} {r.get('two_process_ceiling', float('nan')):17.2f}")
 
@@ -551,6 +569,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="smoke run: G/10 grains, one repeat")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=8,
+                   help="rounds of 1 x 1 against 2 x 2 for the 2-thread speed-up's median (default 8)")
     p.add_argument("--only", help="comma-separated workload numbers (1 .. 6)")
     p.add_argument("--threads", choices=["target", "all", "none"], default="target",
                    help="which workloads get the 2-thread runs (default: the target's two)")
@@ -597,7 +617,7 @@ def main() -> int:
                 w = Workload(w.label, w.model, max(w.grains // 10, 500))
             threads_too = a.threads == "all" or (a.threads == "target" and k in SPEEDUP_WORKLOADS)
             t0 = time.perf_counter()
-            rows.append(bench_workload(run, k, w, repeats, threads_too))
+            rows.append(bench_workload(run, k, w, repeats, threads_too, 0 if a.quick else a.rounds))
             r = rows[-1]
             print(f"  {w.label}: G = {w.grains}, {time.perf_counter() - t0:.0f} s: project "
                   f"{1e6 * r['project_cpu']:.2f} us/grain, C {1e6 * r.get('c_cpu', float('nan')):.2f}"
@@ -616,10 +636,11 @@ def main() -> int:
         if not all(r["equal"] for r in rows):
             print("ERROR: the project's records differ from the C reference's")
             return 1
-    sp = [r["phase_speedup_2x2"] for r in rows if "phase_speedup_2x2" in r]
+    sp = [r["phase_speedup_median"] for r in rows if "phase_speedup_median" in r]
     if sp:
         print(f"target 2-thread speed-up >= {TARGET_SPEEDUP}: {'met' if min(sp) >= TARGET_SPEEDUP else 'NOT met'}"
-              f" (worst {min(sp):.2f}, recording phase; read it against the two-process ceiling)")
+              f" (worst {min(sp):.2f}, the recording phase's median over its rounds; read it against the "
+              "two-process ceiling)")
     write_json(a.json, rows=rows, floor=floor)
     return 0
 
