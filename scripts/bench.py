@@ -299,10 +299,10 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     for rep in range(repeats):  # interleaved, so that all meet the same noise
         for n in (G, 2 * G):
             p1[n].append(run.project(w, n, 1, 1, f"{k}-{n}"))
+            if threads_too:  # straight after its 1 x 1: the pair is one of the rounds
+                p2[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
             if run.exe:
                 c1[n].append(run.c(w, n, f"{k}-{n}"))
-            if threads_too:
-                p2[n].append(run.project(w, n, 2, 2, f"{k}-{n}-2x2"))
         if threads_too:
             for threads in (1, 2):
                 engine[threads].append(run.engine_alone(w, 2 * G, threads))
@@ -312,9 +312,10 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
     phase = lambda r, replicas: r["parts"]["wall"]["recording"] / (replicas * 2 * G)  # noqa: E731
     round_ratios = [phase(a, 1) / phase(b, 2) for a, b in zip(p1[2 * G], p2[2 * G])] if threads_too else []
     for rep in range(max(0, rounds - repeats) if threads_too else 0):
-        one = run.project(w, 2 * G, 1, 1, f"{k}-round")
-        two = run.project(w, 2 * G, 2, 2, f"{k}-round-2x2")
-        round_ratios.append(phase(one, 1) / phase(two, 2))
+        # the order alternates, so that a host drifting within a round favours neither
+        order = ((1, 1), (2, 2)) if rep % 2 else ((2, 2), (1, 1))
+        got = {t: run.project(w, 2 * G, t, r_, f"{k}-round-{t}x{r_}") for t, r_ in order}
+        round_ratios.append(phase(got[1], 1) / phase(got[2], 2))
     recs = records_of_file(p1[2 * G][-1]["out"])
     mass = float(recs["mass"][:, G:].mean())
     res["mass_per_grain"] = mass
@@ -570,7 +571,8 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="smoke run: G/10 grains, one repeat")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rounds", type=int, default=8,
-                   help="rounds of 1 x 1 against 2 x 2 for the 2-thread speed-up's median (default 8)")
+                   help="rounds of 1 x 1 against 2 x 2 for the 2-thread speed-up's median (default 8; "
+                        "the repeats' own pairs count; --quick takes only those)")
     p.add_argument("--only", help="comma-separated workload numbers (1 .. 6)")
     p.add_argument("--threads", choices=["target", "all", "none"], default="target",
                    help="which workloads get the 2-thread runs (default: the target's two)")
@@ -587,6 +589,10 @@ def main() -> int:
         return child(a.child, rest[1:] if rest[:1] == ["--"] else rest)
     if a.engine_child:
         return engine_child(a.engine_child)
+    if rest:
+        p.error(f"unrecognized arguments: {' '.join(rest)}")
+    if a.repeats < 1 or a.rounds < 0:
+        p.error(f"--repeats must be >= 1 and --rounds >= 0, got {a.repeats} and {a.rounds}")
     from c_reference import ref
     try:
         exe = ref.build()

@@ -190,7 +190,8 @@ class EngineBase:
         column: drop every grain on this column of row 0 (hand-worked tests)
         instead of a random one.  progress: callable(n_done) after each batch.
         should_stop: callable checked between batches; when it says True the run
-        ends early and returns the records of the grains driven so far.
+        ends early and returns the records of the grains driven so far.  The
+        returned arrays are fresh (never views of the kernel's buffers).
         """
         if not (isinstance(grains, (int, np.integer)) and grains >= 0):
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
@@ -223,7 +224,8 @@ class EngineBase:
         that ends there holds nothing back.  Records never depend on how grains fall
         into calls.  `state()` is the state at the records returned (saved by the
         kernel); `run` refuses while a replica leads.  `run_ahead(0, 0)` brings every
-        replica level.
+        replica level.  The returned arrays are fresh (never views of the kernel's buffers):
+        callers may keep them.
         """
         if not self.ahead:
             raise RuntimeError("run_ahead: create the engine with ahead=True")
@@ -235,7 +237,7 @@ class EngineBase:
         m = int(max(grains, had.max()))
         if until is not None:
             if not (isinstance(until, (int, np.integer)) and until >= m):
-                raise ConfigError(f"until must be an integer >= {m} (the grains of this call), "
+                raise ConfigError(f"until must be an integer >= {m} (max(grains, leads().max())), "
                                   f"got {until!r}")
             lead = min(lead, int(until) - m)
         need = m - had  # <= capacity, as every lead is

@@ -246,8 +246,8 @@ class RunConfig:
 
     @property
     def runs_ahead(self) -> bool:
-        """Do the replicas run ahead of each other inside a kernel call (README, "Two
-        threads")?  Where each replica has a CPU thread of its own (2 <= replicas <=
+        """Do the replicas run ahead of each other inside a kernel call (README, "Using
+        the engine from Python"; docs/PERFORMANCE.md, "Two threads")?  Where each replica has a CPU thread of its own (2 <= replicas <=
         threads), with the fast engine, without maps (their per-grain captures would have
         to be held back too) and not for a movie."""
         threads = self.threads or os.cpu_count() or 1
