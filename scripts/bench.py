@@ -309,7 +309,9 @@ def bench_workload(run: Runner, k: int, w: Workload, repeats: int, threads_too: 
         if threads_too and run.exe:
             alone.append(run.c(w, 2 * G, f"{k}-alone", transient=0)["wall"])
             pairs.append(run.c_pair(w, 2 * G))
-    phase = lambda r, replicas: r["parts"]["wall"]["recording"] / (replicas * 2 * G)  # noqa: E731
+    def phase(r, replicas):  # a 2G-grain run's recording phase, wall per replica-grain
+        return r["parts"]["wall"]["recording"] / (replicas * 2 * G)
+
     round_ratios = [phase(a, 1) / phase(b, 2) for a, b in zip(p1[2 * G], p2[2 * G])] if threads_too else []
     for rep in range(max(0, rounds - repeats) if threads_too else 0):
         # the order alternates, so that a host drifting within a round favours neither

@@ -137,8 +137,8 @@ class EngineBase:
         self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 
     def heights(self) -> np.ndarray:
-        h = self._saved[0] if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead
-        return h.reshape(self.replicas, self.config.L, self.config.W).copy()
+        h = self._saved[0].copy() if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead
+        return h.reshape(self.replicas, self.config.L, self.config.W)
 
     def grains(self) -> np.ndarray:
         if self._lead.any():

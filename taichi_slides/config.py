@@ -247,9 +247,10 @@ class RunConfig:
     @property
     def runs_ahead(self) -> bool:
         """Do the replicas run ahead of each other inside a kernel call (README, "Using
-        the engine from Python"; docs/PERFORMANCE.md, "Two threads")?  Where each replica has a CPU thread of its own (2 <= replicas <=
-        threads), with the fast engine, without maps (their per-grain captures would have
-        to be held back too) and not for a movie."""
+        the engine from Python"; docs/PERFORMANCE.md, "Two threads")?  Where each replica
+        has a CPU thread of its own (2 <= replicas <= threads), with the fast engine,
+        without maps (their per-grain captures would have to be held back too) and not
+        for a movie."""
         threads = self.threads or os.cpu_count() or 1
         return (self.engine == "fast" and self.arch == "cpu" and not self.maps and not self.movie
                 and 2 <= self.replicas <= threads)
