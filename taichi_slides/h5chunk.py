@@ -13,6 +13,7 @@ one format whatever compressor made it.  Decoded data are identical either way
 from __future__ import annotations
 
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -24,6 +25,7 @@ except ImportError:  # pragma: no cover - depends on the installation
 PIPELINE = (2, 1, 3)  # H5Z_FILTER_SHUFFLE, H5Z_FILTER_DEFLATE, H5Z_FILTER_FLETCHER32, in this order
 _FLETCHER_BLOCK = 360  # 16-bit words summed between reductions (HDF5's H5_checksum_fletcher32)
 _WEIGHTS = np.arange(_FLETCHER_BLOCK, 0, -1, dtype=np.uint64)
+_POOLS: dict[int, ThreadPoolExecutor] = {}  # encoding threads, by count (made on first use)
 
 
 def compressor_version() -> str:
@@ -77,10 +79,13 @@ def fletcher32(data: bytes) -> int:
 
 
 def shuffle(chunk: np.ndarray) -> np.ndarray:
-    """HDF5's shuffle filter: byte k of every element, for k = 0 .. itemsize - 1 (as bytes
-    in a contiguous array, which the compressors read without a copy)."""
-    flat = np.ascontiguousarray(chunk).reshape(-1).view(np.uint8).reshape(-1, chunk.dtype.itemsize)
-    return np.ascontiguousarray(flat.T)
+    """HDF5's shuffle filter: byte k of every element (in C order), for k = 0 .. itemsize - 1,
+    as bytes in a contiguous array, which the compressors read without a copy.  A view whose
+    rows are contiguous (a block's columns, as `RunWriter` passes) is gathered in one copy."""
+    if chunk.ndim == 0 or chunk.strides[-1] != chunk.dtype.itemsize:
+        chunk = np.ascontiguousarray(chunk)
+    planes = chunk.view(np.uint8).reshape(chunk.shape + (chunk.dtype.itemsize,))
+    return np.ascontiguousarray(np.moveaxis(planes, -1, 0)).reshape(-1)
 
 
 def deflate(data, level: int) -> bytes:
@@ -90,8 +95,27 @@ def deflate(data, level: int) -> bytes:
     return zlib.compress(data, level)
 
 
+def _pack(chunk: np.ndarray, level: int) -> bytes:
+    return deflate(shuffle(chunk), level)
+
+
 def encode(chunk: np.ndarray, level: int) -> bytes:
     """The stored bytes of one whole chunk under PIPELINE: shuffled, deflated, and
     followed by the Fletcher-32 of the deflated bytes (4 bytes, little-endian)."""
-    packed = deflate(shuffle(chunk), level)
+    packed = _pack(chunk, level)
     return packed + fletcher32(packed).to_bytes(4, "little")
+
+
+def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[bytes]:
+    """`encode` of every chunk, in order; with threads > 1, that many chunks at once.
+
+    Threads pay here because the shuffle's copy (NumPy) and the deflate (ISA-L or
+    zlib) release the GIL for buffers of a chunk's size; the checksums, whose loop
+    holds it, are summed by the calling thread meanwhile (docs/PERFORMANCE.md)."""
+    if threads <= 1 or len(chunks) <= 1:
+        return [encode(c, level) for c in chunks]
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="h5chunk")
+    futures = [pool.submit(_pack, c, level) for c in chunks]
+    return [p + fletcher32(p).to_bytes(4, "little") for p in (f.result() for f in futures)]

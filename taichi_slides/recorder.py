@@ -398,6 +398,9 @@ class RunWriter:
     def __init__(self, final_path: str, temp_path: str, h5: h5py.File | None = None):
         self.final_path, self.temp_path, self.h5 = final_path, temp_path, h5
         self._direct: dict[str, bool] = {}  # dataset name -> whole chunks written as stored
+        # Threads that encode record chunks side by side (`h5chunk.encode_all`): the run's
+        # CPU threads, which idle while the records are written (runner sets it).
+        self.encode_threads = 1
 
     # --- opening --------------------------------------------------------------
     @classmethod
@@ -505,22 +508,31 @@ class RunWriter:
     def append_records(self, records: dict[str, np.ndarray]) -> None:
         """Append (R, n) blocks.  The whole chunks among them are encoded here and
         written as stored (`h5chunk`: the same bytes HDF5's filters would decode, made
-        about 4x faster); a partial chunk at either end goes through HDF5's filters."""
+        about 4x faster), all fields' chunks at once on `encode_threads` threads; a
+        partial chunk at either end goes through HDF5's filters."""
+        plans, chunks = [], []
         for name, ds in self.h5["records"].items():
             block = records[name]
             start, n = ds.shape[1], block.shape[1]
-            ds.resize(start + n, axis=1)
             if not self._direct_ok(ds):
-                ds[:, start:] = block
+                plans.append((ds, block, start, start + n, start + n, []))
                 continue
             step, end = ds.chunks[1], start + n
             first = min(end, -(-start // step) * step)  # the first chunk boundary at or after start
             last = max(first, end // step * step)        # the last one at or before end
+            offsets = list(range(first, last, step))
+            if offsets and block.dtype != ds.dtype:
+                block = block.astype(ds.dtype)
+            chunks += [block[:, c0 - start:c0 - start + step] for c0 in offsets]  # views: shuffle gathers
+            plans.append((ds, block, start, first, last, offsets))
+        encoded = iter(h5chunk.encode_all(chunks, RECORD_GZIP_LEVEL, self.encode_threads))
+        for ds, block, start, first, last, offsets in plans:
+            end = start + block.shape[1]
+            ds.resize(end, axis=1)
             if first > start:
                 ds[:, start:first] = block[:, :first - start]
-            for c0 in range(first, last, step):
-                chunk = np.ascontiguousarray(block[:, c0 - start:c0 - start + step], dtype=ds.dtype)
-                ds.id.write_direct_chunk((0, c0), h5chunk.encode(chunk, RECORD_GZIP_LEVEL))
+            for c0 in offsets:
+                ds.id.write_direct_chunk((0, c0), next(encoded))
             if end > last:
                 ds[:, last:] = block[:, last - start:]
 

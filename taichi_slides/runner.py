@@ -173,8 +173,13 @@ def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None):
     run = plan.run.to_dict()
     if child is None:
         if plan.resume:
-            return RunWriter.reopen(plan.out, run, recorded)
-        return RunWriter.create(plan.out, plan.model, run, plan.scene, plan.run.recorded_fields, plan.run.maps)
+            writer = RunWriter.reopen(plan.out, run, recorded)
+        else:
+            writer = RunWriter.create(plan.out, plan.model, run, plan.scene, plan.run.recorded_fields,
+                                      plan.run.maps)
+        # the kernels' threads idle while records are written: the chunks are encoded on as many
+        writer.encode_threads = plan.run.threads or os.cpu_count() or 1
+        return writer
     if plan.resume:
         child.open_copy(run, recorded)
     else:

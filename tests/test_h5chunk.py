@@ -160,3 +160,42 @@ def test_resume_that_trims_records_then_appends_whole_chunks(tmp_path):
     finish(w, 2, kept + 3 * step)
     data = read_run(str(path))
     assert all(np.array_equal(data.records[k], want[k]) for k in RECORD_FIELDS)
+
+
+def test_shuffle_of_a_view_equals_shuffle_of_its_copy():
+    """RunWriter hands the encoder column blocks of the record arrays (rows contiguous,
+    not the whole): the shuffle gathers them in C order, exactly as of a copy."""
+    rng = np.random.default_rng(9)
+    for dtype in (np.int32, np.int64):
+        block = rng.integers(-(1 << 30), 1 << 30, (3, 5000)).astype(dtype)
+        view = block[:, 1234:1234 + 2000]
+        copy = np.ascontiguousarray(view)
+        want = copy.reshape(-1).view(np.uint8).reshape(-1, copy.dtype.itemsize).T.tobytes()
+        assert bytes(h5chunk.shuffle(view)) == want
+        assert bytes(h5chunk.shuffle(copy)) == want
+        assert h5chunk.encode(view, 1) == h5chunk.encode(copy, 1)
+        strided = block[:, ::2]  # rows not contiguous: copied first
+        assert bytes(h5chunk.shuffle(strided)) == bytes(h5chunk.shuffle(np.ascontiguousarray(strided)))
+
+
+def test_encoding_threads_store_the_same_bytes(tmp_path, compressor):
+    """Chunks encoded side by side (encode_threads = 3) are stored byte for byte as those
+    encoded one at a time, in the same places."""
+    step = recorder.record_chunk(2)
+    rng = np.random.default_rng(10)
+    blocks = [random_records(rng, 2, n) for n in (step + 50, 4 * step - 50, 7)]
+    paths = []
+    for threads in (1, 3):
+        paths.append(tmp_path / f"run{threads}.h5")
+        w = new_writer(paths[-1])
+        w.encode_threads = threads
+        for b in blocks:
+            w.append_records(b)
+        finish(w, 2, 5 * step + 7)
+    with h5py.File(paths[0], "r") as one, h5py.File(paths[1], "r") as many:
+        for k in RECORD_FIELDS:
+            a, b = one["records"][k], many["records"][k]
+            assert a.shape == b.shape == (2, 5 * step + 7)
+            for c0 in range(0, 5 * step, step):
+                assert a.id.read_direct_chunk((0, c0)) == b.id.read_direct_chunk((0, c0)), (k, c0)
+            assert np.array_equal(a[()], np.concatenate([x[k] for x in blocks], axis=1))
