@@ -17,8 +17,7 @@ import numpy as np
 
 from . import runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
-from .schema import (RECORD_DTYPES, RECORD_FIELDS, record_buffers, records_from_buffers, totals_from_rows,
-                     totals_to_rows)
+from .schema import record_buffers, records_from_buffers, totals_from_rows, totals_to_rows
 from .state import check_grains, check_heights, random_heights
 from .workspace import POOL, TOTALS_STRIDE, run_params
 
@@ -26,6 +25,8 @@ from .workspace import POOL, TOTALS_STRIDE, run_params
 # Running ahead, a replica may drive up to this many batches in one kernel call (its
 # share and its lead): the record buffers hold that much.
 AHEAD_BATCHES = 2
+# The kernels index record columns with 32-bit integers.
+MAX_RECORD_COLUMNS = 2**31 - 1
 
 
 class EngineBase:
@@ -61,10 +62,8 @@ class EngineBase:
         self._ws.load_neighbours(config)
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
-        # the kernels write each batch's records here; running ahead, a replica may drive up
-        # to AHEAD_BATCHES batches in one call
+        # Running ahead, a replica may drive up to AHEAD_BATCHES batches in one call.
         self._capacity = batch * (AHEAD_BATCHES if self.ahead else 1)
-        self._out = record_buffers(replicas, self._capacity)
         # Running ahead: grains each replica has driven beyond the records returned, and
         # their records, held for the next call (record_buffers' layout).
         self._lead = np.zeros(replicas, np.int64)
@@ -94,13 +93,16 @@ class EngineBase:
         """Call every kernel once (it may change the state; `compile` resets it)."""
         raise NotImplementedError
 
-    def _run_batch(self, n: int, column: int) -> None:
-        """Drive n <= batch grains per replica; their records go to the buffers `self._out`."""
+    def _run_batch(self, n: int, column: int, out: tuple[np.ndarray, np.ndarray], at: int) -> None:
+        """Drive n <= batch grains per replica; their records go to columns at .. at + n - 1
+        of the buffers `out` (`schema.record_buffers`)."""
         raise NotImplementedError
 
-    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
+    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray, out: tuple[np.ndarray, np.ndarray],
+                         first: np.ndarray) -> np.ndarray:
         """Drive need[r] grains of replica r, and up to cap[r] while another is short of its
-        need; save each state after its need (for `state`).  Returns the grains driven."""
+        need; save each state after its need (for `state`).  Replica r's records go to
+        columns first[r], first[r] + 1, ... of `out`.  Returns the grains driven."""
         raise NotImplementedError
 
     def _params(self, column: int) -> tuple:
@@ -197,20 +199,20 @@ class EngineBase:
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
         if column is not None and not (0 <= column < self.config.W):
             raise ConfigError(f"column must be in 0 .. {self.config.W - 1}, got {column}")
+        if grains > MAX_RECORD_COLUMNS:
+            raise ConfigError(f"grains must be at most {MAX_RECORD_COLUMNS} per call of run, got {grains}")
         self._refuse_lead("run")
-        records = {k: np.empty((self.replicas, grains), RECORD_DTYPES[k]) for k in RECORD_FIELDS}
+        out = record_buffers(self.replicas, grains, empty=True)  # the kernels write the records in place
         done = 0
         while done < grains and not (should_stop is not None and should_stop()):
             n = int(min(self.batch, grains - done))
-            self._run_batch(n, -1 if column is None else int(column))
+            self._run_batch(n, -1 if column is None else int(column), out, done)
             if self._ws.check:
                 self._content_parts.append(self._ws.content.to_numpy()[:, :n])
-            for k, v in records_from_buffers(*self._out, n).items():  # one copy, no conversion
-                records[k][:, done:done + n] = v
             done += n
             if progress is not None:
                 progress(n)
-        return {k: v[:, :done] for k, v in records.items()} if done < grains else records
+        return records_from_buffers(*out, done)
 
     def run_ahead(self, grains: int, lead: int, until: int | None = None) -> dict[str, np.ndarray]:
         """Records of the next max(grains, leads().max()) grains of every replica, in one
@@ -241,15 +243,16 @@ class EngineBase:
                                   f"got {until!r}")
             lead = min(lead, int(until) - m)
         need = m - had  # <= capacity, as every lead is
-        done = self._run_ahead_batch(need, np.minimum(self._capacity, need + lead)).astype(np.int64)
-        parts = []
-        for held, out in zip(self._held, self._out):  # the int32 and the int64 rows
-            rows = np.empty(held.shape[:2] + (m,), held.dtype)
-            for r in range(self.replicas):
-                a, n_new = int(had[r]), int(need[r])
-                rows[r, :, :a] = held[r, :, :a]
-                rows[r, :, a:] = out[r, :, :n_new]
-                held[r, :, :done[r] - n_new] = out[r, :, n_new:done[r]]
-            parts.append(rows)
+        cap = np.minimum(self._capacity, need + lead)
+        # Replica r's records of this call go after the had[r] it led by: the first m columns
+        # are what is returned, and the kernel writes them in place (no copy of the batch).
+        out = record_buffers(self.replicas, max(1, int((had + cap).max())), empty=True)
+        for held, rows in zip(self._held, out):  # the int32 and the int64 rows
+            for r in np.flatnonzero(had):
+                rows[r, :, :had[r]] = held[r, :, :had[r]]
+        done = self._run_ahead_batch(need, cap, out, had).astype(np.int64)
         self._lead = done - need
-        return records_from_buffers(*parts, m)
+        for held, rows in zip(self._held, out):  # records beyond m are held for the next call
+            for r in np.flatnonzero(self._lead):
+                held[r, :, :self._lead[r]] = rows[r, :, m:m + self._lead[r]]
+        return records_from_buffers(*out, m)

@@ -139,7 +139,7 @@ class DenseWorkspace(Workspace):
                     self.clock[r] = self.start[r] + self.steps[r] + 1
 
     @ti.kernel
-    def finish(self, g: ti.i32, out32: RecordBuffer32, out64: RecordBuffer64):
+    def finish(self, g: ti.i32, slot: ti.i32, out32: RecordBuffer32, out64: RecordBuffer64):
         for r, i in self.row_count:
             self.row_count[r, i] = 0
         for r, s in self.count:
@@ -155,7 +155,7 @@ class DenseWorkspace(Workspace):
             for name in ti.static(AVALANCHE_FIELDS):
                 av[name] = ti.cast(self.acc[r, A[name]], AVALANCHE_TYPES[name])
             self.capture_if_largest(r, av.size)
-            self.finish_record(r, g, av, out32, out64)
+            self.finish_record(r, g, slot, av, out32, out64)
 
 
 class DenseEngine(EngineBase):
@@ -169,14 +169,14 @@ class DenseEngine(EngineBase):
 
     def _compile(self) -> None:
         # Every kernel runs once: one grain on the (empty) lattice and its record.
-        self._run_batch(1, 0)
+        self._run_batch(1, 0, record_buffers(self.replicas, 1), 0)
 
-    def _run_batch(self, n: int, column: int) -> None:
+    def _run_batch(self, n: int, column: int, out: tuple[np.ndarray, np.ndarray], at: int) -> None:
         for g in range(n):
             self._drive(column)
             while self.step():
                 pass
-            self._ws.finish(g, *self._out)
+            self._ws.finish(g, at + g, *out)
 
     def _drive(self, column: int) -> None:
         self._ws.drive(*self._params(column))
@@ -210,6 +210,6 @@ class DenseEngine(EngineBase):
             sent = ws.to_left.to_numpy()[replica] + ws.to_right.to_numpy()[replica]
             frames.append((ws.count.to_numpy()[replica].reshape(shape), (sent > 0).reshape(shape)))
         out = record_buffers(self.replicas, 1)
-        ws.finish(0, *out)
+        ws.finish(0, 0, *out)
         record = {k: int(v[replica, 0]) for k, v in records_from_buffers(*out, 1).items()}
         return frames, record

@@ -27,6 +27,7 @@ from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
 from .rules import rule_i_mode
+from .schema import record_buffers
 from .workspace import (TOTALS_STRIDE, Avalanche, RecordBuffer32, RecordBuffer64, ReplicaCounts, SavedHeights,
                         SavedRows, Workspace, run_params_struct)
 
@@ -172,7 +173,7 @@ class FastWorkspace(Workspace):
         return n_next
 
     @ti.func
-    def close_record(self, r, g, T0, av: ti.template(), out32: ti.template(), out64: ti.template()):
+    def close_record(self, r, g, slot, T0, av: ti.template(), out32: ti.template(), out64: ti.template()):
         """Advance the clock past the avalanche, measure its width, store its record."""
         av.slope_grains = av.grains_moved - 2 * av.diffusion_topplings  # moved by rule (ii)
         self.clock[r] = T0 + av.duration + 1
@@ -185,12 +186,13 @@ class FastWorkspace(Workspace):
         for k in range(av.size):
             self.row_count[r, self.row[self.toppled[r, k]]] = 0
         self.capture_if_largest(r, av.size)
-        self.finish_record(r, g, av, out32, out64)
+        self.finish_record(r, g, slot, av, out32, out64)
 
     @ti.func
-    def avalanche(self, r, g, p: ti.template(), disorder: ti.template(), rule_i: ti.template(),
+    def avalanche(self, r, g, slot, p: ti.template(), disorder: ti.template(), rule_i: ti.template(),
                   out32: ti.template(), out64: ti.template()):
-        """Drive grain g of replica r and relax it (docs/MODEL.md, "Relaxation")."""
+        """Drive the call's grain g of replica r and relax it (docs/MODEL.md, "Relaxation");
+        its record goes to column `slot`."""
         grain_k = rng.grain_key(p.seed, r, self.grain_index[r])
         T0 = self.clock[r] + 1
         n_act = self.drop_grain(r, grain_k, T0, p)
@@ -207,7 +209,7 @@ class FastWorkspace(Workspace):
             n_act = self.carry_active(r, cur, nxt, n_act, n_next, T1, p)
             cur = nxt
             av.duration += 1
-        self.close_record(r, g, T0, av, out32, out64)
+        self.close_record(r, g, slot, T0, av, out32, out64)
 
     @ti.func
     def save_state(self, r, saved_h: ti.template(), saved_rows: ti.template()):
@@ -222,20 +224,21 @@ class FastWorkspace(Workspace):
             saved_rows[r, TOTALS_STRIDE] = self.grain_index[r]
 
     @ti.kernel
-    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, done: ReplicaCounts,
+    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, first: ReplicaCounts, done: ReplicaCounts,
                   saved_h: SavedHeights, saved_rows: SavedRows,
                   seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
                   column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
-        says how many.  Running ahead, each state after its need[r] grains is saved
+        says how many; their records go to columns first[r], first[r] + 1, ... of the
+        buffers.  Running ahead, each state after its need[r] grains is saved
         (`save_state`).  (The arguments from seed to column: `RunParams`.)"""
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
-                g, n_need, n_cap = 0, need[r], cap[r]
+                g, n_need, n_cap, slot0 = 0, need[r], cap[r], first[r]
                 # one loop, one inlined avalanche: a second call site doubles the compile time
                 while True:
                     if g == n_need:  # the share is driven
@@ -249,7 +252,7 @@ class FastWorkspace(Workspace):
                     if g >= n_need:
                         if ti.atomic_add(self.finished[None], 0) >= self.R:
                             break
-                    self.avalanche(r, g, p, disorder, rule_i, out32, out64)
+                    self.avalanche(r, g, slot0 + g, p, disorder, rule_i, out32, out64)
                     g += 1
                 done[r] = g
 
@@ -266,21 +269,21 @@ class FastEngine(EngineBase):
     can_run_ahead = True
 
     def _compile(self) -> None:
-        self._call(0, 0, -1)  # zero grains: compiles only
+        self._call(0, 0, -1, record_buffers(self.replicas, 1), 0)  # zero grains: compiles only
 
-    def _run_batch(self, n: int, column: int) -> None:
-        self._call(n, n, column)
+    def _run_batch(self, n: int, column: int, out: tuple[np.ndarray, np.ndarray], at: int) -> None:
+        self._call(n, n, column, out, at)
 
-    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
-        return self._call(need, cap, -1)
+    def _run_ahead_batch(self, need: np.ndarray, cap: np.ndarray, out: tuple[np.ndarray, np.ndarray],
+                         first: np.ndarray) -> np.ndarray:
+        return self._call(need, cap, -1, out, first)
 
-    def _call(self, need, cap, column: int) -> np.ndarray:
-        """One kernel call (need and cap: per replica, or one count for all); returns done."""
+    def _call(self, need, cap, column: int, out: tuple[np.ndarray, np.ndarray], first) -> np.ndarray:
+        """One kernel call (need, cap and first: per replica, or one count for all); returns done."""
         R = self.replicas
-        need = np.broadcast_to(np.asarray(need, np.int32), (R,)).copy()
-        cap = np.broadcast_to(np.asarray(cap, np.int32), (R,)).copy()
+        need, cap, first = (np.broadcast_to(np.asarray(x, np.int32), (R,)).copy() for x in (need, cap, first))
         done = np.zeros(R, np.int32)
-        self._ws.run_batch(need, cap, done, *self._saved, *self._params(column), *self._switches(), *self._out)
+        self._ws.run_batch(need, cap, first, done, *self._saved, *self._params(column), *self._switches(), *out)
         return done
 
     def _switches(self) -> tuple[str, str]:

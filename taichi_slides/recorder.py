@@ -383,6 +383,23 @@ def _writing(method):
     return wrapper
 
 
+class _Columns:
+    """Consecutive (R, n) blocks seen as the file's columns start .. end - 1 of one dataset."""
+
+    def __init__(self, blocks: list[np.ndarray], start: int, dtype):
+        self.blocks, self.dtype = blocks, dtype
+        self.edges = np.cumsum([start] + [b.shape[1] for b in blocks])
+        self.end = int(self.edges[-1])
+
+    def get(self, a: int, b: int) -> np.ndarray:
+        """Columns a .. b - 1: a view where one block holds them all, else joined."""
+        i, j = np.searchsorted(self.edges, a, "right") - 1, np.searchsorted(self.edges, b, "left")
+        pieces = [blk[:, max(a, lo) - lo:min(b, hi) - lo] for blk, lo, hi in
+                  zip(self.blocks[i:j], self.edges[i:j].tolist(), self.edges[i + 1:j + 1].tolist())]
+        out = pieces[0] if len(pieces) == 1 else np.concatenate(pieces, axis=1)
+        return out if out.dtype == self.dtype else out.astype(self.dtype)
+
+
 def _dataset(group, name: str, **kwargs):
     """Every dataset carries HDF5's Fletcher-32 checksum, verified on every read."""
     return group.create_dataset(name, fletcher32=True, **kwargs)
@@ -505,36 +522,38 @@ class RunWriter:
 
     # --- writing --------------------------------------------------------------
     @_writing
-    def append_records(self, records: dict[str, np.ndarray]) -> None:
-        """Append (R, n) blocks.  The whole chunks among them are encoded here and
-        written as stored (`h5chunk`: the same bytes HDF5's filters would decode, made
-        about 4x faster), all fields' chunks at once on `encode_threads` threads; a
-        partial chunk at either end goes through HDF5's filters."""
+    def append_records(self, records: dict[str, np.ndarray] | list[dict[str, np.ndarray]]) -> None:
+        """Append (R, n) blocks, or consecutive parts of them (a list, in driving order).
+
+        The whole chunks among them are encoded here and written as stored (`h5chunk`:
+        the same bytes HDF5's filters would decode, made about 4x faster), all fields'
+        chunks at once on `encode_threads` threads; a partial chunk at either end goes
+        through HDF5's filters.  Only a chunk that spans two parts is copied."""
+        parts = [records] if isinstance(records, dict) else list(records)
         plans, chunks = [], []
         for name, ds in self.h5["records"].items():
-            block = records[name]
-            start, n = ds.shape[1], block.shape[1]
+            blocks = [p[name] for p in parts if p[name].shape[1]]
+            start = ds.shape[1]
+            end = start + sum(b.shape[1] for b in blocks)
+            cols = _Columns(blocks, start, ds.dtype)
             if not self._direct_ok(ds):
-                plans.append((ds, block, start, start + n, start + n, []))
+                plans.append((ds, cols, start, end, end, []))
                 continue
-            step, end = ds.chunks[1], start + n
+            step = ds.chunks[1]
             first = min(end, -(-start // step) * step)  # the first chunk boundary at or after start
             last = max(first, end // step * step)        # the last one at or before end
             offsets = list(range(first, last, step))
-            if offsets and block.dtype != ds.dtype:
-                block = block.astype(ds.dtype)
-            chunks += [block[:, c0 - start:c0 - start + step] for c0 in offsets]  # views: shuffle gathers
-            plans.append((ds, block, start, first, last, offsets))
+            chunks += [cols.get(c0, c0 + step) for c0 in offsets]  # views, mostly: shuffle gathers
+            plans.append((ds, cols, start, first, last, offsets))
         encoded = iter(h5chunk.encode_all(chunks, RECORD_GZIP_LEVEL, self.encode_threads))
-        for ds, block, start, first, last, offsets in plans:
-            end = start + block.shape[1]
-            ds.resize(end, axis=1)
+        for ds, cols, start, first, last, offsets in plans:
+            ds.resize(cols.end, axis=1)
             if first > start:
-                ds[:, start:first] = block[:, :first - start]
+                ds[:, start:first] = cols.get(start, first)
             for c0 in offsets:
                 ds.id.write_direct_chunk((0, c0), next(encoded))
-            if end > last:
-                ds[:, last:] = block[:, last - start:]
+            if cols.end > last:
+                ds[:, last:] = cols.get(last, cols.end)
 
     def _direct_ok(self, ds) -> bool:
         """Whole chunks may be written as stored only under the pipeline `h5chunk`

@@ -249,7 +249,8 @@ class BackgroundWriter:
     # --- writing ------------------------------------------------------------------
     def append_records(self, records) -> None:
         # contiguous, so that they go out of band (the runner hands over slices)
-        self._send("append_records", {k: np.ascontiguousarray(v) for k, v in records.items()})
+        parts = [records] if isinstance(records, dict) else records
+        self._send("append_records", [{k: np.ascontiguousarray(v) for k, v in p.items()} for p in parts])
 
     def update_maps(self, maps, sizes, grains) -> None:
         self._send("update_maps", maps, sizes, grains)

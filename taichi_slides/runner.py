@@ -23,7 +23,7 @@ from .engine import FastEngine
 from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run, record_chunk
 from .recorder_process import BackgroundWriter
 from .replay import replay_largest
-from .schema import TOTAL_FIELDS, concat_records
+from .schema import TOTAL_FIELDS, split_records
 from .state import check_heights
 
 # Automatic transient (documented in README, "Transient"): blocks of
@@ -326,7 +326,7 @@ class _Run:
 
         def flush() -> None:
             nonlocal pending, pending_bytes, last_flush, saved
-            self.writer.append_records(concat_records(pending, eng.replicas))
+            self.writer.append_records(pending)
             pending, pending_bytes, saved = [], 0, p.recorded
             if plan.run.maps:
                 self.writer.update_maps(*eng.largest_map())
@@ -356,12 +356,12 @@ class _Run:
                 if time.perf_counter() - last_flush >= FLUSH_SECONDS:
                     flush()
                 elif pending_bytes >= FLUSH_BYTES:  # whole chunks only; the checkpoint follows
-                    block = concat_records(pending, eng.replicas)
-                    end = (p.recorded // step) * step - (p.recorded - block["size"].shape[1])
+                    waiting = sum(part["size"].shape[1] for part in pending)
+                    end = (p.recorded // step) * step - (p.recorded - waiting)
                     if end > 0:
-                        self.writer.append_records({k: v[:, :end] for k, v in block.items()})
-                        block = {k: v[:, end:] for k, v in block.items()}
-                        pending, pending_bytes = [block], sum(v.nbytes for v in block.values())
+                        head, pending = split_records(pending, end)
+                        self.writer.append_records(head)
+                        pending_bytes = sum(v.nbytes for part in pending for v in part.values())
             if p.recorded > saved:
                 flush()
 

@@ -62,9 +62,11 @@ RECORD_GROUPS = {dt: tuple(n for n in RECORD_FIELDS if RECORD_DTYPES[n] is dt) f
 RECORD_ROW = {n: names.index(n) for names in RECORD_GROUPS.values() for n in names}
 
 
-def record_buffers(replicas: int, batch: int) -> tuple[np.ndarray, np.ndarray]:
-    """The (int32, int64) arrays the kernels write the records of one batch into."""
-    return tuple(np.zeros((replicas, len(RECORD_GROUPS[dt]), batch), dt) for dt in (np.int32, np.int64))
+def record_buffers(replicas: int, batch: int, empty: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The (int32, int64) arrays the kernels write the records of `batch` grains into
+    (zeros, or uninitialised with empty=True where every column read is written first)."""
+    make = np.empty if empty else np.zeros
+    return tuple(make((replicas, len(RECORD_GROUPS[dt]), batch), dt) for dt in (np.int32, np.int64))
 
 
 def records_from_buffers(out32: np.ndarray, out64: np.ndarray, n: int) -> dict[str, np.ndarray]:
@@ -84,6 +86,23 @@ def concat_records(parts: list[dict[str, np.ndarray]], replicas: int) -> dict[st
     if len(parts) == 1:
         return {n: parts[0][n] for n in RECORD_FIELDS}
     return {n: np.concatenate([p[n] for p in parts], axis=1) for n in RECORD_FIELDS}
+
+
+def split_records(parts: list[dict[str, np.ndarray]], n: int) -> tuple[list, list]:
+    """Consecutive parts cut after their first n grains: (the parts up to there, the parts
+    after), as views (nothing is copied)."""
+    head, tail = [], []
+    for part in parts:
+        k = part[RECORD_FIELDS[0]].shape[1]
+        if n >= k:
+            head.append(part)
+        elif n <= 0:
+            tail.append(part)
+        else:
+            head.append({name: v[:, :n] for name, v in part.items()})
+            tail.append({name: v[:, n:] for name, v in part.items()})
+        n -= k
+    return head, tail
 
 
 def totals_from_rows(rows: np.ndarray) -> dict[str, np.ndarray]:

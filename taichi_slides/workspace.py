@@ -167,14 +167,15 @@ class Workspace:
 
     # --- closing an avalanche -------------------------------------------------
     @ti.func
-    def finish_record(self, r, g, av: ti.template(), out32: ti.template(), out64: ti.template()):
-        """Store the record of grain g (an `Avalanche`) in the host buffers (schema.
-        record_buffers, in their stored dtypes) and add it to the running totals."""
+    def finish_record(self, r, g, slot, av: ti.template(), out32: ti.template(), out64: ti.template()):
+        """Store the record of the call's grain g (an `Avalanche`) at column `slot` of the
+        host buffers (schema.record_buffers, in their stored dtypes) and add it to the
+        running totals."""
         for name in ti.static(RECORD_FIELDS):
             if ti.static(RECORD_IS_INT32[name]):
-                out32[r, ti.static(RECORD_ROW[name]), g] = av[name]
+                out32[r, ti.static(RECORD_ROW[name]), slot] = av[name]
             else:
-                out64[r, ti.static(RECORD_ROW[name]), g] = av[name]
+                out64[r, ti.static(RECORD_ROW[name]), slot] = av[name]
         # Plain read-modify-write, not `+=`: Taichi compiles `field[...] += v` to an
         # atomic (a `lock`ed instruction on x64) even inside the serial per-replica
         # loop, and each replica owns its row of every field.

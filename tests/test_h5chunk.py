@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides import ModelConfig, RunConfig, h5chunk, recorder
+from taichi_slides import ModelConfig, RunConfig, h5chunk, recorder, schema
 from taichi_slides.recorder import RunWriter, read_run
 from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 
@@ -199,3 +199,30 @@ def test_encoding_threads_store_the_same_bytes(tmp_path, compressor):
             for c0 in range(0, 5 * step, step):
                 assert a.id.read_direct_chunk((0, c0)) == b.id.read_direct_chunk((0, c0)), (k, c0)
             assert np.array_equal(a[()], np.concatenate([x[k] for x in blocks], axis=1))
+
+
+def test_appending_parts_equals_appending_their_join(tmp_path):
+    """The runner hands over consecutive parts (views of the kernels' buffers): chunks that
+    span parts are joined, and the file is byte for byte the file of the joined blocks."""
+    step = recorder.record_chunk(2)
+    rng = np.random.default_rng(11)
+    parts = [random_records(rng, 2, n) for n in (30, step - 30, 5, 2 * step + 1, 1, step - 6)]
+    head, tail = schema.split_records(parts, step + 10)
+    assert sum(p["size"].shape[1] for p in head) == step + 10
+    assert np.shares_memory(tail[0]["size"], parts[3]["size"]) and len(tail) == 3  # views, no copies
+    joined = {k: np.concatenate([p[k] for p in parts], axis=1) for k in RECORD_FIELDS}
+    paths = [tmp_path / "parts.h5", tmp_path / "joined.h5"]
+    w = new_writer(paths[0])
+    w.append_records(head)
+    w.append_records(tail)
+    finish(w, 2, joined["size"].shape[1])
+    w = new_writer(paths[1])
+    w.append_records({k: v[:, :step + 10] for k, v in joined.items()})
+    w.append_records({k: v[:, step + 10:] for k, v in joined.items()})
+    finish(w, 2, joined["size"].shape[1])
+    with h5py.File(paths[0], "r") as a, h5py.File(paths[1], "r") as b:
+        for k in RECORD_FIELDS:
+            assert np.array_equal(a["records"][k][()], joined[k]), k
+            for c0 in range(0, joined[k].shape[1] // step * step, step):
+                assert a["records"][k].id.read_direct_chunk((0, c0)) == \
+                    b["records"][k].id.read_direct_chunk((0, c0)), (k, c0)
