@@ -414,7 +414,9 @@ class RunWriter:
 
     def __init__(self, final_path: str, temp_path: str, h5: h5py.File | None = None):
         self.final_path, self.temp_path, self.h5 = final_path, temp_path, h5
-        self._direct: dict[str, bool] = {}  # dataset name -> whole chunks written as stored
+        # /records, looked up once (h5py's lookups cost about 10 ns per recorded grain):
+        # (name, dataset, grains per chunk, dtype, whole chunks written as stored?)
+        self._record_sets: list[tuple] | None = None
         # Threads that encode record chunks side by side (`h5chunk.encode_all`): the run's
         # CPU threads, which idle while the records are written (runner sets it).
         self.encode_threads = 1
@@ -530,16 +532,18 @@ class RunWriter:
         chunks at once on `encode_threads` threads; a partial chunk at either end goes
         through HDF5's filters.  Only a chunk that spans two parts is copied."""
         parts = [records] if isinstance(records, dict) else list(records)
+        if self._record_sets is None:
+            self._record_sets = [(name, ds, ds.chunks[1] if ds.chunks else 0, ds.dtype, self._direct_ok(ds))
+                                 for name, ds in self.h5["records"].items()]
         plans, chunks = [], []
-        for name, ds in self.h5["records"].items():
+        for name, ds, step, dtype, direct in self._record_sets:
             blocks = [p[name] for p in parts if p[name].shape[1]]
             start = ds.shape[1]
             end = start + sum(b.shape[1] for b in blocks)
-            cols = _Columns(blocks, start, ds.dtype)
-            if not self._direct_ok(ds):
+            cols = _Columns(blocks, start, dtype)
+            if not direct:
                 plans.append((ds, cols, start, end, end, []))
                 continue
-            step = ds.chunks[1]
             first = min(end, -(-start // step) * step)  # the first chunk boundary at or after start
             last = max(first, end // step * step)        # the last one at or before end
             offsets = list(range(first, last, step))
@@ -555,13 +559,12 @@ class RunWriter:
             if cols.end > last:
                 ds[:, last:] = cols.get(last, cols.end)
 
-    def _direct_ok(self, ds) -> bool:
+    @staticmethod
+    def _direct_ok(ds) -> bool:
         """Whole chunks may be written as stored only under the pipeline `h5chunk`
         encodes, with all replicas in one chunk (files of other versions fall back)."""
-        if ds.name not in self._direct:
-            self._direct[ds.name] = (h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
-                                     and ds.chunks is not None and ds.chunks[0] == ds.shape[0])
-        return self._direct[ds.name]
+        return (h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
+                and ds.chunks is not None and ds.chunks[0] == ds.shape[0])
 
     @_writing
     def checkpoint(self, state: dict[str, Any], summary: dict[str, Any],
