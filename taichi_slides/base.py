@@ -193,7 +193,8 @@ class EngineBase:
         instead of a random one.  progress: callable(n_done) after each batch.
         should_stop: callable checked between batches; when it says True the run
         ends early and returns the records of the grains driven so far.  The
-        returned arrays are fresh (never views of the kernel's buffers).
+        returned arrays are views of buffers made for this call, which the kernels
+        filled in place and nothing writes to afterwards: callers may keep them.
         """
         if not (isinstance(grains, (int, np.integer)) and grains >= 0):
             raise ConfigError(f"grains must be an integer >= 0, got {grains!r}")
@@ -226,7 +227,8 @@ class EngineBase:
         that ends there holds nothing back.  Records never depend on how grains fall
         into calls.  `state()` is the state at the records returned (saved by the
         kernel); `run` refuses while a replica leads.  `run_ahead(0, 0)` brings every
-        replica level.  The returned arrays are fresh (never views of the kernel's buffers):
+        replica level.  The returned arrays are views of buffers made for this call
+        (the kernel writes the records in place; nothing writes to them afterwards):
         callers may keep them.
         """
         if not self.ahead:

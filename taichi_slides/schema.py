@@ -75,19 +75,6 @@ def records_from_buffers(out32: np.ndarray, out64: np.ndarray, n: int) -> dict[s
             for name in RECORD_FIELDS}
 
 
-def empty_records(replicas: int) -> dict[str, np.ndarray]:
-    return {n: np.zeros((replicas, 0), RECORD_DTYPES[n]) for n in RECORD_FIELDS}
-
-
-def concat_records(parts: list[dict[str, np.ndarray]], replicas: int) -> dict[str, np.ndarray]:
-    """The parts joined along the grains (one part: its own arrays, not a copy)."""
-    if not parts:
-        return empty_records(replicas)
-    if len(parts) == 1:
-        return {n: parts[0][n] for n in RECORD_FIELDS}
-    return {n: np.concatenate([p[n] for p in parts], axis=1) for n in RECORD_FIELDS}
-
-
 def split_records(parts: list[dict[str, np.ndarray]], n: int) -> tuple[list, list]:
     """Consecutive parts cut after their first n grains: (the parts up to there, the parts
     after), as views (nothing is copied)."""
