@@ -417,6 +417,7 @@ class RunWriter:
         # /records, looked up once (h5py's lookups cost about 10 ns per recorded grain):
         # (name, dataset, grains per chunk, dtype, whole chunks written as stored?)
         self._record_sets: list[tuple] | None = None
+        self._open_chunk: dict[str, np.ndarray] = {}  # name -> records of the partial chunk at the end
         # Threads that encode record chunks side by side (`h5chunk.encode_all`): the run's
         # CPU threads, which idle while the records are written (runner sets it).
         self.encode_threads = 1
@@ -527,10 +528,13 @@ class RunWriter:
     def append_records(self, records: dict[str, np.ndarray] | list[dict[str, np.ndarray]]) -> None:
         """Append (R, n) blocks, or consecutive parts of them (a list, in driving order).
 
-        The whole chunks among them are encoded here and written as stored (`h5chunk`:
+        Every chunk an append touches is encoded here and written as stored (`h5chunk`:
         the same bytes HDF5's filters would decode, made about 4x faster), all fields'
-        chunks at once on `encode_threads` threads; a partial chunk at either end goes
-        through HDF5's filters.  Only a chunk that spans two parts is copied."""
+        chunks at once on `encode_threads` threads.  The chunk at the end, if partial,
+        is stored padded with zeros (HDF5 stores an edge chunk whole, and reads only the
+        part inside the extent); its records are kept, so that the next append rewrites
+        it whole without reading it back.  Only a chunk that spans two parts is copied.
+        Datasets of other pipelines (files of other versions) go through HDF5's filters."""
         parts = [records] if isinstance(records, dict) else list(records)
         if self._record_sets is None:
             self._record_sets = [(name, ds, ds.chunks[1] if ds.chunks else 0, ds.dtype, self._direct_ok(ds))
@@ -538,26 +542,38 @@ class RunWriter:
         plans, chunks = [], []
         for name, ds, step, dtype, direct in self._record_sets:
             blocks = [p[name] for p in parts if p[name].shape[1]]
-            start = ds.shape[1]
-            end = start + sum(b.shape[1] for b in blocks)
-            cols = _Columns(blocks, start, dtype)
-            if not direct:
-                plans.append((ds, cols, start, end, end, []))
+            if not blocks:
                 continue
-            first = min(end, -(-start // step) * step)  # the first chunk boundary at or after start
-            last = max(first, end // step * step)        # the last one at or before end
-            offsets = list(range(first, last, step))
-            chunks += [cols.get(c0, c0 + step) for c0 in offsets]  # views, mostly: shuffle gathers
-            plans.append((ds, cols, start, first, last, offsets))
+            start = ds.shape[1]
+            if not direct:
+                plans.append((ds, _Columns(blocks, start, dtype), None))
+                continue
+            c0 = start // step * step  # the chunk the append begins in, from its start
+            if start > c0:
+                held = self._open_chunk.get(name)
+                if held is None or held.shape[1] != start - c0:  # e.g. after a resume: read it once
+                    held = ds[:, c0:start]
+                blocks.insert(0, held)
+            cols = _Columns(blocks, c0, dtype)
+            offsets = list(range(c0, cols.end, step))
+            for c in offsets:
+                piece = cols.get(c, min(c + step, cols.end))
+                if piece.shape[1] < step:  # the partial chunk at the end: kept, and stored padded
+                    self._open_chunk[name] = piece = np.array(piece)
+                    piece = np.concatenate([piece, np.zeros((piece.shape[0], step - piece.shape[1]), dtype)], 1)
+                elif c + step == cols.end:
+                    self._open_chunk.pop(name, None)
+                chunks.append(piece)  # views, mostly: the shuffle gathers
+            plans.append((ds, cols, offsets))
         encoded = iter(h5chunk.encode_all(chunks, RECORD_GZIP_LEVEL, self.encode_threads))
-        for ds, cols, start, first, last, offsets in plans:
+        for ds, cols, offsets in plans:
+            start = ds.shape[1]
             ds.resize(cols.end, axis=1)
-            if first > start:
-                ds[:, start:first] = cols.get(start, first)
-            for c0 in offsets:
-                ds.id.write_direct_chunk((0, c0), next(encoded))
-            if cols.end > last:
-                ds[:, last:] = cols.get(last, cols.end)
+            if offsets is None:  # through HDF5's filters
+                ds[:, start:] = cols.get(start, cols.end)
+                continue
+            for c in offsets:
+                ds.id.write_direct_chunk((0, c), next(encoded))
 
     @staticmethod
     def _direct_ok(ds) -> bool:

@@ -96,15 +96,18 @@ def random_records(rng, replicas, n):
 
 def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor, monkeypatch):
     """Appends that start and end inside chunks, span several whole chunks, or fit in one
-    chunk: the file holds exactly the records, and the whole chunks took the direct path."""
+    chunk: the file holds exactly the records, every chunk an append touched was encoded
+    whole by h5chunk (a partial one padded), and none went through HDF5's filters."""
     step = recorder.record_chunk(2)
     rng = np.random.default_rng(6)
     sizes = [100, step - 100, 3 * step + 17, 5, step, 2 * step - 22, 1]
     blocks = [random_records(rng, 2, n) for n in sizes]
-    encoded = []
-    real_encode = h5chunk.encode
+    encoded, filtered = [], []
+    real_encode, real_setitem = h5chunk.encode, h5py.Dataset.__setitem__
     monkeypatch.setattr(h5chunk, "encode", lambda chunk, level: encoded.append(chunk.shape) or
                         real_encode(chunk, level))
+    monkeypatch.setattr(h5py.Dataset, "__setitem__", lambda ds, key, value: (
+        filtered.append(ds.name) if ds.name.startswith("/records") else None, real_setitem(ds, key, value))[1])
     w = new_writer(tmp_path / "run.h5")
     for b in blocks:
         w.append_records(b)
@@ -114,10 +117,11 @@ def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor
         want = np.concatenate([b[k] for b in blocks], axis=1)
         assert data.records[k].dtype == RECORD_DTYPES[k]
         assert np.array_equal(data.records[k], want), k
-    # whole chunks inside an append: [step, 4 step) of the third and [6 step, 7 step) of the sixth
-    # (the fifth, [4 step + 22, 5 step + 22), contains no whole chunk)
-    assert len(encoded) == 4 * len(RECORD_FIELDS)
+    # chunks touched by the appends, which end at 100, step, 4 step + 17, 4 step + 22,
+    # 5 step + 22, 7 step and 7 step + 1: 1 + 1 + 4 + 1 + 2 + 2 + 1
+    assert len(encoded) == 12 * len(RECORD_FIELDS)
     assert all(shape == (2, step) for shape in encoded)
+    assert filtered == []
 
 
 def test_other_pipelines_fall_back_to_hdf5s_filters(tmp_path, monkeypatch):
