@@ -28,8 +28,10 @@ from .base import EngineBase
 from .lattice import BOTTOM_SINK
 from .rules import rule_i_mode
 from .schema import record_buffers
-from .workspace import (TOTALS_STRIDE, Avalanche, RecordBuffer32, RecordBuffer64, ReplicaCounts, SavedHeights,
-                        SavedRows, Workspace, run_params_struct)
+from .workspace import (CALL_ROWS, TOTALS_STRIDE, Avalanche, CallCounts, RecordBuffer32, RecordBuffer64,
+                        SavedHeights, SavedRows, Workspace, run_params_struct)
+
+NEED, CAP, FIRST, DONE = (CALL_ROWS.index(k) for k in ("need", "cap", "first", "done"))
 
 
 @ti.data_oriented
@@ -224,21 +226,20 @@ class FastWorkspace(Workspace):
             saved_rows[r, TOTALS_STRIDE] = self.grain_index[r]
 
     @ti.kernel
-    def run_batch(self, need: ReplicaCounts, cap: ReplicaCounts, first: ReplicaCounts, done: ReplicaCounts,
-                  saved_h: SavedHeights, saved_rows: SavedRows,
+    def run_batch(self, counts: CallCounts, saved_h: SavedHeights, saved_rows: SavedRows,
                   seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
                   column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
         says how many; their records go to columns first[r], first[r] + 1, ... of the
-        buffers.  Running ahead, each state after its need[r] grains is saved
+        buffers (need, cap, first, done: the rows of `counts`, CALL_ROWS).  Running ahead, each state after its need[r] grains is saved
         (`save_state`).  (The arguments from seed to column: `RunParams`.)"""
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
                 p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
-                g, n_need, n_cap, slot0 = 0, need[r], cap[r], first[r]
+                g, n_need, n_cap, slot0 = 0, counts[NEED, r], counts[CAP, r], counts[FIRST, r]
                 # one loop, one inlined avalanche: a second call site doubles the compile time
                 while True:
                     if g == n_need:  # the share is driven
@@ -254,7 +255,7 @@ class FastWorkspace(Workspace):
                             break
                     self.avalanche(r, g, slot0 + g, p, disorder, rule_i, out32, out64)
                     g += 1
-                done[r] = g
+                counts[DONE, r] = g
 
 
 class FastEngine(EngineBase):
@@ -280,11 +281,10 @@ class FastEngine(EngineBase):
 
     def _call(self, need, cap, column: int, out: tuple[np.ndarray, np.ndarray], first) -> np.ndarray:
         """One kernel call (need, cap and first: per replica, or one count for all); returns done."""
-        R = self.replicas
-        need, cap, first = (np.broadcast_to(np.asarray(x, np.int32), (R,)).copy() for x in (need, cap, first))
-        done = np.zeros(R, np.int32)
-        self._ws.run_batch(need, cap, first, done, *self._saved, *self._params(column), *self._switches(), *out)
-        return done
+        counts = np.zeros((len(CALL_ROWS), self.replicas), np.int32)
+        counts[NEED], counts[CAP], counts[FIRST] = need, cap, first
+        self._ws.run_batch(counts, *self._saved, *self._params(column), *self._switches(), *out)
+        return counts[DONE]
 
     def _switches(self) -> tuple[str, str]:
         """The compile-time switches: the disorder kind and rule (i)'s mode (`rules.rule_i_mode`)."""

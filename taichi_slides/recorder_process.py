@@ -248,9 +248,13 @@ class BackgroundWriter:
 
     # --- writing ------------------------------------------------------------------
     def append_records(self, records) -> None:
-        # contiguous, so that they go out of band (the runner hands over slices)
+        # one contiguous array per field, so that it goes out of band in one piece (the
+        # runner hands over consecutive parts, views of the kernels' buffers)
         parts = [records] if isinstance(records, dict) else records
-        self._send("append_records", [{k: np.ascontiguousarray(v) for k, v in p.items()} for p in parts])
+        if not parts:
+            return
+        self._send("append_records", {k: np.ascontiguousarray(parts[0][k]) if len(parts) == 1
+                                      else np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]})
 
     def update_maps(self, maps, sizes, grains) -> None:
         self._send("update_maps", maps, sizes, grains)

@@ -33,7 +33,10 @@ TOTALS_STRIDE = 16  # i64 columns per replica row of `totals` (len(TOTAL_FIELDS)
 assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
 
 # The host buffers the kernels write records into (schema.record_buffers).
-ReplicaCounts = ti.types.ndarray(dtype=ti.i32, ndim=1)  # one grain count per replica
+# A call's grain counts, one column per replica: rows CALL_ROWS (one array, not four: each
+# array argument costs a few microseconds of Taichi's Python per call).
+CallCounts = ti.types.ndarray(dtype=ti.i32, ndim=2)
+CALL_ROWS = ("need", "cap", "first", "done")
 # The state kept while replicas run ahead (host arrays, `EngineBase._saved`): heights
 # (R, N), and per replica the totals' row then the grains driven (R, TOTALS_STRIDE + 1).
 SavedHeights = ti.types.ndarray(dtype=ti.i32, ndim=2)

@@ -230,3 +230,15 @@ def test_appending_parts_equals_appending_their_join(tmp_path):
             for c0 in range(0, joined[k].shape[1] // step * step, step):
                 assert a["records"][k].id.read_direct_chunk((0, c0)) == \
                     b["records"][k].id.read_direct_chunk((0, c0)), (k, c0)
+
+
+def test_an_empty_append_changes_nothing(tmp_path):
+    step = recorder.record_chunk(2)
+    recs = random_records(np.random.default_rng(12), 2, step + 3)
+    w = new_writer(tmp_path / "run.h5")
+    w.append_records(recs)
+    w.append_records([])
+    w.append_records({k: v[:, :0] for k, v in recs.items()})
+    finish(w, 2, step + 3)
+    data = read_run(str(tmp_path / "run.h5"))
+    assert all(np.array_equal(data.records[k], recs[k]) for k in RECORD_FIELDS)
