@@ -203,11 +203,19 @@ class EngineBase:
         if grains > MAX_RECORD_COLUMNS:
             raise ConfigError(f"grains must be at most {MAX_RECORD_COLUMNS} per call of run, got {grains}")
         self._refuse_lead("run")
-        out = record_buffers(self.replicas, grains, empty=True)  # the kernels write the records in place
+        out = record_buffers(self.replicas, grains, empty=True)
+        # On the CPU the kernels write the records in place (they get the arrays' memory); a
+        # GPU copies each array argument both ways on every call, so it gets one batch's.
+        window = record_buffers(self.replicas, min(self.batch, grains), empty=True) if runtime.is_gpu() else None
         done = 0
         while done < grains and not (should_stop is not None and should_stop()):
             n = int(min(self.batch, grains - done))
-            self._run_batch(n, -1 if column is None else int(column), out, done)
+            if window is None:
+                self._run_batch(n, -1 if column is None else int(column), out, done)
+            else:
+                self._run_batch(n, -1 if column is None else int(column), window, 0)
+                for whole, part in zip(out, window):
+                    whole[:, :, done:done + n] = part[:, :, :n]
             if self._ws.check:
                 self._content_parts.append(self._ws.content.to_numpy()[:, :n])
             done += n

@@ -559,7 +559,8 @@ class RunWriter:
             for c in offsets:
                 piece = cols.get(c, min(c + step, cols.end))
                 if piece.shape[1] < step:  # the partial chunk at the end: kept, and stored padded
-                    self._open_chunk[name] = piece = np.array(piece)
+                    piece = piece if piece.base is None else piece.copy()  # a view would keep its block
+                    self._open_chunk[name] = piece
                     piece = np.concatenate([piece, np.zeros((piece.shape[0], step - piece.shape[1]), dtype)], 1)
                 elif c + step == cols.end:
                     self._open_chunk.pop(name, None)

@@ -266,6 +266,22 @@ def test_identical_across_batch_sizes():
     assert np.array_equal(ha, hb)
 
 
+@pytest.mark.parametrize("engine_class", [FastEngine, DenseEngine])
+def test_a_gpus_batch_window_gives_the_same_records(monkeypatch, engine_class):
+    """On a GPU `run` hands the kernels one batch's record buffer (each array argument is
+    copied both ways per call) instead of writing in place: the same records either way."""
+    cfg = ModelConfig(L=10, W=7, mu0=0.45, sigma_c=3)
+    results = []
+    for gpu in (False, True):
+        monkeypatch.setattr(runtime, "is_gpu", lambda gpu=gpu: gpu)
+        with engine_class(cfg, replicas=3, seed=123, batch=7) as eng:
+            eng.initialize("random")
+            results.append(eng.run(40))
+    for k in RECORD_FIELDS:
+        assert results[0][k].shape == (3, 40)
+        assert np.array_equal(results[0][k], results[1][k]), k
+
+
 def test_identical_across_a_cut_and_resume():
     cfg = ModelConfig(L=10, W=7, mu0=0.45, sigma_c=3)
     full, h_full = _reference_run()
