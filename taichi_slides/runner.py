@@ -48,6 +48,8 @@ TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 # reporting it.
 FLUSH_SECONDS = 2.0
 FLUSH_BYTES = 1 << 20
+# Record chunks are encoded on the run's threads, up to this many (h5chunk.encode_all).
+ENCODE_THREADS = 8
 
 
 @dataclass(frozen=True)
@@ -178,7 +180,8 @@ def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None):
             writer = RunWriter.create(plan.out, plan.model, run, plan.scene, plan.run.recorded_fields,
                                       plan.run.maps)
         # the kernels' threads idle while records are written: the chunks are encoded on as many
-        writer.encode_threads = plan.run.threads or os.cpu_count() or 1
+        # (at most ENCODE_THREADS: an append has a few dozen chunks, each in flight a chunk's copy)
+        writer.encode_threads = min(ENCODE_THREADS, plan.run.threads or os.cpu_count() or 1)
         return writer
     if plan.resume:
         child.open_copy(run, recorded)
