@@ -207,13 +207,12 @@ class EngineBase:
         # On the CPU the kernels write the records in place (they get the arrays' memory); a
         # GPU copies each array argument both ways on every call, so it gets one batch's.
         window = record_buffers(self.replicas, min(self.batch, grains), empty=True) if runtime.is_gpu() else None
+        column = -1 if column is None else int(column)
         done = 0
         while done < grains and not (should_stop is not None and should_stop()):
             n = int(min(self.batch, grains - done))
-            if window is None:
-                self._run_batch(n, -1 if column is None else int(column), out, done)
-            else:
-                self._run_batch(n, -1 if column is None else int(column), window, 0)
+            self._run_batch(n, column, *((out, done) if window is None else (window, 0)))
+            if window is not None:
                 for whole, part in zip(out, window):
                     whole[:, :, done:done + n] = part[:, :, :n]
             if self._ws.check:

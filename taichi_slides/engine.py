@@ -233,8 +233,9 @@ class FastWorkspace(Workspace):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
         says how many; their records go to columns first[r], first[r] + 1, ... of the
-        buffers (need, cap, first, done: the rows of `counts`, CALL_ROWS).  Running ahead, each state after its need[r] grains is saved
-        (`save_state`).  (The arguments from seed to column: `RunParams`.)"""
+        buffers (need, cap, first, done: the rows of `counts`, CALL_ROWS).  Running ahead,
+        each state after its need[r] grains is saved (`save_state`).  (The arguments from
+        seed to column: `RunParams`.)"""
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:

@@ -96,14 +96,19 @@ def deflate(data, level: int) -> bytes:
 
 
 def _pack(chunk: np.ndarray, level: int) -> bytes:
+    """The chunk shuffled and deflated (the filters before the checksum)."""
     return deflate(shuffle(chunk), level)
+
+
+def _sealed(packed: bytes) -> bytes:
+    """Packed bytes followed by their Fletcher-32 (4 bytes, little-endian)."""
+    return packed + fletcher32(packed).to_bytes(4, "little")
 
 
 def encode(chunk: np.ndarray, level: int) -> bytes:
     """The stored bytes of one whole chunk under PIPELINE: shuffled, deflated, and
     followed by the Fletcher-32 of the deflated bytes (4 bytes, little-endian)."""
-    packed = _pack(chunk, level)
-    return packed + fletcher32(packed).to_bytes(4, "little")
+    return _sealed(_pack(chunk, level))
 
 
 def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[bytes]:
@@ -118,4 +123,4 @@ def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[b
     if pool is None:
         pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="h5chunk")
     futures = [pool.submit(_pack, c, level) for c in chunks]
-    return [p + fletcher32(p).to_bytes(4, "little") for p in (f.result() for f in futures)]
+    return [_sealed(f.result()) for f in futures]

@@ -558,10 +558,10 @@ class RunWriter:
             offsets = list(range(c0, cols.end, step))
             for c in offsets:
                 piece = cols.get(c, min(c + step, cols.end))
-                if piece.shape[1] < step:  # the partial chunk at the end: kept, and stored padded
-                    piece = piece if piece.base is None else piece.copy()  # a view would keep its block
-                    self._open_chunk[name] = piece
-                    piece = np.concatenate([piece, np.zeros((piece.shape[0], step - piece.shape[1]), dtype)], 1)
+                if piece.shape[1] < step:  # the partial chunk at the end: stored padded, its records kept
+                    padded = np.zeros((piece.shape[0], step), dtype)
+                    padded[:, :piece.shape[1]] = piece
+                    self._open_chunk[name], piece = padded[:, :piece.shape[1]], padded
                 elif c + step == cols.end:
                     self._open_chunk.pop(name, None)
                 chunks.append(piece)  # views, mostly: the shuffle gathers
