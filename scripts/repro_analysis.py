@@ -301,7 +301,10 @@ class Cache:
 
     def __init__(self, plan):
         self.dir = plan.runs_dir / "analysis"
-        code = b"".join(Path(m.__file__).read_bytes() for m in (A, sys.modules[__name__], paper))
+        # the analysis is a package: every module of it, in a fixed order
+        sources = sorted(Path(A.__file__).parent.glob("*.py")) + [Path(m.__file__) for m in
+                                                                 (sys.modules[__name__], paper)]
+        code = b"".join(p.read_bytes() for p in sources)
         self.code = hashlib.sha256(code).hexdigest()[:12]
 
     def get(self, name, files, compute):

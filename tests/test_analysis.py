@@ -8,6 +8,7 @@ import pytest
 from taichi_slides import analysis as A
 from taichi_slides.analysis import (conditional_mean, cumulative, fit_cumulative, fit_power_law,
                                     fit_scaling, log_binned_density, multifractal_spectrum)
+from taichi_slides.analysis.state import _downward_tables
 from taichi_slides.config import ModelConfig
 from taichi_slides.lattice import build_neighbours
 
@@ -265,7 +266,7 @@ def test_mean_interval_and_current_by_hand():
 @pytest.mark.parametrize("boundary,W", [("open", 7), ("periodic", 7), ("periodic", 1), ("open", 1)])
 def test_downward_tables_are_the_lattice_tables(boundary, W):
     nb = build_neighbours(ModelConfig(L=6, W=W, mu0=0.5, boundary=boundary))
-    left, right = A._downward_tables(6, W, boundary == "periodic")
+    left, right = _downward_tables(6, W, boundary == "periodic")
     assert np.array_equal(left, np.where(nb.down_left < 0, -1, nb.down_left))
     assert np.array_equal(right, np.where(nb.down_right < 0, -1, nb.down_right))
 

@@ -2,9 +2,12 @@
 
 Each check runs in a fresh interpreter: this test session has Taichi loaded.
 """
+import ast
 import os
 import subprocess
 import sys
+
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # What reads files or draws: the schema, the reader, the renderer, sweeps, the
@@ -14,8 +17,25 @@ TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.la
                "taichi_slides.render",
                "taichi_slides.sweep", "taichi_slides.analysis"]
 FIGURE_SCRIPTS = ["paper", "reproduce", "repro_analysis", "repro_draw", "repro_results"]
-ALL_MODULES = sorted(f"taichi_slides.{f[:-3]}" for f in os.listdir(os.path.join(ROOT, "taichi_slides"))
-                     if f.endswith(".py") and f != "__init__.py")
+
+
+def package_modules(package: str) -> list[str]:
+    """Every module of a package and of its subpackages (subpackages themselves included)."""
+    base = os.path.join(ROOT, *package.split("."))
+    out = []
+    for f in sorted(os.listdir(base)):
+        if f.endswith(".py") and f != "__init__.py":
+            out.append(f"{package}.{f[:-3]}")
+        elif os.path.isfile(os.path.join(base, f, "__init__.py")):
+            out += [f"{package}.{f}"] + package_modules(f"{package}.{f}")
+    return out
+
+
+ALL_MODULES = package_modules("taichi_slides")
+ANALYSIS = [m for m in ALL_MODULES if m.startswith("taichi_slides.analysis.")]
+# the analysis' layers, lowest first: a module imports only modules before it (no cycles)
+ANALYSIS_ORDER = ["bootstrap", "histograms", "estimators", "windows", "distributions", "geometry", "outflow",
+                  "state", "scaling", "pooling", "transition", "pipeline"]
 
 
 def run_python(code: str) -> subprocess.CompletedProcess:
@@ -51,3 +71,22 @@ def test_every_module_imports_alone():
             "    importlib.import_module(m)\n")
     proc = run_python(code)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("module", ANALYSIS)
+def test_every_analysis_module_imports_alone_without_taichi(module):
+    proc = run_python(f"import sys, {module}\nassert 'taichi' not in sys.modules, sorted(sys.modules)\n")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_analysis_modules_import_only_lower_layers():
+    names = sorted(m.rsplit(".", 1)[1] for m in ANALYSIS)
+    assert names == sorted(ANALYSIS_ORDER), "a new analysis module needs its place in ANALYSIS_ORDER"
+    for k, name in enumerate(ANALYSIS_ORDER):
+        path = os.path.join(ROOT, "taichi_slides", "analysis", name + ".py")
+        tree = ast.parse(open(path).read())
+        used = {n.module.split(".")[0] for n in ast.walk(tree)
+                if isinstance(n, ast.ImportFrom) and n.level == 1 and n.module}
+        assert used <= set(ANALYSIS_ORDER[:k]), f"{name} imports {sorted(used - set(ANALYSIS_ORDER[:k]))}"
+        assert not any(isinstance(n, ast.ImportFrom) and n.level == 1 and not n.module for n in ast.walk(tree)), \
+            f"{name}: `from . import` reaches the package itself"

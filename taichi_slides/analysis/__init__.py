@@ -1,0 +1,66 @@
+"""Statistics of records: distributions, exponents with statistical and systematic errors.
+
+Pure functions of NumPy arrays (and of `Pool`, a plain container of arrays);
+nothing here reads files, plots or imports Taichi.  `taichi_slides.analyze` is
+the command line on top of it.  Every public name is importable from here
+(`from taichi_slides.analysis import fit_exponent`); each lives in the module
+of its job, which documents its conventions:
+
+=================  ==========================================================
+`bootstrap`        chains, blocks, the block bootstrap (stat), `systematic`
+                   (sys), `Estimate`, `AnalysisError`; the conventions
+`histograms`       per-block histograms on integer log bins, log-binned densities
+`estimators`       MLE and cumulative-slope estimators of tau on a window
+`windows`          effective exponents, the window rule, families of windows
+`distributions`    exponents tau with stat and sys (`fit_exponent`)
+`geometry`         conditional means <y | x> ~ x^e (D_par, zeta)
+`outflow`          the outflow J: intervals between events, J(t)
+`state`            mean height and slope of the pile
+`scaling`          across L: moment analysis, data collapses
+`pooling`          runs pooled into chains (`Pool`), by configuration and by L
+`transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
+`pipeline`         the whole analysis of a pool and of pools across L
+=================  ==========================================================
+
+Each module imports only the ones above it in this table (`bootstrap` at the
+bottom), and `pipeline` alone imports most of them.  A constant (BLOCKS,
+MIN_TAIL, ...) is read from the module that defines it: the name here is a
+copy, so a test that changes one patches that module (`analysis.windows.MIN_TAIL`).
+"""
+from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, block_index, bootstrap_weights, \
+    mean_per_grain, systematic
+from .histograms import PER_DECADE, BlockHistogram, block_histogram, log_binned_density
+from .estimators import binned_mle_tau, mle_tau
+from .windows import (EFF_PER_DECADE, FAMILY_FACTORS, FAMILY_MIN_SPAN, LARGE_XMIN, MIN_TAIL, MIN_WINDOW_EVENTS,
+                      MIN_WINDOW_VALUES, PLATEAU_TOL, TWO_SCALE, Effective, Windows, choose_windows,
+                      effective_exponents, window_family)
+from .distributions import (FAMILY_TAIL, ExponentFit, PowerLawFit, cumulative, fit_cumulative, fit_exponent,
+                            fit_power_law, window_estimate)
+from .geometry import CORRECTION_OMEGA, ScalingFit, conditional_mean, fit_conditional, fit_scaling
+from .outflow import CURRENT_WINDOW, CurrentSeries, current_series, mean_interval, outflow_current
+from .state import state_means, time_mean_height
+from .scaling import L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, moment_analysis, \
+    multifractal_spectrum
+from .pooling import Pool, avalanches, group_runs, pool_runs
+from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
+from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes
+
+__all__ = [
+    "BLOCKS", "BOOTSTRAP", "SEED", "AnalysisError", "Estimate", "block_index", "bootstrap_weights",
+    "mean_per_grain", "systematic",
+    "PER_DECADE", "BlockHistogram", "block_histogram", "log_binned_density",
+    "binned_mle_tau", "mle_tau",
+    "EFF_PER_DECADE", "FAMILY_FACTORS", "FAMILY_MIN_SPAN", "LARGE_XMIN", "MIN_TAIL", "MIN_WINDOW_EVENTS",
+    "MIN_WINDOW_VALUES", "PLATEAU_TOL", "TWO_SCALE", "Effective", "Windows", "choose_windows",
+    "effective_exponents", "window_family",
+    "FAMILY_TAIL", "ExponentFit", "PowerLawFit", "cumulative", "fit_cumulative", "fit_exponent",
+    "fit_power_law", "window_estimate",
+    "CORRECTION_OMEGA", "ScalingFit", "conditional_mean", "fit_conditional", "fit_scaling",
+    "CURRENT_WINDOW", "CurrentSeries", "current_series", "mean_interval", "outflow_current",
+    "state_means", "time_mean_height",
+    "L0", "LINEAR_Q_MIN", "MOMENT_Q", "X0", "Collapse", "MomentAnalysis", "collapse", "moment_analysis",
+    "multifractal_spectrum",
+    "Pool", "avalanches", "group_runs", "pool_runs",
+    "MU0_CRITERIA", "ExponentialFit", "fit_exponential", "mu0_star",
+    "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes",
+]
