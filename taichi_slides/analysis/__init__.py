@@ -15,20 +15,22 @@ of its job, which documents its conventions:
 `distributions`    exponents tau with stat and sys (`fit_exponent`)
 `geometry`         conditional means <y | x> ~ x^e (D_par, zeta)
 `outflow`          the outflow J: intervals between events, J(t)
-`state`            mean height and slope of the pile
+`state`            mean height and slope of the pile (final states, over a run)
 `scaling`          across L: moment analysis, data collapses
 `pooling`          runs pooled into chains (`Pool`), by configuration and by L
 `transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
 `pipeline`         the whole analysis of a pool and of pools across L
 =================  ==========================================================
 
-Each module imports only the ones above it in this table (`bootstrap` at the
-bottom), and `pipeline` alone imports most of them.  A constant (BLOCKS,
-MIN_TAIL, ...) is read from the module that defines it: the name here is a
-copy, so a test that changes one patches that module (`analysis.windows.MIN_TAIL`).
+The table is the dependency order: each module imports only modules listed
+before it (`bootstrap`, the lowest layer, imports none; `pipeline`, the top,
+most), so there are no cycles (tests/test_imports.py checks the order).  A
+constant (BLOCKS, MIN_TAIL, ...) is read from the module that defines it: the
+name here is a copy, so a test that changes one patches that module
+(`analysis.windows.MIN_TAIL`, not `analysis.MIN_TAIL`).
 """
-from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, block_index, bootstrap_weights, \
-    mean_per_grain, systematic
+from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, block_index, bootstrap_weights,
+                        mean_per_grain, systematic)
 from .histograms import PER_DECADE, BlockHistogram, block_histogram, log_binned_density
 from .estimators import binned_mle_tau, mle_tau
 from .windows import (EFF_PER_DECADE, FAMILY_FACTORS, FAMILY_MIN_SPAN, LARGE_XMIN, MIN_TAIL, MIN_WINDOW_EVENTS,
@@ -39,8 +41,8 @@ from .distributions import (FAMILY_TAIL, ExponentFit, PowerLawFit, cumulative, f
 from .geometry import CORRECTION_OMEGA, ScalingFit, conditional_mean, fit_conditional, fit_scaling
 from .outflow import CURRENT_WINDOW, CurrentSeries, current_series, mean_interval, outflow_current
 from .state import state_means, time_mean_height
-from .scaling import L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, moment_analysis, \
-    multifractal_spectrum
+from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, moment_analysis,
+                      multifractal_spectrum)
 from .pooling import Pool, avalanches, group_runs, pool_runs
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
 from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes

@@ -9,8 +9,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from scipy import optimize
 
-from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _num, _std, block_index, \
-    bootstrap_weights
+from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _num, _std, block_index,
+                        bootstrap_weights)
 from .histograms import _binned_counts
 
 MOMENT_Q = tuple(np.round(np.arange(0.5, 4.01, 0.25), 2))
