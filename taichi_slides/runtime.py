@@ -92,7 +92,8 @@ def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> 
     folder = offline_cache_folder()
     if folder is None:
         kwargs["offline_cache"] = False
-    else:
+    elif folder != os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+        # Taichi reads that variable itself, and warns when an argument repeats it
         kwargs["offline_cache_file_path"] = folder
     if arch in ("gpu", "cuda") and ctypes.util.find_library("cuda") is None:
         raise RuntimeSetupError(f"arch {arch!r} needs an NVIDIA driver (libcuda), and none is installed here")
