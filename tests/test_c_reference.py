@@ -6,19 +6,14 @@ the fast engine's bit for bit, on every golden case (open and periodic sides,
 memory 1 and 3, global disorder, steep hc / sigma_c, mu0 = 0 and 1) and on a
 periodic W = 1 lattice.  Skipped where no C compiler is installed.
 """
-import os
-import sys
-
 import numpy as np
 import pytest
 
 from taichi_slides import ModelConfig
+from taichi_slides import c_reference as ref
 from taichi_slides.engine import FastEngine
 from taichi_slides.schema import RECORD_DTYPES
 from tests.test_golden import CASES
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts"))
-from c_reference import ref  # noqa: E402
 
 TRANSIENT = 60  # grains driven before the compared ones (the C program's transient)
 EXTRA = {"periodic_W1": (dict(L=8, W=1, mu0=0.6, boundary="periodic"),

@@ -8,25 +8,40 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # What reads files or draws: the schema, the reader, the renderer, sweeps, the
-# analysis, and the figure scripts (which read the files the sweeps write).
+# analysis, and the reproduction but its variant stepper (it reads the files the
+# sweeps write and draws the figures).
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
                "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder_process",
                "taichi_slides.render",
-               "taichi_slides.sweep", "taichi_slides.analysis"]
-FIGURE_SCRIPTS = ["paper", "reproduce", "repro_analysis", "repro_draw", "repro_results"]
-ALL_MODULES = sorted(f"taichi_slides.{f[:-3]}" for f in os.listdir(os.path.join(ROOT, "taichi_slides"))
-                     if f.endswith(".py") and f != "__init__.py")
+               "taichi_slides.sweep", "taichi_slides.analysis", "taichi_slides.c_reference"]
+REPRODUCTION = ["taichi_slides.paper", "taichi_slides.paper.numbers", "taichi_slides.paper.campaign",
+                "taichi_slides.paper.experiments", "taichi_slides.paper.draw", "taichi_slides.paper.results",
+                "taichi_slides.paper.study"]
+
+
+def _modules() -> list:
+    """Every module and subpackage of taichi_slides, by name (a __main__ would run its command)."""
+    out = []
+    for folder, dirs, files in os.walk(os.path.join(ROOT, "taichi_slides")):
+        dirs[:] = [d for d in dirs if d != "__pycache__"]
+        package = os.path.relpath(folder, ROOT).replace(os.sep, ".")
+        out += [package if f == "__init__.py" else f"{package}.{f[:-3]}" for f in files
+                if f.endswith(".py") and f != "__main__.py"]
+    return sorted(m for m in out if m != "taichi_slides")
+
+
+ALL_MODULES = _modules()
 
 
 def run_python(code: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "scripts")])}
+    env = {**os.environ, "PYTHONPATH": ROOT}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                           timeout=120)
 
 
-def test_readers_renderer_sweep_analysis_and_figure_scripts_import_no_taichi():
+def test_readers_renderer_sweep_analysis_and_reproduction_import_no_taichi():
     code = ("import importlib, sys\n"
-            f"for m in {TAICHI_FREE + FIGURE_SCRIPTS!r}:\n"
+            f"for m in {TAICHI_FREE + REPRODUCTION!r}:\n"
             "    importlib.import_module(m)\n"
             "    assert 'taichi' not in sys.modules, m\n"
             "from taichi_slides.recorder import library_versions\n"

@@ -1,4 +1,4 @@
-"""scripts/reproduce.py: every output from one smoke call, with the data each figure
+"""scripts/reproduce.py (taichi_slides.paper): every output from one smoke call, with the data each figure
 should show; and a row in the committed results table for every number the paper
 states (issue 7's list)."""
 import json
@@ -8,10 +8,10 @@ import sys
 
 import pytest
 
+from taichi_slides.paper import campaign as reproduce
+from taichi_slides.paper import numbers as paper
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
-import paper  # noqa: E402
-import reproduce  # noqa: E402
 
 OUTPUTS = ["fig1.png", "fig2.png", "fig3.png", "fig4.png", "fig5.png", "fig6.png", "fig7.png", "fig8.png",
            "slope_vs_mu0.png", "convergence.png", "results.md", "results.json"]

@@ -1,20 +1,15 @@
-"""The variant stepper of the disagreement study (scripts/variants.py).
+"""The variant stepper of the disagreement study (taichi_slides.paper.variants).
 
 With every switch at "model" it must be the project's engine bit for bit, so
 that what a switch changes is the switch alone; each switch is checked against
 a case where its effect is known exactly.
 """
-import os
-import sys
-
 import numpy as np
 import pytest
 
 from taichi_slides import ModelConfig
 from taichi_slides.engine import FastEngine
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts"))
-from variants import VariantEngine  # noqa: E402
+from taichi_slides.paper.variants import VariantEngine
 
 
 def _run(engine_cls, cfg, grains=3000, seed=3, **kw):

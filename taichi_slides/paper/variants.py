@@ -1,4 +1,4 @@
-"""VARIANT READINGS of the paper's rules: a study tool for `scripts/reproduce.py`.
+"""VARIANT READINGS of the paper's rules: a study tool of the reproduction.
 
 This is NOT the project's engine.  The project's reading of the rules is
 MODEL.md, implemented once in `taichi_slides.rules` and run by

@@ -1,4 +1,4 @@
-"""The numbers behind the figures and the results table of scripts/reproduce.py.
+"""The numbers behind the figures and the results table of the reproduction.
 
 Reads the plan's run files (recorder.read_run) and the variant caches, and
 hands every array to `taichi_slides.analysis`: this module fits nothing itself.
@@ -24,8 +24,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-import paper
 from taichi_slides import analysis as A
+from taichi_slides.paper import numbers as paper
 from taichi_slides.recorder import read_run
 
 TAU_OBS = ("duration", "size", "mass")
@@ -301,7 +301,7 @@ class Cache:
 
     def __init__(self, plan):
         self.dir = plan.runs_dir / "analysis"
-        code = b"".join(Path(m.__file__).read_bytes() for m in (A, sys.modules[__name__], paper))
+        code = b"".join(_source(m) for m in (A, sys.modules[__name__], paper))
         self.code = hashlib.sha256(code).hexdigest()[:12]
 
     def get(self, name, files, compute):
@@ -321,6 +321,14 @@ class Cache:
             pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(tmp, path)
         return value
+
+
+def _source(module) -> bytes:
+    """A module's source; a package's is all of its files' (a change in any is a change)."""
+    if not hasattr(module, "__path__"):
+        return Path(module.__file__).read_bytes()
+    files = sorted(p for d in module.__path__ for p in Path(d).rglob("*.py"))
+    return b"".join(p.read_bytes() for p in files)
 
 
 def analyse(plan, variant_runs, progress) -> dict:

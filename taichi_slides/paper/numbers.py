@@ -1,5 +1,6 @@
 """The numbers Tadić's paper states (paper/tadic_landslides.tex), and the exact
-Dhar-Ramaswamy values of the mu0 = 1 limit, as plain data for scripts/reproduce.py.
+Dhar-Ramaswamy values of the mu0 = 1 limit, as plain data for the reproduction
+(`taichi_slides.paper`).
 
 Each entry says where in the paper the number stands.  Exponents are in the
 paper's (and MODEL.md's) convention: P(X >= x) ~ x^(1 - tau), i.e. a density

@@ -1,4 +1,4 @@
-"""The figures of scripts/reproduce.py, drawn from `repro_analysis.analyse`'s data.
+"""The figures of the reproduction, drawn from `experiments.analyse`'s data.
 
 Layout rules (a reader of the paper should read them like the paper's):
 insets sit in a corner the curves leave empty and the legend in another, so
@@ -10,8 +10,8 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-import paper
 from taichi_slides.analysis import multifractal_spectrum
+from taichi_slides.paper import numbers as paper
 from taichi_slides.render import toppling_map_figure
 
 INSET = 8       # pt, inset labels and ticks

@@ -1,9 +1,13 @@
-"""Build and run the plain C reference (`slides_ref.c`) from Python.
+"""Build and run the plain C reference (`scripts/c_reference/slides_ref.c`) from Python.
 
 `build()` compiles it with the system `cc -O2` into a cache folder (once per
 source version); `command()` gives the command line of one run, and
 `read_output()` reads what it wrote back into the project's record layout, so
 callers can compare it with the engines bit for bit.
+
+The C source stays in the repository, beside the scripts (it is no part of the
+package), found by its path from the repository root: a checkout or an editable
+install has it; elsewhere `build()` says in one line that it is absent.
 """
 from __future__ import annotations
 
@@ -18,16 +22,20 @@ import numpy as np
 from taichi_slides.config import ModelConfig
 from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS
 
-SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "slides_ref.c")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SOURCE = os.path.join(REPO, "scripts", "c_reference", "slides_ref.c")
 CFLAGS = ("-O2",)
 
 
 class NoCompiler(RuntimeError):
-    """No C compiler on this machine (or the build failed): the C comparison is skipped."""
+    """No C compiler on this machine, no C source, or the build failed: the C comparison is skipped."""
 
 
 def build(cache_dir: str | None = None) -> str:
     """Path of the compiled reference; compiles it when the source changed."""
+    if not os.path.exists(SOURCE):
+        raise NoCompiler(f"no C reference source at {SOURCE} (it is in the repository, not in an installed "
+                         "package): the C reference is skipped")
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise NoCompiler(f"no C compiler ({cc!r} not found): the C reference is skipped")
