@@ -1,0 +1,140 @@
+"""The floor, part by part (the engine alone against C's loop: a fixed cost per grain
+and a cost per toppling), and the large lattices (cost per toppling, memory per replica)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+import time
+
+from taichi_slides.bench.workloads import SEED, WORKLOADS
+
+
+def null_model(model: dict) -> dict:
+    """The workload's lattice with thresholds so high that no grain topples: a run of it
+    costs exactly the per-grain work (drive, record, totals, RNG), no per-toppling work."""
+    L = model["L"]
+    return {**model, "hc": 10**6, "sigma_c": 10**6 // (L + 3)}
+
+
+def floor_engine(cfg, grains: int, null: bool, replicas: int = 1, batch: int = 16384, ahead: bool = False):
+    """The fast engine alone (no file, one call per batch) after a transient of grains / 2:
+    the kernel of the floor table (one replica) and of the engine-alone speed-up."""
+    from taichi_slides.engine import FastEngine
+    eng = FastEngine(cfg, replicas=replicas, seed=SEED, batch=batch, ahead=ahead)
+    eng.initialize("empty" if null else "random")
+    eng.run(grains // 2)
+    return eng
+
+
+def kernel_once(eng, grains: int, null: bool) -> tuple[float, float]:
+    """(CPU seconds per grain, topplings per grain) of one run of the engine."""
+    c0 = time.process_time()
+    recs = eng.run(grains)
+    cpu = time.process_time() - c0
+    mass = float(recs["mass"].sum())
+    if null and mass:
+        raise RuntimeError("the null model toppled")
+    return cpu / grains, mass / grains
+
+
+def c_once(exe: str, cfg, grains: int, null: bool) -> float:
+    """C's CPU seconds per grain for the same grains (its own timer: the recorded loop only)."""
+    from taichi_slides import c_reference as ref
+    out = os.path.join(tempfile.gettempdir(), f"bench-floor-{os.getpid()}.bin")
+    proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "empty" if null else "random", grains // 2,
+                                      grains, out), capture_output=True, text=True, check=True)
+    os.remove(out)
+    return float(proc.stdout.split()[0]) / grains
+
+
+def interleaved_costs(exe: str | None, cfg, grains: int, null: bool, repeats: int = 3) -> dict:
+    """Kernel and C, alternating run by run so that both meet the host's swings (it moves
+    by tens of per cent within minutes); the minimum of each."""
+    eng = floor_engine(cfg, grains, null)
+    try:
+        kernel, c, mass = [], [], 0.0
+        for _ in range(repeats):
+            cpu, mass = kernel_once(eng, grains, null)
+            kernel.append(cpu)
+            if exe:
+                c.append(c_once(exe, cfg, grains, null))
+    finally:
+        eng.close()
+    return {"kernel": min(kernel), "c": min(c) if c else None, "mass": mass}
+
+
+def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
+    """What sets each workload's floor, part by part: the kernel's fixed cost per grain
+    (a null model: same lattice, no toppling), its cost per toppling (the rest, divided
+    by the topplings), for the project's kernel and for C's loop."""
+    from taichi_slides import ModelConfig, runtime
+    runtime.init("cpu", threads=1)
+    rows = []
+    for k in chosen:
+        w = WORKLOADS[k - 1]
+        G = max(w.grains // (10 if quick else 2), 500)
+        cfg = ModelConfig(hc=2, sigma_c=8, **w.model)
+        null_cfg = ModelConfig(**null_model(w.model))
+        full = interleaved_costs(exe, cfg, G, null=False)
+        null = interleaved_costs(exe, null_cfg, min(G, 100_000), null=True)
+        mass = full["mass"]
+        row = {"workload": w.label, "mass_per_grain": mass, "kernel": full["kernel"], "fixed": null["kernel"],
+               "per_toppling": (full["kernel"] - null["kernel"]) / mass}
+        if exe:
+            row["c"] = full["c"]
+            row["c_fixed"] = null["c"]
+            row["c_per_toppling"] = (row["c"] - row["c_fixed"]) / mass
+        rows.append(row)
+    return rows
+
+
+LARGE = ((256, 20_000), (512, 6_000), (1024, 2_000), (2048, 600))  # (L, grains), mu0 = 0.7, open
+
+
+def field_bytes(ws) -> tuple[int, int]:
+    """(bytes per replica, bytes shared by all replicas) of a workspace's Taichi fields."""
+    import numpy as np
+    import taichi as ti
+    per, shared = 0, 0
+    for v in vars(ws).values():
+        if isinstance(v, ti.Field):
+            n = int(np.prod(v.shape)) * np.dtype(ti.lang.util.to_numpy_type(v.dtype)).itemsize
+            if v.shape and v.shape[0] == ws.R:
+                per += n // ws.R
+            else:
+                shared += n
+    return per, shared
+
+
+def bench_large(exe: str | None, quick: bool) -> list[dict]:
+    """Kernel CPU cost per toppling as the lattice outgrows the caches, and memory per replica."""
+    from taichi_slides import ModelConfig, runtime
+    from taichi_slides.engine import FastEngine
+    runtime.init("cpu", threads=1)
+    rows = []
+    for L, grains in LARGE[:2] if quick else LARGE:
+        cfg = ModelConfig(L=L, mu0=0.7)
+        eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(grains, 8192))
+        per, shared = field_bytes(eng._ws)
+        eng.close()
+        eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(grains, 8192))
+        eng.initialize("random")
+        eng.run(grains // 4)
+        c0 = time.process_time()
+        mass = float(eng.run(grains)["mass"].sum())
+        row = {"L": L, "ns_per_toppling": 1e9 * (time.process_time() - c0) / mass,
+               "mass_per_grain": mass / grains, "bytes_per_site_replica": per / cfg.sites,
+               "bytes_per_site_shared": shared / cfg.sites, "MiB_per_replica": per / 2**20}
+        eng.close()
+        if exe:
+            from taichi_slides import c_reference as ref
+            out = os.path.join(tempfile.gettempdir(), f"bench-large-{os.getpid()}.bin")
+            proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "random", grains // 4, grains, out),
+                                  capture_output=True, text=True, check=True)
+            os.remove(out)
+            secs, topplings = proc.stdout.split()
+            row["c_ns_per_toppling"] = 1e9 * float(secs) / float(topplings)
+        rows.append(row)
+        print(f"  L={L}: {row['ns_per_toppling']:.0f} ns/toppling", flush=True)
+    return rows
