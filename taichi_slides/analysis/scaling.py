@@ -71,12 +71,16 @@ def _line(x: np.ndarray, y: np.ndarray, deg: int = 1) -> np.ndarray:
     return coef.reshape((deg + 1,) + y.shape[:-1])
 
 
-def moment_analysis(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
-                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED) -> MomentAnalysis:
-    """Moments of one observable (events of each chain, per L) against L; see `MomentAnalysis`."""
+def log_moments(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
+                blocks: int = BLOCKS, replicates: int = BOOTSTRAP,
+                seed: int = SEED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ln <X^q>_L per L (sorted) and q, and its block-bootstrap replicates.
+
+    Returns (L, logm (nL, nq), boot (nL, R, nq)); replicate r at the k-th L uses
+    the weights of seed + k, so any subset of L gives a joint bootstrap (the
+    sizes are independent samples) and `moment_analysis` and `fss` agree.
+    """
     Ls = np.array(sorted(chains_by_L), dtype=float)
-    if Ls.size < 2:
-        raise AnalysisError("the moment analysis needs runs at two or more L")
     q = np.asarray(q, float)
     logm, boot = [], []
     for k, L in enumerate(Ls):
@@ -93,24 +97,40 @@ def moment_analysis(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence
         logm.append(np.log(S.sum(0) / n.sum()) + q * np.log(scale))
         with np.errstate(divide="ignore", invalid="ignore"):
             boot.append(np.log((W @ S) / (W @ n)[:, None]) + q * np.log(scale))
-    logm, boot = np.array(logm), np.array(boot)            # (nL, nq), (nL, R, nq)
+    return Ls, np.array(logm), np.array(boot)
+
+
+def sigma_of(lL: np.ndarray, logm: np.ndarray) -> np.ndarray:
+    """sigma(q): least-squares slope of ln <X^q> against ln L (logm (..., nL, nq) -> (..., nq))."""
+    return _line(lL, np.moveaxis(logm, -2, -1))[0]
+
+
+def linear_part(q: np.ndarray, sig: np.ndarray, qmin: float = LINEAR_Q_MIN,
+                qmax: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """D, tau and the curvature c of sigma(q) on qmin <= q <= qmax (sig (..., nq)).
+
+    D and tau from the line sigma = D (q + 1 - tau); c is the q^2 coefficient of a
+    quadratic fit on the same q."""
+    sel = (q >= qmin - 1e-9) & (q <= qmax + 1e-9)
+    slope, icpt = _line(q[sel], sig[..., sel])
+    return slope, 1.0 - icpt / slope, _line(q[sel], sig[..., sel], 2)[0]
+
+
+def moment_analysis(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
+                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED) -> MomentAnalysis:
+    """Moments of one observable (events of each chain, per L) against L; see `MomentAnalysis`."""
+    if len(chains_by_L) < 2:
+        raise AnalysisError("the moment analysis needs runs at two or more L")
+    q = np.asarray(q, float)
+    Ls, logm, boot = log_moments(chains_by_L, q, blocks, replicates, seed)   # (nL, nq), (nL, R, nq)
     lL = np.log(Ls)
-    sigma = _line(lL, logm.T)[0]                             # slope over L, per q
-    sigma_b = _line(lL, np.moveaxis(boot, 0, -1))[0]         # (R, nq)
-
-    def linear_part(sig, qmin=LINEAR_Q_MIN):
-        sel = q >= qmin - 1e-9
-        slope, icpt = _line(q[sel], sig[..., sel])
-        return slope, 1.0 - icpt / slope
-
-    D, tau = linear_part(sigma)
-    Db, taub = linear_part(sigma_b)
-    sel = q >= LINEAR_Q_MIN - 1e-9
-    curv = _line(q[sel], sigma[sel], 2)[0]
-    curvb = _line(q[sel], sigma_b[:, sel], 2)[0]
-    alts = [linear_part(sigma, LINEAR_Q_MIN + 0.5)]
+    sigma = sigma_of(lL, logm)                               # slope over L, per q
+    sigma_b = sigma_of(lL, np.moveaxis(boot, 0, 1))          # (R, nq)
+    D, tau, curv = linear_part(q, sigma)
+    Db, taub, curvb = linear_part(q, sigma_b)
+    alts = [linear_part(q, sigma, LINEAR_Q_MIN + 0.5)]
     if Ls.size >= 3:
-        alts.append(linear_part(_line(lL[1:], logm[1:].T)[0]))
+        alts.append(linear_part(q, sigma_of(lL[1:], logm[1:])))
     D_sys = max(abs(a[0] - D) for a in alts)
     tau_sys = max(abs(a[1] - tau) for a in alts)
     c_stat = float(_std(curvb))

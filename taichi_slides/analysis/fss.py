@@ -1,0 +1,305 @@
+"""Finite-size scaling local in L: exponents from successive pairs (L, 2L) and triples of
+sizes, their extrapolation to L -> infinity, a cross-check of D from the cutoff, and
+the scaling verdict (simple FSS, multifractal or undecided).
+
+Method (docs/analysis.md, "Finite-size scaling"):
+
+* Local values.  sigma(q) of <X^q>_L ~ L^sigma(q) (`scaling.log_moments`, the
+  moments of `moment_analysis`) is fitted on each pair (L, 2L) and each triple
+  (L, 2L, 4L) of successive sizes; each gives D, tau (`scaling.linear_part`,
+  q >= LINEAR_Q_MIN) and the curvature c (q^2 coefficient).  stat: the block
+  bootstrap (replicate r at every L at once, so neighbouring local values keep
+  their correlation).  sys (`systematic`, Barlow): the q range (Q_RANGES) and a
+  pair against the triples that contain it (a triple against its two pairs).
+  sys = 0 means every alternative agrees with the quoted value within its own noise.
+* Extrapolation.  X(L) = X_inf + a L^-omega on the pairs at L_eff = sqrt(L 2L),
+  weighted by their total errors.  omega is fitted (scan over OMEGA_SCAN) where
+  the data fix it (>= 4 pairs, bootstrap spread of omega < omega / 3, not at the
+  scan's edge); otherwise it is bracketed over OMEGA_BRACKET: X_inf is the midpoint
+  of the values over the bracket and half their spread goes into sys.  The other
+  sys sources: the same extrapolation of the local values of the other q ranges,
+  of the triples (>= 2 triples) and without the smallest pair (>= 3 pairs).
+* Cross-check of D from the cutoff: the quantile x_p with P(X >= x_p) = 10^-3
+  grows as L^D (local pairs, the same extrapolation; sys: p = 10^-2.5, 10^-3.5).
+  At fixed p the quantile's share of the cutoff shifts with L (x_p / L^D solves
+  y^(1 - tau) F(y) = p L^(D (tau - 1))), so it carries its own slow correction.
+* Verdict (VERDICT_RULE), from the trend of c(L) rather than one global fit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _std, block_index, \
+    bootstrap_weights, systematic
+from .scaling import LINEAR_Q_MIN, MOMENT_Q, linear_part, log_moments, sigma_of
+
+Q_RANGES = ((LINEAR_Q_MIN, 4.0), (LINEAR_Q_MIN + 0.5, 4.0), (LINEAR_Q_MIN, 3.0))   # first: the quoted one
+OMEGA_BRACKET = (0.5, 2.0)     # corrections L^-omega: 0.5 = D (tau - 1) of the normalisation of P
+                               # at the DR point (both t and s); 2 = the fastest we allow for
+OMEGA_SCAN = np.round(np.arange(0.2, 4.001, 0.1), 2)
+QUANTILE_P = (1e-3, 10 ** -2.5, 10 ** -3.5)   # first: the quoted one
+QUANTILE_MIN_TAIL = 10                          # events above x_p needed to quote it
+VERDICT_RULE = ("simple FSS when c_inf is within 2 total errors of 0; multifractal when c_inf is more than "
+                "3 total errors from 0 and |c(L)| does not fall over the last three pairs (a fall: "
+                "|c| drops by more than 2 errors of the difference); otherwise undecided")
+
+
+@dataclass(frozen=True)
+class Local:
+    """D, tau, c from one pair or triple of successive sizes."""
+
+    L: tuple[int, ...]
+    D: Estimate
+    tau: Estimate
+    curvature: Estimate
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"L": list(self.L), "D": self.D.to_dict(), "tau": self.tau.to_dict(),
+                "curvature": self.curvature.to_dict()}
+
+
+@dataclass(frozen=True)
+class Extrapolation:
+    """X_inf of X(L) = X_inf + a L^-omega; omega fitted (`omega` an Estimate) or bracketed."""
+
+    value: Estimate
+    omega: Estimate | None            # None: bracketed over OMEGA_BRACKET
+    how: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.value.to_dict(), "omega": None if self.omega is None else self.omega.to_dict(),
+                "how": self.how}
+
+
+@dataclass(frozen=True)
+class ObservableFSS:
+    """Everything `fss_observable` measured for one observable; `to_dict` is its `exponents` entry."""
+
+    L: tuple[int, ...]
+    local: tuple[Local, ...]              # pairs, then triples
+    D: Extrapolation
+    tau: Extrapolation
+    curvature: Extrapolation
+    verdict: str
+    reason: str
+    cutoff: dict[str, Any] | None         # the D cross-check from the quantile
+    collapse: dict[str, Any] | None = field(default=None)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {"D": self.D.value.to_dict(), "tau": self.tau.value.to_dict(),
+               "curvature": self.curvature.value.to_dict(), "verdict": self.verdict, "reason": self.reason,
+               "L": list(self.L), "local": [x.to_dict() for x in self.local],
+               "extrapolation": {"D": self.D.to_dict(), "tau": self.tau.to_dict(),
+                                 "curvature": self.curvature.to_dict()},
+               "cutoff": self.cutoff}
+        if self.collapse is not None:
+            out["collapse"] = self.collapse
+        return out
+
+
+def check_sizes(Ls: Sequence[int]) -> list[int]:
+    """The sizes, sorted; refused unless there are >= 3 and each doubles the one before
+    (local values come from pairs (L, 2L), and the extrapolation needs two of them)."""
+    Ls = sorted(int(x) for x in Ls)
+    if len(Ls) < 3:
+        raise AnalysisError(f"finite-size scaling needs three or more L (pairs (L, 2L) at two L at least), "
+                            f"got L = {Ls}")
+    bad = [(a, b) for a, b in zip(Ls, Ls[1:]) if b != 2 * a]
+    if bad:
+        raise AnalysisError(f"finite-size scaling needs successive L in ratio 2 (pairs (L, 2L)), got L = "
+                            f"{bad[0][0]} then {bad[0][1]}")
+    return Ls
+
+
+def _with_central(value: np.ndarray, boot: np.ndarray) -> np.ndarray:
+    """Row 0: the value, rows 1..R: the replicates (the layout every fit below works on)."""
+    return np.concatenate([np.asarray(value)[None], boot], axis=0)
+
+
+def _local_family(q: np.ndarray, lL: np.ndarray, lm: np.ndarray, idx: Sequence[int]) -> np.ndarray:
+    """(n_q_ranges, R + 1, 3): D, tau, c of the sizes idx, per q range (rows of lm: central, replicates)."""
+    sig = sigma_of(lL[list(idx)], lm[:, list(idx)])                     # (R+1, nq)
+    return np.stack([np.stack(linear_part(q, sig, lo, hi), axis=-1) for lo, hi in Q_RANGES])
+
+
+def _fit_at(x_eff: np.ndarray, y: np.ndarray, w: np.ndarray, omegas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least squares of y = X_inf + a L^-omega, per omega: (X_inf, chi2), each (rows, n_omega)."""
+    X, C = [], []
+    for om in omegas:
+        A = np.stack([np.ones_like(x_eff), x_eff ** -om], axis=1) * np.sqrt(w)[:, None]
+        coef, *_ = np.linalg.lstsq(A, (y * np.sqrt(w)).T, rcond=None)
+        X.append(coef[0])
+        C.append(np.sum(((A @ coef).T - y * np.sqrt(w)) ** 2, axis=1))
+    return np.array(X).T, np.array(C).T
+
+
+def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
+                alternatives: Sequence[tuple[Sequence[float], np.ndarray, Sequence[float]]] = ()) -> Extrapolation:
+    """X_inf ± stat ± sys from local values (rows: (R + 1, n): central, then bootstrap replicates).
+
+    stat: the spread of X_inf over the replicates (omega refitted on each where it is
+    fitted).  sys: half the spread over OMEGA_BRACKET where omega is bracketed (or the
+    change over the bootstrap interval of omega where fitted), combined in quadrature
+    with `systematic` over the same extrapolation of each alternative set of local
+    values (L_eff, rows, err) given by the caller.
+    """
+    L_eff, err = np.asarray(L_eff, float), np.asarray(err, float)
+    if L_eff.size < 2:
+        raise AnalysisError("an extrapolation in L needs local values at two or more L")
+    w = 1.0 / np.maximum(err, 1e-12) ** 2
+
+    def bracketed(x, r, ww):
+        Xo, _ = _fit_at(x, r, ww, np.linspace(*OMEGA_BRACKET, 16))
+        lo, hi = np.nanmin(Xo, axis=1), np.nanmax(Xo, axis=1)
+        return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+    omega = None
+    if L_eff.size >= 4:
+        Xs, chi = _fit_at(L_eff, rows, w, OMEGA_SCAN)
+        best = np.argmin(np.where(np.isfinite(chi), chi, np.inf), axis=1)
+        om = OMEGA_SCAN[best]
+        spread = _std(om[1:])
+        if 0 < best[0] < OMEGA_SCAN.size - 1 and spread < om[0] / 3:
+            omega = Estimate(float(om[0]), float(spread), 0.0)
+            central = Xs[np.arange(rows.shape[0]), best]
+            band = (OMEGA_SCAN >= om[0] - spread) & (OMEGA_SCAN <= om[0] + spread)
+            width = 0.5 * float(np.ptp(Xs[0, band]))
+    if omega is None:
+        central, halves = bracketed(L_eff, rows, w)
+        width = float(halves[0])
+    values, boots = [central[0]], [central[1:]]
+    for x, r, e in alternatives:
+        x = np.asarray(x, float)
+        if x.size < 2:
+            continue
+        ww = 1.0 / np.maximum(np.asarray(e, float), 1e-12) ** 2
+        if omega is not None:
+            alt = _fit_at(x, r, ww, np.array([omega.value]))[0][:, 0]
+        else:
+            alt = bracketed(x, r, ww)[0]
+        values.append(alt[0])
+        boots.append(alt[1:])
+    other = systematic(np.array(values), np.stack(boots, axis=1)) if len(values) > 1 else 0.0
+    sys = float(np.hypot(width, other if np.isfinite(other) else 0.0))
+    how = (f"omega fitted: {omega.value:.2f} +- {omega.stat:.2f}" if omega is not None else
+           f"omega bracketed over [{OMEGA_BRACKET[0]}, {OMEGA_BRACKET[1]}]: half the spread of X_inf in sys")
+    return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how)
+
+
+def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int = BLOCKS,
+                    replicates: int = BOOTSTRAP, seed: int = SEED, per_decade: int = 40) -> dict[str, Any] | None:
+    """The D cross-check: ln x_p per L (P(X >= x_p) = p, log-interpolated on a fine log grid of
+    per-block counts, so the bootstrap is a matrix product), local D_p = d ln x_p / d ln L on the
+    pairs, extrapolated like D.  None where the largest L has fewer than QUANTILE_MIN_TAIL events
+    above x_p for the smallest p."""
+    Ls = check_sizes(chains_by_L)
+    lx = []                                                  # (nL, R + 1, n_p)
+    for k, L in enumerate(Ls):
+        chains = _as_chains(chains_by_L[L])
+        v = np.concatenate(chains).astype(float)
+        if v.size * min(QUANTILE_P) < QUANTILE_MIN_TAIL or not (v > 0).any():
+            return None
+        label, B = block_index([c.size for c in chains], blocks)
+        edges = np.log10(v[v > 0].min()) + np.arange(0, np.log10(v.max() / v[v > 0].min()) + 2 / per_decade,
+                                                     1 / per_decade)
+        b = np.clip(np.searchsorted(edges, np.log10(np.maximum(v, 1e-300)), side="right") - 1, 0, edges.size - 1)
+        counts = np.zeros((B, edges.size))
+        np.add.at(counts, (label, b), 1.0)
+        W = _with_central(np.ones(B), bootstrap_weights(B, replicates, seed + k))
+        c = W @ counts                                       # (R+1, nbins)
+        tail = np.cumsum(c[:, ::-1], axis=1)[:, ::-1] / c.sum(1, keepdims=True)   # P(X >= edge_j)
+        out = []
+        for p in QUANTILE_P:
+            # the first edge where the tail falls to p, interpolated in log P between the two edges
+            j = np.clip(np.argmax(tail < p, axis=1), 1, edges.size - 1)
+            r = np.arange(tail.shape[0])
+            t0, t1 = np.log(tail[r, j - 1]), np.log(np.maximum(tail[r, j], 1e-300))
+            f = np.clip((t0 - np.log(p)) / np.maximum(t0 - t1, 1e-12), 0, 1)
+            out.append((edges[j - 1] + f / per_decade) * np.log(10))
+        lx.append(np.stack(out, axis=1))
+    lx = np.array(lx)
+    lL = np.log(Ls)
+    Dp = np.diff(lx, axis=0) / np.diff(lL)[:, None, None]    # (pairs, R+1, n_p)
+    L_eff = np.exp(0.5 * (lL[:-1] + lL[1:]))
+    locs = []
+    for i in range(Dp.shape[0]):
+        s = systematic(Dp[i, 0], Dp[i, 1:])
+        locs.append((Estimate(float(Dp[i, 0, 0]), float(_std(Dp[i, 1:, 0])), float(s)), i))
+    err = [e.error for e, _ in locs]
+    ext = extrapolate(L_eff, Dp[:, :, 0].T, err,
+                      [(L_eff, Dp[:, :, j].T, err) for j in range(1, len(QUANTILE_P))])
+    return {"p": QUANTILE_P[0], "D": ext.value.to_dict(), "how": ext.how,
+            "local": [{"L": [Ls[i], Ls[i + 1]], "D": e.to_dict()} for e, i in locs]}
+
+
+def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
+    """VERDICT_RULE applied to the extrapolated curvature and the pairs' c(L)."""
+    if not np.isfinite(c_inf.value) or not np.isfinite(c_inf.error) or c_inf.error <= 0:
+        return "undecided", "the extrapolated curvature has no finite error"
+    z = abs(c_inf.value) / c_inf.error
+    if z <= 2:
+        return "simple FSS", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (<= 2)"
+    if z <= 3:
+        return "undecided", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (between 2 and 3)"
+    if len(pairs) < 3:
+        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but {len(pairs)} pairs cannot show "
+                             f"whether |c(L)| falls over the last three")
+    a, b = pairs[-3].curvature, pairs[-1].curvature
+    drop = abs(a.value) - abs(b.value)
+    if drop > 2 * np.hypot(a.error, b.error):
+        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but |c(L)| falls over the last three pairs "
+                             f"({abs(a.value):.3g} -> {abs(b.value):.3g}): it may still fade")
+    return "multifractal", (f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (> 3) and |c(L)| does not "
+                            f"fall over the last three pairs")
+
+
+def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
+                   blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
+                   cutoff: bool = True) -> ObservableFSS:
+    """Local exponents, their extrapolation, the cutoff cross-check and the verdict of one
+    observable (events of each chain, per L; the L double from one to the next)."""
+    Ls = check_sizes(chains_by_L)
+    q = np.asarray(q, float)
+    _, logm, boot = log_moments({L: chains_by_L[L] for L in Ls}, q, blocks, replicates, seed)
+    lm = np.concatenate([logm[None], np.moveaxis(boot, 1, 0)], axis=0)   # (R+1, nL, nq)
+    lL = np.log(np.array(Ls, float))
+    n = len(Ls)
+    pairs = [(i, i + 1) for i in range(n - 1)]
+    triples = [(i, i + 1, i + 2) for i in range(n - 2)]
+    fam = {s: _local_family(q, lL, lm, s) for s in pairs + triples}    # (nQ, R+1, 3)
+
+    def local(s, versus):
+        f = fam[s]
+        values = [f[:, 0]] + [fam[t][0, 0][None] for t in versus]       # rows: q ranges, then subsets
+        boots = [f[:, 1:]] + [fam[t][0, 1:][None] for t in versus]
+        vals, bts = np.concatenate(values), np.concatenate(boots)        # (family, 3), (family, R, 3)
+        ests = []
+        for j in range(3):
+            s_j = systematic(vals[:, j], bts[:, :, j].T)
+            ests.append(Estimate(float(vals[0, j]), float(_std(bts[0, :, j])), float(s_j)))
+        return Local(tuple(Ls[i] for i in s), *ests)
+
+    loc_pairs = [local(p, [t for t in triples if set(p) <= set(t)]) for p in pairs]
+    loc_triples = [local(t, [p for p in pairs if set(p) <= set(t)]) for t in triples]
+
+    def eff(subsets):
+        return np.exp([lL[list(s)].mean() for s in subsets])
+
+    ext = []
+    for j, attr in enumerate(("D", "tau", "curvature")):
+        err = [getattr(x, attr).error for x in loc_pairs]
+        rows = np.stack([fam[p][0, :, j] for p in pairs], axis=1)        # (R+1, n_pairs)
+        alts = [(eff(pairs), np.stack([fam[p][k, :, j] for p in pairs], axis=1), err)
+                for k in range(1, len(Q_RANGES))]
+        if len(triples) >= 2:
+            alts.append((eff(triples), np.stack([fam[t][0, :, j] for t in triples], axis=1),
+                         [getattr(x, attr).error for x in loc_triples]))
+        if len(pairs) >= 3:
+            alts.append((eff(pairs)[1:], rows[:, 1:], err[1:]))
+        ext.append(extrapolate(eff(pairs), rows, err, alts))
+    verdict, reason = _verdict(ext[2].value, loc_pairs)
+    cut = quantile_growth({L: chains_by_L[L] for L in Ls}, blocks, replicates, seed) if cutoff else None
+    return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut)
