@@ -2,10 +2,13 @@
 
     python -m taichi_slides.analyze RUN.h5 [RUN2.h5 ...] [--json] [--window OBS=LO:HI ...]
                                     [--small-window OBS=LO:HI ...] [--observables OBS,...] [--mu0-star]
+    python -m taichi_slides.analyze --fss RUN.h5 ... [--json]
 
 Files with the same model parameters are pooled (seeds, replicas); files that
 differ only in L feed the moment analysis and the collapses (the other numbers
-are those of the largest L); with --mu0-star the files are a grid over mu0.
+are those of the largest L); with --mu0-star the files are a grid over mu0; with --fss they are runs at three or more L
+in ratio 2 (L, 2L, 4L, ...), at one or more mu0, and the command prints the local
+exponents of successive pairs and triples of L and their extrapolation to L -> inf.
 Files are read only through `recorder.read_run`; all numbers come from
 `taichi_slides.analysis`.  Bad input: one line on stderr, exit status 2.
 """
@@ -71,7 +74,55 @@ def build_parser() -> argparse.ArgumentParser:
                    help="analyse only these (each must have been recorded)")
     p.add_argument("--mu0-star", action="store_true",
                    help="the files are runs over mu0 (all else equal): estimate mu0*")
+    p.add_argument("--fss", action="store_true",
+                   help="finite-size scaling: files at 3+ L in ratio 2 (one or more mu0, all else equal)")
     return p
+
+
+def _fss(runs, observables=None) -> dict[str, Any]:
+    """{"exponents": {str(mu0): {OBS: ...}}}: `analysis.fss_pools` per mu0 (docs/analysis.md)."""
+    by_mu: dict[float, list] = {}
+    ref = runs[0].model.to_dict()
+    for r in runs:
+        m = r.model.to_dict()
+        diff = [k for k in sorted(m) if k not in ("mu0", "L", "W") and m[k] != ref[k]]
+        if diff:
+            raise _Refusal(f"{r.path} and {runs[0].path} differ in {diff[0]} ({m[diff[0]]!r} and "
+                           f"{ref[diff[0]]!r}); --fss needs runs that differ only in L and mu0")
+        by_mu.setdefault(float(m["mu0"]), []).append(r)
+    out = {}
+    for mu, rs in sorted(by_mu.items(), reverse=True):
+        pools = A.group_runs(rs)
+        try:
+            A.check_sizes(pools)
+        except A.AnalysisError as exc:
+            raise _Refusal(f"--fss at mu0 = {mu}: {exc}") from None
+        res = A.fss_pools(pools, observables or A.FSS_OBSERVABLES)
+        out[str(mu)] = {k: v.to_dict() for k, v in res.items()}
+    return {"exponents": out}
+
+
+def _fss_table(result: dict[str, Any]) -> str:
+    lines = []
+    for mu, obs in result["exponents"].items():
+        for k, r in obs.items():
+            lines.append(f"mu0 = {mu}, {k}, L = {r['L']}: {r['verdict']} ({r['reason']})")
+            lines.append(f"  {'L':<16} {'D':>24} {'tau':>24} {'curvature':>24}")
+            for loc in r["local"]:
+                lines.append(f"  {str(loc['L']):<16} " + " ".join(f"{_fmt(loc[x]):>24}"
+                                                                  for x in ("D", "tau", "curvature")))
+            lines.append(f"  {'L -> inf':<16} " + " ".join(f"{_fmt(r[x]):>24}" for x in ("D", "tau", "curvature"))
+                         + f"   [{r['extrapolation']['D']['how']}]")
+            cut = r.get("cutoff")
+            if cut is not None:
+                lines.append(f"  cross-check: D from the quantile P(X >= x_p) = {cut['p']:g}: {_fmt(cut['D'])}")
+            c = r.get("collapse")
+            if c is not None:
+                lines.append(f"  collapse: multifractal {_n(c['multifractal']['measure'], '.3g')}, FSS "
+                             f"{_n(c['fss']['measure'], '.3g')} (D = {_n(c['fss']['D'], '.3f')})")
+    lines.append("errors: value +- stat (block bootstrap) +- sys (q range, pairs against triples; for L -> inf also "
+                 "the omega bracket; docs/analysis.md, Finite-size scaling)")
+    return "\n".join(lines)
 
 
 def _mu0_star(runs) -> dict[str, Any]:
@@ -177,6 +228,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             if o not in WINDOW_NAMES:
                 raise _Refusal(f"--observables: unknown observable {o!r}; known: {', '.join(WINDOW_NAMES)}")
         runs = _read(args.files)
+        if args.fss and args.mu0_star:
+            raise _Refusal("--fss and --mu0-star are different analyses; give one")
+        if args.fss:
+            if windows or small:
+                raise _Refusal("--fss takes no --window or --small-window (moments need no window)")
+            result = _fss(runs, observables)
+            return _emit(json.dumps(result) if args.json else _fss_table(result))
         if args.mu0_star:
             result = _mu0_star(runs)
             if args.json:

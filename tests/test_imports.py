@@ -35,7 +35,7 @@ ALL_MODULES = package_modules("taichi_slides")
 ANALYSIS = [m for m in ALL_MODULES if m.startswith("taichi_slides.analysis.")]
 # the analysis' layers, lowest first: a module imports only modules before it (no cycles)
 ANALYSIS_ORDER = ["bootstrap", "histograms", "estimators", "windows", "distributions", "geometry", "outflow",
-                  "state", "scaling", "pooling", "transition", "pipeline"]
+                  "state", "scaling", "pooling", "transition", "fss", "criticality", "pipeline"]
 
 
 def run_python(code: str) -> subprocess.CompletedProcess:

@@ -19,6 +19,10 @@ of its job, which documents its conventions:
 `scaling`          across L: moment analysis, data collapses
 `pooling`          runs pooled into chains (`Pool`), by configuration and by L
 `transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
+`fss`              finite-size scaling local in L: pairs and triples of L,
+                   extrapolation, the cutoff cross-check, the scaling verdict
+`criticality`      mu0* from crossings of successive L, nu, beta/nu or a
+                   crossover; the row profile <h>(i): constant or tail
 `pipeline`         the whole analysis of a pool and of pools across L
 =================  ==========================================================
 
@@ -41,10 +45,15 @@ from .distributions import (FAMILY_TAIL, ExponentFit, PowerLawFit, cumulative, f
 from .geometry import CORRECTION_OMEGA, ScalingFit, conditional_mean, fit_conditional, fit_scaling
 from .outflow import CURRENT_WINDOW, CurrentSeries, current_series, mean_interval, outflow_current
 from .state import state_means, time_mean_height
-from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, moment_analysis,
-                      multifractal_spectrum)
+from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, linear_part, log_moments,
+                      moment_analysis, multifractal_spectrum, sigma_of)
 from .pooling import Pool, avalanches, group_runs, pool_runs
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
+from .fss import (COLLAPSED, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P, VERDICT_RULE,
+                  Extrapolation, Local, ObservableFSS, check_sizes, extrapolate, fss_observable, fss_pools,
+                  quantile_growth)
+from .criticality import (TAIL_CHI2, TAIL_SIGMA, Y_BRACKET, crossings, fit_profile, order_and_ratio, row_profile,
+                          transition_finding)
 from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes
 
 __all__ = [
@@ -60,9 +69,14 @@ __all__ = [
     "CORRECTION_OMEGA", "ScalingFit", "conditional_mean", "fit_conditional", "fit_scaling",
     "CURRENT_WINDOW", "CurrentSeries", "current_series", "mean_interval", "outflow_current",
     "state_means", "time_mean_height",
-    "L0", "LINEAR_Q_MIN", "MOMENT_Q", "X0", "Collapse", "MomentAnalysis", "collapse", "moment_analysis",
-    "multifractal_spectrum",
+    "L0", "LINEAR_Q_MIN", "MOMENT_Q", "X0", "Collapse", "MomentAnalysis", "collapse", "linear_part", "log_moments",
+    "moment_analysis", "multifractal_spectrum", "sigma_of",
     "Pool", "avalanches", "group_runs", "pool_runs",
     "MU0_CRITERIA", "ExponentialFit", "fit_exponential", "mu0_star",
+    "COLLAPSED", "FSS_OBSERVABLES", "OMEGA_BRACKET", "OMEGA_SCAN", "Q_RANGES", "QUANTILE_P", "VERDICT_RULE",
+    "Extrapolation", "Local", "ObservableFSS", "check_sizes", "extrapolate", "fss_observable", "fss_pools",
+    "quantile_growth",
+    "TAIL_CHI2", "TAIL_SIGMA", "Y_BRACKET", "crossings", "fit_profile", "order_and_ratio", "row_profile",
+    "transition_finding",
     "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes",
 ]

@@ -34,7 +34,7 @@ import numpy as np
 
 from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _std, block_index, \
     bootstrap_weights, systematic
-from .scaling import LINEAR_Q_MIN, MOMENT_Q, linear_part, log_moments, sigma_of
+from .scaling import LINEAR_Q_MIN, MOMENT_Q, collapse, linear_part, log_moments, sigma_of
 
 Q_RANGES = ((LINEAR_Q_MIN, 4.0), (LINEAR_Q_MIN + 0.5, 4.0), (LINEAR_Q_MIN, 3.0))   # first: the quoted one
 OMEGA_BRACKET = (0.5, 2.0)     # corrections L^-omega: 0.5 = D (tau - 1) of the normalisation of P
@@ -137,7 +137,8 @@ def _fit_at(x_eff: np.ndarray, y: np.ndarray, w: np.ndarray, omegas: np.ndarray)
 
 
 def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
-                alternatives: Sequence[tuple[Sequence[float], np.ndarray, Sequence[float]]] = ()) -> Extrapolation:
+                alternatives: Sequence[tuple[Sequence[float], np.ndarray, Sequence[float]]] = (),
+                bracket: tuple[float, float] = OMEGA_BRACKET) -> Extrapolation:
     """X_inf ± stat ± sys from local values (rows: (R + 1, n): central, then bootstrap replicates).
 
     stat: the spread of X_inf over the replicates (omega refitted on each where it is
@@ -152,7 +153,7 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
     w = 1.0 / np.maximum(err, 1e-12) ** 2
 
     def bracketed(x, r, ww):
-        Xo, _ = _fit_at(x, r, ww, np.linspace(*OMEGA_BRACKET, 16))
+        Xo, _ = _fit_at(x, r, ww, np.linspace(*bracket, 16))
         lo, hi = np.nanmin(Xo, axis=1), np.nanmax(Xo, axis=1)
         return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
@@ -185,7 +186,7 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
     other = systematic(np.array(values), np.stack(boots, axis=1)) if len(values) > 1 else 0.0
     sys = float(np.hypot(width, other if np.isfinite(other) else 0.0))
     how = (f"omega fitted: {omega.value:.2f} +- {omega.stat:.2f}" if omega is not None else
-           f"omega bracketed over [{OMEGA_BRACKET[0]}, {OMEGA_BRACKET[1]}]: half the spread of X_inf in sys")
+           f"omega bracketed over [{bracket[0]}, {bracket[1]}]: half the spread of X_inf in sys")
     return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how)
 
 
@@ -303,3 +304,32 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
     verdict, reason = _verdict(ext[2].value, loc_pairs)
     cut = quantile_growth({L: chains_by_L[L] for L in Ls}, blocks, replicates, seed) if cutoff else None
     return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut)
+
+
+FSS_OBSERVABLES = ("duration", "size", "mass", "outflow", "length")
+COLLAPSED = ("duration", "size", "outflow")   # collapse scores kept as supporting evidence
+
+
+def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVABLES,
+              replicates: int = BOOTSTRAP) -> dict[str, ObservableFSS]:
+    """`fss_observable` of every observable recorded at every L of `pools` ({L: Pool}, as
+    `pooling.group_runs` gives), with the collapse at the fitted D (`scaling.collapse`) for
+    COLLAPSED; observables recorded at some L only are skipped."""
+    check_sizes(pools)
+    out = {}
+    for k in observables:
+        if not all(p.has(k) for p in pools.values()):
+            continue
+        per_L = {L: p.values(k) for L, p in pools.items()}
+        if any(sum(v.size for v in c) == 0 for c in per_L.values()):
+            continue
+        r = fss_observable(per_L, replicates=replicates)
+        if k in COLLAPSED:
+            c = collapse({L: np.concatenate(v) for L, v in per_L.items()},
+                         beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value)
+            r = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
+                                                         "reason", "cutoff")), c.to_dict())
+        out[k] = r
+    if not out:
+        raise AnalysisError("none of " + ", ".join(observables) + " was recorded at every L")
+    return out
