@@ -53,12 +53,13 @@ def _draws(values: np.ndarray, errors: np.ndarray, seed: int) -> np.ndarray:
 
 
 def _crossing(mu: np.ndarray, d: np.ndarray, deg: int) -> float:
-    """Zero of d(mu) between the first sign change (interpolated by a polynomial of degree deg
-    through the deg + 1 nearest points); nan where d does not change sign."""
+    """Zero of d(mu) at its strongest sign change, the one with the largest |d| on its two sides
+    (where the curves coincide, e.g. both saturated, noise alone flips the sign), interpolated
+    by a polynomial of degree deg through the deg + 1 nearest points; nan without a sign change."""
     s = np.flatnonzero(np.sign(d[:-1]) * np.sign(d[1:]) < 0)
     if s.size == 0:
         return np.nan
-    k = int(s[0])
+    k = int(s[np.argmax(np.abs(d[s]) + np.abs(d[s + 1]))])
     if deg == 1 or mu.size < deg + 1:
         return float(mu[k] - d[k] * (mu[k + 1] - mu[k]) / (d[k + 1] - d[k]))
     lo = int(np.clip(k - (deg - 1) // 2, 0, mu.size - deg - 1))
