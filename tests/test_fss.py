@@ -139,7 +139,7 @@ def test_profile_fit_says_constant_half_on_a_flat_profile_and_finds_a_planted_ta
     assert flat["model"] == "constant 1/2"
     tail = fit_profile(0.6 + 0.3 * i ** -0.7 + err * rng.standard_normal(i.size), err)
     assert tail["model"] == "power-law tail"
-    assert abs(tail["kappa"]["value"] - 0.7) <= 3 * tail["kappa"]["error"]      # 3 sigma
+    assert abs(tail["tail"]["kappa"]["value"] - 0.7) <= 3 * tail["tail"]["kappa"]["error"]      # 3 sigma
     assert abs(tail["h_inf"]["value"] - 0.6) <= 3 * tail["h_inf"]["error"]
 
 

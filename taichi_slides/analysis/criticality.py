@@ -211,6 +211,9 @@ def fit_profile(h: Sequence[float], h_err: Sequence[float], i: Sequence[float] |
     late = i > i.min() + (i.max() - i.min()) / 4
     c0, s0, chi0 = const(allr)
     out = {"model": "constant", "constant": {"chi2": chi0, "dof": int(h.size - 1)}}
+    out["criterion"] = (f"tail when the chi2 drops by more than {TAIL_CHI2:.1f} and |A| > {TAIL_SIGMA:g} errors; "
+                        f"'constant 1/2' when h_inf is within 2 total errors of 1/2")
+
     try:
         p, cov = optimize.curve_fit(lambda x, a, A, k: a + A * x ** -k, i, h, p0=[h[-1], h[0] - h[-1], 1.0],
                                     sigma=e, absolute_sigma=True, bounds=([-np.inf, -np.inf, 0.05], np.inf),
@@ -231,6 +234,4 @@ def fit_profile(h: Sequence[float], h_err: Sequence[float], i: Sequence[float] |
     if abs(est.value - 0.5) <= 2 * est.error:
         out["model"] = "constant 1/2"
     out["h_inf"] = est.to_dict()
-    out["criterion"] = (f"tail when the chi2 drops by more than {TAIL_CHI2:.1f} and |A| > {TAIL_SIGMA:g} errors; "
-                        f"'constant 1/2' when h_inf is within 2 total errors of 1/2")
     return out
