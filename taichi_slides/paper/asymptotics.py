@@ -8,7 +8,7 @@ run started once is reused by every later call.
 Three groups of runs, all open sides, hc = 2, sigma_c = 8, random start:
 * ``fss``: mu0 = 1 (the exact control), 0.7 and 0.4 at L = 32 .. 1024, and L = 2048
   at mu0 = 0.7; the transient is stated in units of L^2 grains per replica;
-* ``star``: the mu0 grid 0.1 .. 0.6 (step 0.05) at L = 32 .. 256 for the transition;
+* ``star``: the mu0 grid 0.1 .. 0.6 (step 0.05) at L = 32 .. 512 for the transition;
 * the density profile is not a sweep (it needs the heights at many times; see
   `taichi_slides.paper.profile`).
 """
@@ -53,7 +53,7 @@ PLANS = {
         "fss": _fss_grid((32, 64, 128, 256, 512, 1024),
                          lambda L: 2_000_000 if L <= 1024 else 3_000_000, 2, 1.0,
                          extra=[(0.7, 2048)]),
-        "star": _star_grid((32, 64, 128, 256), 500_000, 2, 4.0),
+        "star": _star_grid((32, 64, 128, 256, 512), 500_000, 2, 4.0),
     },
     "smoke": {
         "fss": {(mu0, L): Size(20_000, 2, 1.0) for mu0 in (1.0, 0.7) for L in (16, 32, 64)},
