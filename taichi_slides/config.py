@@ -85,18 +85,51 @@ def parse_memory(value: Any) -> int | str:
         raise ConfigError(f"memory must be an integer >= 1 or inf, got {value!r}") from None
 
 
+MODELS = ("tadic", "scsm")
+# Each model's own parameters, and their defaults (used when not given).  A parameter of
+# the other model, given explicitly, is refused (docs/MODEL.md, "A second model").
+MODEL_PARAMETERS = {"tadic": ("mu0", "hc", "sigma_c"), "scsm": ("sigma_1", "sigma_2", "p")}
+DEFAULT_HC, DEFAULT_SIGMA_C = 2, 8
+DEFAULT_SIGMA_1, DEFAULT_SIGMA_2, DEFAULT_P = 2, 4, 0.5
+
+
+def _probability(name: str, value: Any) -> float:
+    # a number, strictly: `mu0 = true` or `mu0 = "0.5"` in a config file is refused
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name} must be a number in [0, 1], got {value!r}")
+    if not (0.0 <= float(value) <= 1.0):  # also refuses NaN
+        raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
+    return float(value)
+
+
+def _threshold(q: float) -> int:
+    """The 32-bit draw threshold of a probability q: an event of probability q happens iff
+    a uniform integer k in 0 .. 2**32 - 1 satisfies k < threshold.  With u = k / 2**32 this
+    is `u < q`, of probability exactly threshold / 2**32: q = 0 never, q = 1 always."""
+    return min(2**32, int(math.floor(q * 2**32)))
+
+
 @dataclass(frozen=True)
 class ModelConfig:
-    """The parameters of MODEL.md.  `W = None` means `W = L`."""
+    """The parameters of MODEL.md.  `W = None` means `W = L`.
+
+    model: "tadic" (the paper's model: mu0, hc, sigma_c) or "scsm" (the stochastic
+    critical-slope model: sigma_1, sigma_2, p).  The parameters of the other model are
+    None: given explicitly they are refused; unset, the chosen model's take their defaults
+    (tadic's mu0 has none: it must be given)."""
 
     L: int
-    mu0: float
+    mu0: float | None = None
     W: int | None = None
-    hc: int = 2
-    sigma_c: int = 8
+    hc: int | None = None
+    sigma_c: int | None = None
     boundary: str = "open"
     memory: int | str = INF
     disorder: str = "site"
+    model: str = "tadic"
+    sigma_1: int | None = None
+    sigma_2: int | None = None
+    p: float | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -105,23 +138,40 @@ class ModelConfig:
         set_("W", _in_range("W", _integer("W", width), 1, MAX_SIDE))
         if self.L * self.W > MAX_SITES:
             raise ConfigError(f"L*W must be <= {MAX_SITES}, got {self.L * self.W}")
-        # a number, strictly: `mu0 = true` or `mu0 = "0.5"` in a config file is refused
-        if isinstance(self.mu0, bool) or not isinstance(self.mu0, (int, float)):
-            raise ConfigError(f"mu0 must be a number in [0, 1], got {self.mu0!r}")
-        mu0 = float(self.mu0)
-        if not (0.0 <= mu0 <= 1.0):  # also refuses NaN
-            raise ConfigError(f"mu0 must be in [0, 1], got {self.mu0!r}")
-        set_("mu0", mu0)
-        set_("hc", _in_range("hc", _integer("hc", self.hc), 2, HEIGHT_LIMIT))
-        sigma_c = _in_range("sigma_c", _integer("sigma_c", self.sigma_c), 1)
-        if sigma_c * (self.L + 2) >= HEIGHT_LIMIT:
-            raise ConfigError(
-                f"sigma_c must be < {HEIGHT_LIMIT // (self.L + 2)} for L={self.L} "
-                f"(heights are 32-bit), got {sigma_c}")
-        set_("sigma_c", sigma_c)
+        set_("model", _choice("model", self.model, MODELS))
+        other = MODEL_PARAMETERS["scsm" if self.model == "tadic" else "tadic"]
+        for name in other:
+            if getattr(self, name) is not None:
+                raise ConfigError(f"{name} does not apply to model {self.model} (its parameters: "
+                                  f"{', '.join(MODEL_PARAMETERS[self.model])})")
+        if self.model == "tadic":
+            if self.mu0 is None:
+                raise ConfigError("mu0 must be given for model tadic (a number in [0, 1])")
+            set_("mu0", _probability("mu0", self.mu0))
+            set_("hc", _in_range("hc", _integer("hc", DEFAULT_HC if self.hc is None else self.hc),
+                                 2, HEIGHT_LIMIT))
+            set_("sigma_c", self._slope("sigma_c", DEFAULT_SIGMA_C if self.sigma_c is None else self.sigma_c, 1))
+        else:
+            sigma_1 = self._slope("sigma_1", DEFAULT_SIGMA_1 if self.sigma_1 is None else self.sigma_1, 1)
+            sigma_2 = _integer("sigma_2", DEFAULT_SIGMA_2 if self.sigma_2 is None else self.sigma_2)
+            if sigma_2 <= sigma_1:
+                raise ConfigError(f"sigma_2 must be > sigma_1 = {sigma_1}, got {sigma_2}")
+            set_("sigma_1", sigma_1)
+            set_("sigma_2", self._slope("sigma_2", sigma_2, sigma_1 + 1))
+            set_("p", _probability("p", DEFAULT_P if self.p is None else self.p))
         set_("boundary", _choice("boundary", self.boundary, BOUNDARIES))
         set_("memory", parse_memory(self.memory))
         set_("disorder", _choice("disorder", self.disorder, DISORDERS))
+
+    def _slope(self, name: str, value: Any, low: int) -> int:
+        """A critical slope: an integer >= low, and small enough for 32-bit heights.  A stable
+        pile has h(i, j) < slope * (L - i), so bounding slope * (L + 2) keeps every height
+        (transients included) far from overflow."""
+        value = _in_range(name, _integer(name, value), low)
+        if value * (self.L + 2) >= HEIGHT_LIMIT:
+            raise ConfigError(f"{name} must be < {HEIGHT_LIMIT // (self.L + 2)} for L={self.L} "
+                              f"(heights are 32-bit), got {value}")
+        return value
 
     # --- derived values used by the kernels --------------------------------
     @property
@@ -135,15 +185,32 @@ class ModelConfig:
 
     @property
     def mu0_threshold(self) -> int:
-        """Rule (i) fires iff a 32-bit uniform integer k satisfies k < threshold.
+        """Rule (i) fires iff a 32-bit uniform integer k satisfies k < threshold (`_threshold`):
+        `u < mu0`, so `mu0 = 0` never fires and `mu0 = 1` always fires.  (tadic only)"""
+        return _threshold(self.mu0)
 
-        With u = k / 2**32 this is `u < mu0`, which has probability exactly
-        `threshold / 2**32`, so `mu0 = 0` never fires and `mu0 = 1` always fires.
-        """
-        return min(2**32, int(math.floor(self.mu0 * 2**32)))
+    @property
+    def p_threshold(self) -> int:
+        """scsm: the loose slope is chosen iff a 32-bit uniform k satisfies k < threshold,
+        computed as `mu0_threshold` is: `u < p`, so p = 0 never and p = 1 always."""
+        return _threshold(self.p)
+
+    @property
+    def stable_slope(self) -> int:
+        """After every avalanche all slopes are below this: sigma_c (tadic), sigma_2 (scsm)."""
+        return self.sigma_c if self.model == "tadic" else self.sigma_2
+
+    @property
+    def label(self) -> str:
+        """The model's parameters in one short line (plot titles)."""
+        if self.model == "tadic":
+            return f"mu0={self.mu0}"
+        return f"scsm sigma_1={self.sigma_1} sigma_2={self.sigma_2} p={self.p}"
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The stored model configuration: the model and its own parameters only (the other
+        model's, None here, are left out, as a file of the other model never had them)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ModelConfig":
@@ -161,7 +228,7 @@ class ModelConfig:
 
 ARCH_CHOICES = ("cpu", "gpu")
 ENGINE_CHOICES = ("fast", "dense")
-INIT_CHOICES = ("empty", "random")
+INIT_CHOICES = ("empty", "random", "ramp")
 # Where the file is written: auto (a background process when the run leaves a core
 # free, see runner.writer_mode), a process, or inline in the run's own process.
 WRITER_CHOICES = ("auto", "process", "inline")
@@ -199,7 +266,7 @@ class RunConfig:
 
     grains: int = 200_000
     transient: int | str = "auto"
-    init: str = "random"          # empty | random | PATH.h5 (final state of an earlier run)
+    init: str = "random"          # empty | random | ramp | PATH.h5 (final state of an earlier run)
     replicas: int = 2
     seed: int = 0
     threads: int | None = None    # None: all cores
@@ -216,7 +283,7 @@ class RunConfig:
         set_("grains", _in_range("grains", _integer("grains", self.grains), 0))
         set_("transient", parse_transient(self.transient))
         if not isinstance(self.init, str) or not self.init:
-            raise ConfigError(f"init must be empty, random or a path to an .h5 file, got {self.init!r}")
+            raise ConfigError(f"init must be empty, random, ramp or a path to an .h5 file, got {self.init!r}")
         for name in ("arch", "engine", "writer"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")

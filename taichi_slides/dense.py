@@ -15,9 +15,10 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK, SIDE_SINK
-from .rules import RULE_I_DRAWN
+from .rules import kernel_rule
 from .schema import AVALANCHE_FIELDS, AVALANCHE_INDEX, record_buffers, records_from_buffers
-from .workspace import AVALANCHE_TYPES, Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params_struct
+from .workspace import (AVALANCHE_TYPES, Avalanche, RecordBuffer32, RecordBuffer64, Workspace, run_params,
+                        run_params_struct)
 
 A = AVALANCHE_INDEX  # column of each per-avalanche sum in `acc` (constant subscripts)
 N_SUMS = len(AVALANCHE_FIELDS)
@@ -46,10 +47,10 @@ class DenseWorkspace(Workspace):
         self.running.fill(0)
 
     @ti.kernel
-    def drive(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
-              column: ti.i32):
+    def drive(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
+              memory: ti.i64, column: ti.i32):
         """Drop the next grain on every replica (the arguments: `RunParams`)."""
-        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
+        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, sigma_1, memory, column)
         for r in range(self.R):
             self.grain_k[r] = rng.grain_key(p.seed, r, self.grain_index[r])
             landing = p.column
@@ -66,10 +67,10 @@ class DenseWorkspace(Workspace):
             self.count[r, s] = 0
 
     @ti.kernel
-    def decide_all(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
-                   column: ti.i32, disorder: ti.template()):
+    def decide_all(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
+                   memory: ti.i64, column: ti.i32, disorder: ti.template(), rule_i: ti.template()):
         """Every candidate decides from the heights at time t (the arguments: `RunParams`)."""
-        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
+        p = run_params_struct(seed, mu0_threshold, hc, sigma_c, sigma_1, memory, column)
         for r in range(self.R):
             self.toppled_any[r] = 0
         for r, s in self.h:
@@ -80,8 +81,8 @@ class DenseWorkspace(Workspace):
                 a = self.last_affected[r, s]
                 if a >= self.start[r] and now - a < p.memory:  # a candidate
                     step_k = rng.step_key(self.grain_k[r], self.steps[r])
-                    # always the drawn rule: the reference does not use the fast engine's shortcut
-                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, RULE_I_DRAWN)
+                    # always a drawn rule: the reference does not use the fast engine's shortcut
+                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, rule_i)
                     self.to_left[r, s] = to_left
                     self.to_right[r, s] = to_right
                     if to_left + to_right > 0:
@@ -167,6 +168,10 @@ class DenseEngine(EngineBase):
     name = "dense"
     workspace_class = DenseWorkspace
 
+    def _params(self, column: int) -> tuple:
+        """The reference's run parameters: those of a rule that always draws (`rules.kernel_rule`)."""
+        return run_params(self.config, self.seed, column, reference=True)
+
     def _compile(self) -> None:
         # Every kernel runs once: one grain on the (empty) lattice and its record.
         self._run_batch(1, 0, record_buffers(self.replicas, 1), 0)
@@ -188,7 +193,7 @@ class DenseEngine(EngineBase):
     def step(self) -> bool:
         """One synchronous step of every running replica; False once all have stopped."""
         ws = self._ws
-        ws.decide_all(*self._params(-1), self.config.disorder)
+        ws.decide_all(*self._params(-1), self.config.disorder, kernel_rule(self.config, reference=True).mode)
         ws.apply_all()
         ws.affect_all()
         return bool(np.any(ws.running.to_numpy()))

@@ -26,7 +26,7 @@ import taichi as ti
 from . import rng
 from .base import EngineBase
 from .lattice import BOTTOM_SINK
-from .rules import rule_i_mode
+from .rules import kernel_rule
 from .schema import record_buffers
 from .workspace import (CALL_ROWS, TOTALS_STRIDE, Avalanche, CallCounts, RecordBuffer32, RecordBuffer64,
                         SavedHeights, SavedRows, Workspace, run_params_struct)
@@ -227,8 +227,8 @@ class FastWorkspace(Workspace):
 
     @ti.kernel
     def run_batch(self, counts: CallCounts, saved_h: SavedHeights, saved_rows: SavedRows,
-                  seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
-                  column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
+                  seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
+                  memory: ti.i64, column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
         still short of its need, up to cap[r] in all (cap = need: exactly need); done[r]
@@ -239,7 +239,7 @@ class FastWorkspace(Workspace):
         self.finished[None] = 0  # a serial task, before the replica loop starts
         for r, pad in ti.ndrange(self.R, self.pad):
             if pad == 0:
-                p = run_params_struct(seed, mu0_threshold, hc, sigma_c, memory, column)
+                p = run_params_struct(seed, mu0_threshold, hc, sigma_c, sigma_1, memory, column)
                 g, n_need, n_cap, slot0 = 0, counts[NEED, r], counts[CAP, r], counts[FIRST, r]
                 # one loop, one inlined avalanche: a second call site doubles the compile time
                 while True:
@@ -288,5 +288,5 @@ class FastEngine(EngineBase):
         return counts[DONE]
 
     def _switches(self) -> tuple[str, str]:
-        """The compile-time switches: the disorder kind and rule (i)'s mode (`rules.rule_i_mode`)."""
-        return self.config.disorder, rule_i_mode(self.config.mu0_threshold)
+        """The compile-time switches: the disorder kind and the rule's mode (`rules.kernel_rule`)."""
+        return self.config.disorder, kernel_rule(self.config).mode

@@ -16,7 +16,7 @@ import taichi as ti
 
 from . import runtime
 from .lattice import build_neighbours
-from .rules import Neighbourhood, decide, is_unstable, slope_possible
+from .rules import Neighbourhood, decide, is_unstable, kernel_rule, slope_possible
 from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_ROW,
                      TOTAL_FIELDS, TOTAL_INDEX, TOTAL_SOURCES)
 
@@ -49,11 +49,13 @@ RECORD_IS_INT32 = {name: RECORD_DTYPES[name] is np.int32 for name in RECORD_FIEL
 # every ti.func as one struct.  Kernels take them as scalar arguments, in this
 # order, and build the struct once with `run_params_struct`: a struct kernel
 # argument is re-read from memory in the inner loops (13 % slower, measured).
+# (rules.kernel_rule says what each model puts in mu0_threshold, hc, sigma_c and sigma_1.)
 RunParams = ti.types.struct(
     seed=ti.u64,           # the run's seed
-    mu0_threshold=ti.i64,  # rule (i) fires iff a 32-bit uniform k < mu0_threshold
-    hc=ti.i32,             # critical height
-    sigma_c=ti.i32,        # critical slope
+    mu0_threshold=ti.i64,  # draw 0 succeeds iff a 32-bit uniform k < mu0_threshold (scsm: p's threshold)
+    hc=ti.i32,             # critical height of rule (i)
+    sigma_c=ti.i32,        # critical slope (scsm: the firm one)
+    sigma_1=ti.i32,        # the smallest critical slope (tadic: sigma_c; scsm: the loose one)
     memory=ti.i64,         # correlation time t_c in steps (inf: 2**62)
     column=ti.i32)         # drop every grain on this column; -1: a random column per grain
 
@@ -65,16 +67,18 @@ AVALANCHE_TYPES = {name: _TI_INT[RECORD_DTYPES[name].__name__] if name in RECORD
 Avalanche = ti.types.struct(**AVALANCHE_TYPES)
 
 
-def run_params(config, seed: int, column: int = -1) -> tuple:
-    """The kernel arguments of `RunParams` for a ModelConfig, in field order."""
-    return (seed, config.mu0_threshold, config.hc, config.sigma_c, config.memory_steps, column)
+def run_params(config, seed: int, column: int = -1, reference: bool = False) -> tuple:
+    """The kernel arguments of `RunParams` for a ModelConfig, in field order (reference:
+    the dense stepper's, `rules.kernel_rule`)."""
+    rule = kernel_rule(config, reference)
+    return (seed, rule.threshold, rule.hc, rule.sigma_c, rule.sigma_1, config.memory_steps, column)
 
 
 @ti.func
-def run_params_struct(seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, memory: ti.i64,
-                      column: ti.i32):
-    return RunParams(seed=seed, mu0_threshold=mu0_threshold, hc=hc, sigma_c=sigma_c, memory=memory,
-                     column=column)
+def run_params_struct(seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
+                      memory: ti.i64, column: ti.i32):
+    return RunParams(seed=seed, mu0_threshold=mu0_threshold, hc=hc, sigma_c=sigma_c, sigma_1=sigma_1,
+                     memory=memory, column=column)
 
 
 @ti.data_oriented
@@ -145,9 +149,9 @@ class Workspace:
     def site_unstable(self, r, s, p: ti.template()):
         h = self.h[r, s]
         u = ti.i32(h >= p.hc)
-        if not u and slope_possible(h, p.sigma_c):  # rare: only then read the neighbours
+        if not u and slope_possible(h, p.sigma_1):  # rare: only then read the neighbours
             u = is_unstable(h, self.height(r, self.down_left[s]),
-                            self.height(r, self.down_right[s]), p.hc, p.sigma_c)
+                            self.height(r, self.down_right[s]), p.hc, p.sigma_1)
         return u
 
     @ti.func
@@ -157,7 +161,7 @@ class Workspace:
         # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
         view = Neighbourhood(h=self.h[r, s], h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
                              same_site=0)
-        if slope_possible(view.h, p.sigma_c):
+        if slope_possible(view.h, p.sigma_1):
             dl = self.down_left[s]
             dr = self.down_right[s]
             view.h_left = self.height(r, dl)

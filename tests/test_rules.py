@@ -27,7 +27,7 @@ def run_decide(h, hl, hr, left_sink=0, right_sink=0, same=0, hc=2, sigma_c=8, mu
     thr = min(2**32, int(np.floor(mu0 * 2**32)))
     view = Neighbourhood(h=h, h_left=hl, h_right=hr, left_is_sink=left_sink, right_is_sink=right_sink,
                          same_site=same)
-    params = RunParams(seed=0, mu0_threshold=thr, hc=hc, sigma_c=sigma_c, memory=1, column=-1)
+    params = RunParams(seed=0, mu0_threshold=thr, hc=hc, sigma_c=sigma_c, sigma_1=sigma_c, memory=1, column=-1)
     _out["k"](view, params, disorder, rule_i, step_k, site)
     return tuple(int(v) for v in _out["f"].to_numpy())
 
