@@ -18,7 +18,7 @@ import numpy as np
 from . import runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
 from .schema import record_buffers, records_from_buffers, totals_from_rows, totals_to_rows
-from .state import check_grains, check_heights, random_heights
+from .state import check_grains, check_heights, ramp_heights, random_heights
 from .workspace import POOL, TOTALS_STRIDE, run_params
 
 
@@ -136,7 +136,10 @@ class EngineBase:
     def initialize(self, kind: str = "empty") -> None:
         if kind not in INIT_CHOICES:
             raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)}, got {kind!r}")
-        self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
+        if kind == "ramp":
+            self.set_state(ramp_heights(self.config, self.replicas))
+        else:
+            self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 
     def heights(self) -> np.ndarray:
         h = self._saved[0].copy() if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead

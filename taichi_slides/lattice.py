@@ -87,7 +87,20 @@ def down_heights(heights: np.ndarray, config: ModelConfig) -> tuple[np.ndarray, 
 
 
 def slopes_stable(heights: np.ndarray, config: ModelConfig) -> bool:
-    """True if every slope h - h_nb is below sigma_c (sinks read 0)."""
+    """True if every slope h - h_nb is below sigma_c (scsm: sigma_2; sinks read 0)."""
     h = np.asarray(heights).astype(np.int64)
     worst = max(int((h - nb).max(initial=0)) for nb in down_heights(h, config))
-    return worst < config.sigma_c
+    return worst < config.stable_slope
+
+
+def sink_distance(config: ModelConfig) -> np.ndarray:
+    """d(x), (L, W) int64: the fewest downward steps from x to a sink (d = 0 for a sink,
+    d(x) = 1 + min(d(left), d(right))).  Row L-1 has d = 1; with open sides the side
+    sinks make it a roof, not a plane."""
+    nb = build_neighbours(config)
+    d = np.zeros(config.sites + 1, np.int64)  # index `sites` stands for every sink (d = 0)
+    for i in range(config.L - 1, -1, -1):
+        s = np.arange(i * config.W, (i + 1) * config.W)
+        left, right = (np.where(t[s] < 0, config.sites, t[s]) for t in (nb.down_left, nb.down_right))
+        d[s] = 1 + np.minimum(d[left], d[right])
+    return d[:-1].reshape(config.L, config.W)

@@ -63,6 +63,9 @@ from .config import ConfigError, ModelConfig
 from .schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 
 MODEL_NAME = "tadic-landslide"
+# The root `model` attribute names the model of the file (a file without `model` in its
+# config is tadic): ModelConfig.model -> attribute.
+MODEL_NAMES = {"tadic": MODEL_NAME, "scsm": "scsm-landslide"}
 FORMAT = 2  # 2: checksums, start totals as datasets, target; format 1 files are still read
 LIBVER = ("v110", "v110")  # checksummed metadata, no 64 KiB limit on attributes; HDF5 >= 1.10 reads it
 # Records: gzip level 1 with shuffle, chosen by measurement (docs/PERFORMANCE.md):
@@ -296,13 +299,16 @@ def read_run(path: str, records: bool = True) -> RunData:
 
 
 def _read(f: h5py.File, path: str, records: bool) -> RunData:
-    if f.attrs.get("model") != MODEL_NAME:
+    if f.attrs.get("model") not in MODEL_NAMES.values():
         raise RunFileError(f"{path} is not a taichi_slides run file (no model={MODEL_NAME!r} attribute)")
     fmt = int(f.attrs.get("format", 0))
     if not 1 <= fmt <= FORMAT:
         raise RunFileError(f"{path} has format {fmt}; this taichi_slides ({__version__}) reads 1 .. {FORMAT}")
     config = json.loads(f.attrs["config"])
     model = ModelConfig.from_dict(config["model"])
+    if f.attrs["model"] != MODEL_NAMES[model.model]:
+        raise RunFileError(f"{path}: its model attribute {f.attrs['model']!r} and its config "
+                           f"(model {model.model}) disagree")
     run = config["run"]
     data = RunData(path=path, model=model, run=run, scene=config.get("scene", ""),
                    status=str(f.attrs.get("status", "")), attrs=_attrs(f))
@@ -438,7 +444,7 @@ class RunWriter:
     def _create(self, model: ModelConfig, run: dict[str, Any], scene: str,
                 record_fields: tuple[str, ...], maps: bool, via: str) -> None:
         self.h5 = h5 = h5py.File(self.temp_path, "w", libver=LIBVER)
-        h5.attrs["model"] = MODEL_NAME
+        h5.attrs["model"] = MODEL_NAMES[model.model]
         h5.attrs["format"] = FORMAT
         h5.attrs["taichi_slides_version"] = __version__
         h5.attrs["config"] = json.dumps({"model": model.to_dict(), "run": run, "scene": scene})

@@ -455,7 +455,7 @@ def _render_file(argv: list[str]) -> int:
         out = _check_out(a.out or stem + ".gif", ".gif", a.force, "--out")
         rec = d.frames["record"]
         frames = list(zip(d.frames["count"], d.frames["toppling"]))
-        title = (f"L={d.model.L} mu0={d.model.mu0}: grain {d.frames['grain']}, replica "
+        title = (f"L={d.model.L} {d.model.label}: grain {d.frames['grain']}, replica "
                  f"{d.frames['replica']}, size {rec['size']}, mass {rec['mass']}")
         with _bar(a.quiet, min(len(frames), a.max_frames), "frames", " frames") as bar:
             images, cut = avalanche_movie(frames, title, a.every, a.max_frames, bar.update)
@@ -470,7 +470,7 @@ def _render_file(argv: list[str]) -> int:
         if a.exact:
             _write_atomic(out, lambda path: write_exact_png(count, path, a.block))
         else:
-            title = (f"L={d.model.L}, mu0={d.model.mu0}: size {int(d.maps['size'][r])}, "
+            title = (f"L={d.model.L}, {d.model.label}: size {int(d.maps['size'][r])}, "
                      f"mass {int(count.sum())}, grain {int(d.maps['grain'][r])}")
             _write_atomic(out, lambda path: save_figure(toppling_map_figure(count, title=title), path))
         print(f"{out}: the largest avalanche of replica {r}")
@@ -615,7 +615,7 @@ def _render_criterion(a, model, run) -> int:
           f"duration {rec['duration']}, mass {rec['mass']}, outflow "
           f"{rec['outflow_bottom'] + rec['outflow_side']}; {rep.searched:,} grains searched after "
           f"the transient")
-    title = (f"L={model.L} mu0={model.mu0} seed {run.seed}: grain {rep.grain}, size {rec['size']}, "
+    title = (f"L={model.L} {model.label} seed {run.seed}: grain {rep.grain}, size {rec['size']}, "
              f"mass {rec['mass']}")
     if a.png:
         if a.exact:
@@ -663,7 +663,8 @@ def _render_pile(a, model, run) -> int:
     J = np.concatenate(J)
     vmax = pile_scale(fields)
     label = "heights" if a.show == "height" else "local slope max(h - h_down)"
-    title = f"pile: L={model.L} W={model.W} mu0={model.mu0} {model.boundary} sigma_c={model.sigma_c} seed {run.seed}"
+    slope = f" sigma_c={model.sigma_c}" if model.model == "tadic" else ""  # scsm's label names its slopes
+    title = f"pile: L={model.L} W={model.W} {model.label} {model.boundary}{slope} seed {run.seed}"
     with _bar(a.quiet, n, "frames", " frames") as bar:
         images = pile_movie(fields, grains, J, label, vmax, title, bar.update)
     ms = frame_ms(a.fps)

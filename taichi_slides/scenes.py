@@ -53,6 +53,11 @@ _SCENES = [
     Scene("fig8", "Fig. 8: outflow time series J(t), L=54, periodic (set --mu0: 1, 0.7, 0.4, 0.3)",
           dict(L=54, mu0=0.7, boundary="periodic", init="random", transient="auto",
                grains=1_000_000, replicas=1, record=OUTFLOW, out="fig8_current.h5")),
+    # the second model (docs/MODEL.md, "A second model"): from the stable ramp at the loose
+    # angle, a fixed transient long enough to move the pile off it
+    Scene("scsm", "the stochastic critical-slope model: sigma_1=2, sigma_2=4, p=0.5, L=64, open, ramp start",
+          dict(model="scsm", L=64, sigma_1=2, sigma_2=4, p=0.5, boundary="open", init="ramp",
+               transient=50_000, grains=200_000, replicas=2, out="scsm.h5")),
 ]
 SCENES = {s.name: s for s in _SCENES}
 DEFAULTS = SCENES["default"].settings  # under every scene: L, mu0, grains and out

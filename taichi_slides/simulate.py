@@ -18,8 +18,9 @@ except ModuleNotFoundError:  # Python 3.10
 from typing import Any
 
 from . import memory
-from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_RUN_BATCH, DISORDERS, ENGINE_CHOICES, WRITER_CHOICES,
-                     ConfigError, ModelConfig, RunConfig)
+from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_RUN_BATCH, DEFAULT_SIGMA_1,
+                     DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS, MODELS,
+                     WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
 from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
                        unclosed_files)
 from .replay import NothingToReplay, SearchInterrupted
@@ -27,7 +28,8 @@ from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
 from .scenes import DEFAULTS, SCENES, get_scene
 
-MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder")
+MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder", "model", "sigma_1",
+              "sigma_2", "p")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
             "batch", "record", "maps", "movie", "writer")
 OTHER_KEYS = ("out",)
@@ -51,10 +53,17 @@ def add_model_flags(p: argparse.ArgumentParser):
     m = p.add_argument_group("model (MODEL.md)")
     m.add_argument("--L", type=int, help=f"rows (default {DEFAULTS['L']})")
     m.add_argument("--width", type=int, help="columns W (default L)")
-    m.add_argument("--mu0", type=float, help=f"toppling threshold, 0 <= mu0 <= 1 (default {DEFAULTS['mu0']})")
-    m.add_argument("--hc", type=int, help=f"critical height of rule (i), >= 2 (default {ModelConfig.hc})")
+    m.add_argument("--model", choices=MODELS,
+                   help=f"tadic (the paper's model) or scsm (stochastic critical slope; default {ModelConfig.model})")
+    m.add_argument("--mu0", type=float, help=f"tadic: toppling threshold, 0 <= mu0 <= 1 (default {DEFAULTS['mu0']})")
+    m.add_argument("--hc", type=int, help=f"tadic: critical height of rule (i), >= 2 (default {DEFAULT_HC})")
     m.add_argument("--sigma-c", dest="sigma_c", type=int,
-                   help=f"critical slope of rule (ii), >= 1 (default {ModelConfig.sigma_c})")
+                   help=f"tadic: critical slope of rule (ii), >= 1 (default {DEFAULT_SIGMA_C})")
+    m.add_argument("--sigma-1", dest="sigma_1", type=int,
+                   help=f"scsm: the loose critical slope, >= 1 (default {DEFAULT_SIGMA_1})")
+    m.add_argument("--sigma-2", dest="sigma_2", type=int,
+                   help=f"scsm: the firm critical slope, > sigma_1 (default {DEFAULT_SIGMA_2})")
+    m.add_argument("--p", type=float, help=f"scsm: probability of the loose slope, in [0, 1] (default {DEFAULT_P})")
     m.add_argument("--boundary", choices=BOUNDARIES, help=f"transverse boundary (default {ModelConfig.boundary})")
     m.add_argument("--memory", help=f"correlation time t_c: an integer >= 1 or inf (default {ModelConfig.memory})")
     m.add_argument("--disorder", choices=DISORDERS, help="random numbers per site or per step")
@@ -67,7 +76,7 @@ def add_start_flags(p: argparse.ArgumentParser):
     r.add_argument("--scene", help=f"named preset: {', '.join(SCENES)} (default: default)")
     r.add_argument("--config", help="TOML file of the same keys (flags override it)")
     r.add_argument("--transient", help="grains driven before recording, or auto")
-    r.add_argument("--init", help="empty, random, or PATH.h5 (the final state of an earlier run)")
+    r.add_argument("--init", help="empty, random, ramp, or PATH.h5 (the final state of an earlier run)")
     r.add_argument("--seed", type=int, help="seed of the counter-based random numbers")
     r.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
     r.add_argument("--arch", choices=ARCH_CHOICES, help=f"Taichi backend (default {RunConfig.arch}; gpu = CUDA)")
@@ -111,13 +120,30 @@ def resolve_start(args: dict[str, Any], replicas: int = 1, defaults: dict[str, A
     scene = get_scene(args.pop("scene", "default"))
     explicit = _read_toml(args.pop("config")) if "config" in args else {}
     explicit.update(args)
-    settings = {**DEFAULTS, **scene.settings, **(defaults or {}), **explicit, "replicas": replicas}
+    settings = {**_layered(scene, explicit, defaults), "replicas": replicas}
     for key in ("record", "maps", "movie", "out"):
         settings.pop(key, None)
     model, run = _model_from(settings), _run_from(settings)
     if run.init_is_file:
         initial_state(run, model)  # refused here, in one line, if it does not fit
     return scene.name, model, run
+
+
+def _layered(scene, explicit: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The settings, layered built-in defaults < scene < `defaults` < --config < flags.
+
+    A parameter of the model not chosen (docs/MODEL.md, "A second model") is dropped when
+    only a built-in default set it (the default scene's mu0 under --model scsm), and left
+    for ModelConfig to refuse when a flag, a config file or a scene gave it."""
+    settings = {**DEFAULTS, **scene.settings, **(defaults or {}), **explicit}
+    given = set(explicit) | (set() if scene.settings is DEFAULTS else set(scene.settings))
+    chosen = settings.get("model", ModelConfig.model)
+    for other in MODELS:
+        if other != chosen and chosen in MODELS:
+            for key in MODEL_PARAMETERS[other]:
+                if key in settings and key not in given:
+                    del settings[key]
+    return settings
 
 
 def _read_toml(path: str) -> dict[str, Any]:
@@ -178,7 +204,7 @@ def plan_from_args(argv: list[str] | None = None):
     explicit.update(args)  # flags override the config file
     if resume:
         return _resume_plan(explicit, quiet, stop_after)
-    settings = {**DEFAULTS, **scene.settings, **explicit}
+    settings = _layered(scene, explicit)
     model, run = _model_from(settings), _run_from(settings)
     out = settings["out"]
     if not isinstance(out, str) or not out:
@@ -213,9 +239,15 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
     for key, value in explicit.items():
         if key in RESUME_FREE_KEYS or key == "out":
             continue
+        if key in MODEL_KEYS and key not in file_settings and key != "width":
+            raise UsageError(f"--resume: {out} is a run of model {old.model.model}; {key} does not apply "
+                             f"(its parameters: {', '.join(MODEL_PARAMETERS[old.model.model])})")
         merged = {**file_settings, key: value}
-        same = (_model_from(merged) == old.model) if key in MODEL_KEYS else (
-            _run_from(merged) == _run_from(file_settings))
+        try:
+            same = (_model_from(merged) == old.model) if key in MODEL_KEYS else (
+                _run_from(merged) == _run_from(file_settings))
+        except ConfigError:  # e.g. --model scsm on a tadic file, whose mu0 does not apply
+            same = False
         if not same:
             raise UsageError(f"--resume: {out} was made with {key}={file_settings.get(key)!r}, "
                              f"not {value!r}; only {', '.join(RESUME_FREE_KEYS)} may change")

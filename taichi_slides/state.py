@@ -11,24 +11,39 @@ import numpy as np
 
 from . import rng
 from .config import ConfigError, ModelConfig
-from .lattice import slopes_stable
+from .lattice import sink_distance, slopes_stable
 
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
 
 
+def loose_slope(config: ModelConfig) -> int:
+    """The smallest critical slope: sigma_c (tadic), sigma_1 (scsm)."""
+    return config.sigma_1 if config.model == "scsm" else config.sigma_c
+
+
 def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
-    """Heights i.i.d. uniform in {0 .. m-1}, m = min(hc, sigma_c), from the counter-based hash.
+    """Heights i.i.d. uniform in {0 .. m-1}, m = min(hc, sigma_c) (scsm: m = sigma_1), from
+    the counter-based hash.
 
     m = hc is the plain random start (docs/MODEL.md).  When hc > sigma_c that start would hold
     slopes >= sigma_c that no rule relaxes until something lands nearby, so the
-    range is capped at sigma_c (README, "Decisions": "Random start").
+    range is capped at sigma_c (README, "Decisions": "Random start").  scsm has no
+    critical height: its random start is i.i.d. in {0 .. sigma_1 - 1} (docs/MODEL.md).
     """
-    m = min(config.hc, config.sigma_c)
+    m = config.sigma_1 if config.model == "scsm" else min(config.hc, config.sigma_c)
     key = rng.finalize_py(seed ^ _RANDOM_INIT_TAG)
     idx = np.arange(replicas * config.sites, dtype=np.uint64)
     bits = rng.finalize_np(rng.finalize_np(idx + np.uint64(key)) ^ np.uint64(key))
     draws = ((bits >> np.uint64(32)) * np.uint64(m)) >> np.uint64(32)
     return draws.astype(np.int32).reshape(replicas, config.L, config.W)
+
+
+def ramp_heights(config: ModelConfig, replicas: int) -> np.ndarray:
+    """The stable pile h = (sigma - 1) d, d the fewest downward steps to a sink
+    (`lattice.sink_distance`) and sigma the smallest critical slope (`loose_slope`: scsm's
+    sigma_1, near the loose angle; tadic's sigma_c): every slope is <= sigma - 1."""
+    h = (loose_slope(config) - 1) * sink_distance(config)
+    return np.broadcast_to(h.astype(np.int32), (replicas, config.L, config.W)).copy()
 
 
 def check_heights(heights: np.ndarray, config: ModelConfig, replicas: int) -> np.ndarray:
@@ -46,7 +61,8 @@ def check_heights(heights: np.ndarray, config: ModelConfig, replicas: int) -> np
     if h.size and h.max() >= 2**30:
         raise ConfigError("heights must be < 2**30")
     if not slopes_stable(h, config):
-        raise ConfigError(f"heights must have every slope < sigma_c = {config.sigma_c} "
+        name = "sigma_c" if config.model == "tadic" else "sigma_2"
+        raise ConfigError(f"heights must have every slope < {name} = {config.stable_slope} "
                           "(docs/MODEL.md: each avalanche starts from a slope-stable pile)")
     return np.ascontiguousarray(h, dtype=np.int32)
 

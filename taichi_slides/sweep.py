@@ -129,7 +129,11 @@ def config_hash(config: dict) -> str:
 
 
 def _canonical(model: dict, run: dict) -> dict:
-    """What a run computes: the model and the run settings that change results."""
+    """What a run computes: the model and the run settings that change results.  The model's
+    name is left out for the default model, tadic (its files before scsm existed had none),
+    so that a tadic point keeps its hash; ModelConfig.to_dict stores no parameter of the
+    model not chosen."""
+    model = {k: v for k, v in model.items() if not (k == "model" and v == "tadic")}
     run = {k: v for k, v in run.items() if k not in EXECUTION_KEYS}
     return json.loads(json.dumps({"model": model, "run": run}, sort_keys=True))
 
