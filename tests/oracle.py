@@ -4,6 +4,10 @@ Written from docs/MODEL.md, with dictionaries, sharing with the package only the
 random numbers (the RNG twins, the 32-bit mu0 threshold of the README's
 "Decisions", and the integer form of `memory`), so that the draws agree: it
 checks the Taichi rule and both Taichi engines, not just one against the other.
+
+It knows both models of docs/MODEL.md: tadic, and scsm ("A second model": rule (i)
+off, the critical slope of a step drawn between sigma_1 and sigma_2 by draw 0, in
+rule (i)'s place, with the same 32-bit threshold of p).
 """
 from taichi_slides import rng
 
@@ -14,7 +18,8 @@ class Oracle:
     def __init__(self, config, seed, heights, replica=0, grains=0):
         self.c, self.seed, self.replica, self.grains = config, seed, replica, grains
         self.h = {(i, j): int(heights[i][j]) for i in range(config.L) for j in range(config.W)}
-        self.thr = config.mu0_threshold
+        self.scsm = config.model == "scsm"
+        self.thr = config.p_threshold if self.scsm else config.mu0_threshold
 
     def down(self, i, j):
         """Left and right downward neighbours: a site (i, j) or a sink name."""
@@ -43,10 +48,19 @@ class Oracle:
         left, right = self.down(*x)
         h = self.h[x]
         d = 0
-        if h >= c.hc:
-            site = rng.GLOBAL_SITE if c.disorder == "global" else self.site_index(x)
-            u = rng.site_draw_py(step_k, site, 0) >> 32
-            d = 1 if u < self.thr else 0
+        site = rng.GLOBAL_SITE if c.disorder == "global" else self.site_index(x)
+        if self.scsm:
+            # no rule (i); a site whose larger slope reaches sigma_1 draws its critical slope:
+            # loose (sigma_1) when u < p, else firm (sigma_2)
+            sigma = c.sigma_2
+            if max(h - self.height(left), h - self.height(right)) >= c.sigma_1:
+                if rng.site_draw_py(step_k, site, 0) >> 32 < self.thr:
+                    sigma = c.sigma_1
+        else:
+            sigma = c.sigma_c
+            if h >= c.hc:
+                u = rng.site_draw_py(step_k, site, 0) >> 32
+                d = 1 if u < self.thr else 0
         own = h - 2 * d
         local = {}
         for nb in (left, right):
@@ -59,7 +73,7 @@ class Oracle:
 
         def view(nb):
             return 0 if nb in (BOTTOM, SIDE) else local[nb]
-        while own - view(left) >= c.sigma_c or own - view(right) >= c.sigma_c:
+        while own - view(left) >= sigma or own - view(right) >= sigma:
             sl, sr = own - view(left), own - view(right)
             if sl == sr:
                 draw += 1
@@ -92,7 +106,7 @@ class Oracle:
             step_k = rng.step_key_py(gk, t)
             candidates = [x for x, a in last_affected.items() if t - a < memory]
             moves = {}
-            self.supercritical.append({x for x in candidates if self.h[x] >= c.hc})
+            self.supercritical.append(set() if self.scsm else {x for x in candidates if self.h[x] >= c.hc})
             for x in candidates:
                 m = self.decide(x, step_k)
                 if m[0] + m[1] > 0:
