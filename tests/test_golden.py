@@ -9,7 +9,8 @@ regeneration with
 
     python -m tests.test_golden --regenerate
 
-which is never done by the tests themselves.
+which is never done by the tests themselves.  `--regenerate NAME ...` writes only the
+named cases (how a new case is added without touching the others' files).
 """
 from __future__ import annotations
 
@@ -40,6 +41,12 @@ CASES = {
                         dict(replicas=3, seed=15, init="empty", grains=300)),
     "open_mu0_slope_only": (dict(L=9, W=7, mu0=0.0, sigma_c=3),
                             dict(replicas=2, seed=16, init="empty", grains=300)),
+    # the second model (docs/MODEL.md, "A second model"), added with it
+    "scsm_open_p05": (dict(L=14, W=12, model="scsm", sigma_1=2, sigma_2=4, p=0.5),
+                      dict(replicas=2, seed=17, init="ramp", grains=400)),
+    "scsm_periodic_global_memory2": (dict(L=10, model="scsm", sigma_1=1, sigma_2=3, p=0.3, boundary="periodic",
+                                          disorder="global", memory=2),
+                                     dict(replicas=2, seed=18, init="random", grains=300)),
 }
 DENSE_GRAINS = 40  # the dense stepper is slow: it checks a prefix of every case
 CLI_ARGS = ["--L", "16", "--width", "12", "--mu0", "0.6", "--transient", "300", "--grains", "500",
@@ -119,13 +126,17 @@ def test_command_line_run_reproduces_golden(tmp_path):
     assert_same(got, load("cli"))
 
 
-def regenerate() -> None:
+def regenerate(names: list[str] | None = None) -> None:
     import tempfile
     runtime.init("cpu", threads=2)
     os.makedirs(DATA, exist_ok=True)
-    results = {name: run_case(name) for name in CASES}
-    with tempfile.TemporaryDirectory() as tmp:
-        results["cli"] = run_cli_case(tmp)
+    unknown = sorted(set(names or ()) - set(CASES) - {"cli"})
+    if unknown:
+        sys.exit(f"no golden case {unknown[0]!r}; cases: {', '.join(sorted(CASES))}, cli")
+    results = {name: run_case(name) for name in CASES if names is None or name in names}
+    if names is None or "cli" in names:
+        with tempfile.TemporaryDirectory() as tmp:
+            results["cli"] = run_cli_case(tmp)
     for name, arrays in results.items():
         np.savez_compressed(os.path.join(DATA, f"{name}.npz"), golden_version=GOLDEN_VERSION, **arrays)
         print(f"wrote {name}.npz: {arrays['records/size'].shape} records, "
@@ -133,6 +144,6 @@ def regenerate() -> None:
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--regenerate"]:
-        sys.exit("usage: python -m tests.test_golden --regenerate   (changes the pinned results)")
-    regenerate()
+    if sys.argv[1:2] != ["--regenerate"]:
+        sys.exit("usage: python -m tests.test_golden --regenerate [NAME ...]   (changes the pinned results)")
+    regenerate(sys.argv[2:] or None)
