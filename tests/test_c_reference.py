@@ -33,7 +33,11 @@ def exe():
         pytest.skip(str(exc))
 
 
-@pytest.mark.parametrize("name", [*CASES, *EXTRA])
+# the C program knows the tadic model only (scsm is checked against the oracle, tests/test_scsm.py)
+TADIC_CASES = [name for name, (model, _) in CASES.items() if model.get("model", "tadic") == "tadic"]
+
+
+@pytest.mark.parametrize("name", [*TADIC_CASES, *EXTRA])
 def test_c_reference_equals_the_fast_engine(exe, name):
     model, run = {**CASES, **EXTRA}[name]
     cfg = ModelConfig(**model)
