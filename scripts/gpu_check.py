@@ -16,7 +16,7 @@
 Exit status 0 when everything is identical, 1 when something differs, 2 when
 the arch cannot be started (no GPU: one line, nothing else is run).
 With --arch cpu it checks the same things between two CPU settings (the test
-suite does this; the GPU path itself has not been run, see README.md).
+suite does this; the GPU path itself has not been run, see docs/gpu.md).
 """
 from __future__ import annotations
 

@@ -214,7 +214,7 @@ def _table(result: dict[str, Any]) -> str:
     for n in result.get("notes", []):
         lines.append(f"note: {n}")
     lines.append("errors: stat = block bootstrap over consecutive grains; sys = largest deviation over nearby "
-                 "windows and two estimators, less its noise (README, Analysis)")
+                 "windows and two estimators, less its noise (docs/analysis.md)")
     return "\n".join(lines)
 
 

@@ -25,7 +25,7 @@ HEIGHT_LIMIT = 2**30
 MAX_SITES = 2**26  # site indices are packed into 32 bits of the RNG counter
 MAX_SIDE = 65536   # L and W, each
 # The one source of the run limits and defaults (engines, command line and
-# README read them from here).  What fits in memory is estimated separately,
+# docs read them from here).  What fits in memory is estimated separately,
 # per run (`taichi_slides.memory`), so these bound only what the code handles.
 MAX_REPLICAS = 1 << 20
 MAX_BATCH = 1 << 20
@@ -313,8 +313,8 @@ class RunConfig:
 
     @property
     def runs_ahead(self) -> bool:
-        """Do the replicas run ahead of each other inside a kernel call (README, "Using
-        the engine from Python"; docs/PERFORMANCE.md, "Two threads")?  Where each replica
+        """Do the replicas run ahead of each other inside a kernel call (docs/api.md;
+        docs/performance.md, "Two threads")?  Where each replica
         has a CPU thread of its own (2 <= replicas <= threads), with the fast engine,
         without maps (their per-grain captures would have to be held back too) and not
         for a movie."""

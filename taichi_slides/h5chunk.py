@@ -116,7 +116,7 @@ def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[b
 
     Threads pay here because the shuffle's copy (NumPy) and the deflate (ISA-L or
     zlib) release the GIL for buffers of a chunk's size; the checksums, whose loop
-    holds it, are summed by the calling thread meanwhile (docs/PERFORMANCE.md)."""
+    holds it, are summed by the calling thread meanwhile (docs/performance.md)."""
     if threads <= 1 or len(chunks) <= 1:
         return [encode(c, level) for c in chunks]
     pool = _POOLS.get(threads)

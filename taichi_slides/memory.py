@@ -3,7 +3,7 @@
 A run that cannot fit is refused in one line naming the estimate, instead of
 growing for minutes and ending in a MemoryError (or the kernel's OOM killer).
 The estimate is an upper bound built from what the run allocates; the
-per-site constants below were measured (peak resident size, README
+per-site constants below were measured (peak resident size, docs/performance.md,
 "Memory"), and the engine part is checked against the engines' real fields
 by the tests.  Only the standard library is used: the check runs before
 Taichi starts.

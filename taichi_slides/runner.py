@@ -26,7 +26,7 @@ from .replay import replay_largest
 from .schema import TOTAL_FIELDS, split_records
 from .state import check_heights
 
-# Automatic transient (documented in README, "Transient"): blocks of
+# Automatic transient (documented in docs/cli.md, "Transient"): blocks of
 # max(1000, L*W/4) grains per replica, the mean height taken after each block.
 # After at least MIN_BLOCKS blocks, the last half of the blocks is split in two
 # quarters; the transient is over when the mean height of the later quarter
@@ -41,8 +41,8 @@ OUTFLOW_FLOOR = 0.01
 MAX_TRANSIENT_BLOCKS = 2000
 TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 # Records and state reach the file at most this often, and at the end or a stop:
-# a run killed without a chance to clean up loses at most that much (README,
-# "Interruption and resume").  Between checkpoints records are appended whenever
+# a run killed without a chance to clean up loses at most that much (docs/reliability.md,
+# "Killed runs").  Between checkpoints records are appended whenever
 # this many bytes wait: with larger appends a full disk (tested with a file size
 # limit) left HDF5 unable to close the file, and the process crashed instead of
 # reporting it.
@@ -159,7 +159,7 @@ def _bar(plan: Plan, total, desc: str, initial: int = 0):
 
 
 def writer_mode(run: RunConfig) -> str:
-    """"process" or "inline": where the file is written (docs/PERFORMANCE.md).
+    """"process" or "inline": where the file is written (docs/performance.md).
 
     auto takes a background process only when the run leaves a core free for it:
     with every core running kernels the child would only take turns with them.

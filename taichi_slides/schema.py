@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# --- one record per driven grain (README, "The HDF5 file": /records/NAME) ----
+# --- one record per driven grain (docs/file-format.md: /records/NAME) ----
 RECORD_FIELDS = ("duration",        # synchronous steps with at least one toppling
                  "size",            # distinct sites that toppled
                  "mass",            # topplings (a site toppling k times counts k)
@@ -57,7 +57,7 @@ GRAINS_DTYPE = np.int64   # /state/grains (replicas,): grains driven so far, the
 
 # The kernels write records straight into two host arrays, one per stored dtype,
 # shaped (replicas, len(fields of that dtype), batch): no conversion, no copy
-# through a Taichi field (docs/PERFORMANCE.md).
+# through a Taichi field (docs/performance.md).
 RECORD_GROUPS = {dt: tuple(n for n in RECORD_FIELDS if RECORD_DTYPES[n] is dt) for dt in (np.int32, np.int64)}
 RECORD_ROW = {n: names.index(n) for names in RECORD_GROUPS.values() for n in names}
 

@@ -3,7 +3,7 @@
 Settings are layered: built-in defaults < scene < --config FILE.toml < flags.
 Every check happens before any work starts; bad input prints one line and
 exits with status 2.  A run that cannot write its file prints one line and
-exits with status 1, its earlier file untouched.  See `--help` and README.md.
+exits with status 1, its earlier file untouched.  See `--help` and docs/cli.md.
 """
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
 
     m = hc is the plain random start (docs/MODEL.md).  When hc > sigma_c that start would hold
     slopes >= sigma_c that no rule relaxes until something lands nearby, so the
-    range is capped at sigma_c (README, "Decisions": "Random start").  scsm has no
+    range is capped at sigma_c (docs/MODEL.md, "Initial states").  scsm has no
     critical height: its random start is i.i.d. in {0 .. sigma_1 - 1} (docs/MODEL.md).
     """
     m = config.sigma_1 if config.model == "scsm" else min(config.hc, config.sigma_c)

@@ -55,7 +55,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 INDEX_NAME = "index.json"
 POINTS_DIR = ".points"    # the TOML settings of each spec point, read by its simulate run
-# Run keys that say how a run is carried out, never what it computes (README, "Reproducibility").
+# Run keys that say how a run is carried out, never what it computes (docs/reliability.md, "Reproducibility").
 EXECUTION_KEYS = ("threads", "arch", "engine", "batch")
 # Flags the sweep sets itself, per point.
 OWN_FLAGS = ("--out", "--force", "--resume", "--list-scenes")
@@ -284,7 +284,7 @@ def resolve(point: Point, directory: str) -> None:
 def adopt_partial(point: Point) -> str | None:
     """A point killed without a chance to clean up (SIGKILL, power loss) leaves
     FILE.partial-PID; when its process is gone, rename the newest such file to FILE
-    so that it is continued (the README's manual recipe).  Only for runs on this
+    so that it is continued (docs/reliability.md's manual recipe).  Only for runs on this
     host: a PID says nothing about another machine's processes."""
     folder, base = os.path.split(point.file)
     found = []
@@ -363,7 +363,7 @@ def point_command(args: list[str], set_threads: bool, workers: int, cores: int) 
     """The simulate command of one point on a host with `workers` sweep workers and `cores`
     cores, and its threads.  The workers' kernels fill the cores, so unless the point
     names a --writer, its file is written inline: a background writer process would
-    find no free core and only take turns with the kernels (docs/PERFORMANCE.md)."""
+    find no free core and only take turns with the kernels (docs/performance.md)."""
     threads = max(1, cores // max(1, workers))
     cmd = [sys.executable, "-m", "taichi_slides.simulate", *args, "--quiet"]
     if set_threads:

@@ -1,8 +1,8 @@
 """A third, pure-Python implementation of docs/MODEL.md for tiny lattices.
 
 Written from docs/MODEL.md, with dictionaries, sharing with the package only the
-random numbers (the RNG twins, the 32-bit mu0 threshold of the README's
-"Decisions", and the integer form of `memory`), so that the draws agree: it
+random numbers (the RNG twins, the 32-bit mu0 threshold of docs/MODEL.md's
+"Decision (the rule (i) draw)", and the integer form of `memory`), so that the draws agree: it
 checks the Taichi rule and both Taichi engines, not just one against the other.
 
 It knows both models of docs/MODEL.md: tadic, and scsm ("A second model": rule (i)

@@ -4,7 +4,7 @@ Each case in `CASES` is a small run (a few hundred grains) whose records and
 final state were written to `tests/data/golden/NAME.npz` by an earlier version.
 The engines, and a whole command-line run, must reproduce them exactly.  A
 change that moves any number here is a change of results: it needs a
-deliberate, documented version change (README, "Golden files") and a
+deliberate, documented version change (tests/data/golden/README.md) and a
 regeneration with
 
     python -m tests.test_golden --regenerate
@@ -26,7 +26,7 @@ from taichi_slides.engine import FastEngine
 from taichi_slides.schema import RECORD_FIELDS, TOTAL_FIELDS
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "golden")
-GOLDEN_VERSION = 1  # bump, with a README note, whenever results change on purpose
+GOLDEN_VERSION = 1  # bump, with a note in tests/data/golden/README.md, whenever results change on purpose
 
 # name -> (model parameters, run parameters)
 CASES = {

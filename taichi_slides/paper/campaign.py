@@ -9,7 +9,7 @@ in one command.
 Writes MEDIA/fig1.png ... fig8.png, slope_vs_mu0.png, convergence.png, results.md
 and results.json.
 
-Modes (grains and replicas of every run: `SIZES` below, and the README):
+Modes (grains and replicas of every run: `SIZES` below, and docs/reproducing.md):
   --quick  (default) about 15 minutes on 2 cores; visibly noisier data.  The
            committed media/ are its output: it writes into media/ of the
            repository, which is the intent (same seeds, same numbers).

@@ -16,7 +16,7 @@ rule_order
                    the grains of both rules are sent together
 affected (which sites become candidates when heights change)
     "model"        the site's own height or a downward neighbour's height changed
-                   (net change; MODEL.md and README "Decisions")
+                   (net change; docs/MODEL.md, "Decision (net change)")
     "own"          only a change of the site's own height
     "gross"        the site, or a downward neighbour, sent or received a grain
                    (a site that sends and receives the same number counts)
