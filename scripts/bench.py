@@ -126,7 +126,8 @@ class _Timers:
 
 def child(profile_path: str, argv: list[str]) -> int:
     """Run the command line as `python -m taichi_slides.simulate` would, timing its parts."""
-    from taichi_slides import engine, recorder, simulate
+    from taichi_slides import engine, simulate
+    from taichi_slides.recorder.writer import RunWriter
     timers = _Timers()
     cls = engine.FastEngine
     if hasattr(cls, "compile"):
@@ -138,7 +139,7 @@ def child(profile_path: str, argv: list[str]) -> int:
         timers.wrap(cls, "run_ahead", "engine_run")
     from taichi_slides import runner
     timers.wrap(runner._Run, "record", "recording")  # the recording phase, whole
-    writers = [recorder.RunWriter]
+    writers = [RunWriter]
     try:  # the background writer: in this process only the hand-off is timed
         from taichi_slides import recorder_process
         writers.append(recorder_process.BackgroundWriter)

@@ -1,6 +1,6 @@
 """The numbers behind the figures and the results table of scripts/reproduce.py.
 
-Reads the plan's run files (recorder.read_run) and the variant caches, and
+Reads the plan's run files (recorder.reader.read_run) and the variant caches, and
 hands every array to `taichi_slides.analysis`: this module fits nothing itself.
 What it adds is bookkeeping (which run feeds which row), arithmetic on the
 analysis' estimates (differences, interpolation on the mu0 grid), and the
@@ -26,7 +26,7 @@ import numpy as np
 
 import paper
 from taichi_slides import analysis as A
-from taichi_slides.recorder import read_run
+from taichi_slides.recorder.reader import read_run
 
 TAU_OBS = ("duration", "size", "mass")
 SYMBOL = {"duration": "tau_t", "size": "tau_s", "mass": "tau_n", "length": "tau_l", "grains_moved": "tau_n'"}

@@ -6,7 +6,7 @@
 Files with the same model parameters are pooled (seeds, replicas); files that
 differ only in L feed the moment analysis and the collapses (the other numbers
 are those of the largest L); with --mu0-star the files are a grid over mu0.
-Files are read only through `recorder.read_run`; all numbers come from
+Files are read only through `recorder.reader.read_run`; all numbers come from
 `taichi_slides.analysis`.  Bad input: one line on stderr, exit status 2.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from . import analysis as A
 from .config import ConfigError
-from .recorder import read_run
+from .recorder.reader import read_run
 
 WINDOW_NAMES = A.OBSERVABLES + tuple(A.GEOMETRY)
 
@@ -106,7 +106,7 @@ def _mu0_star(runs) -> dict[str, Any]:
 
 
 def mu0_star_of_runs(runs) -> dict[str, Any]:
-    """What `--mu0-star` computes, for scripts: runs (as `recorder.read_run` returns them) over
+    """What `--mu0-star` computes, for scripts: runs (as `recorder.reader.read_run` returns them) over
     mu0, all else equal -> {"mu0_star": {signature: {value, error, criterion}}, "grid": [...]}."""
     try:
         return _mu0_star(runs)

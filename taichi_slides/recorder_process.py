@@ -1,4 +1,4 @@
-"""A `recorder.RunWriter` in a child process: HDF5 writing and gzip off the run's critical path.
+"""A `recorder.writer.RunWriter` in a child process: HDF5 writing and gzip off the run's critical path.
 
 Taichi holds the GIL while a kernel runs, so a writer thread barely runs; a
 child process compresses and writes on a free core while the kernels go on.
@@ -39,8 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from . import recorder
-from .recorder import RunWriteError, RunWriter
+from .recorder.claim import new_temp
+from .recorder.errors import RunWriteError, reason
+from .recorder.writer import RunWriter
 
 _HEADER = struct.Struct("<QI")  # pickle bytes, out-of-band buffers
 _LENGTH = struct.Struct("<Q")
@@ -174,7 +175,7 @@ def _portable(exc: BaseException) -> BaseException:
         pickle.loads(pickle.dumps(exc, protocol=5))
         return exc
     except Exception:  # noqa: BLE001
-        return RuntimeError(f"{type(exc).__name__}: {recorder.reason(exc)}")
+        return RuntimeError(f"{type(exc).__name__}: {reason(exc)}")
 
 
 def _widen(fd: int) -> None:
@@ -215,7 +216,7 @@ class BackgroundWriter:
         """Start the child; `open_new` or `open_copy` then opens the file.  (The runner starts
         it before Taichi, so that the child's imports, about 0.3 s, overlap Taichi's start.)"""
         self.final_path = final_path
-        self.temp_path = recorder.new_temp(final_path)  # named by this process's pid, as inline
+        self.temp_path = new_temp(final_path)  # named by this process's pid, as inline
         self._error: BaseException | None = None
         self._checkpoint_in_flight = False
         try:
@@ -224,7 +225,7 @@ class BackgroundWriter:
                                           pass_fds=() if hold_fd is None else (hold_fd,))
         except OSError as exc:
             _remove(self.temp_path)
-            raise RunWriteError(f"cannot start the writer process ({recorder.reason(exc)}); "
+            raise RunWriteError(f"cannot start the writer process ({reason(exc)}); "
                                 f"{final_path} is unchanged") from None
         self._to, self._from = self._proc.stdin.fileno(), self._proc.stdout.fileno()
         _widen(self._to)

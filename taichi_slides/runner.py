@@ -20,7 +20,11 @@ from . import memory, runtime
 from .config import ConfigError, ModelConfig, RunConfig
 from .dense import DenseEngine
 from .engine import FastEngine
-from .recorder import OutputClaim, RunData, RunFileError, RunWriter, check_output, read_run, record_chunk
+from .recorder.claim import OutputClaim, check_output
+from .recorder.errors import RunFileError
+from .recorder.layout import record_chunk
+from .recorder.reader import RunData, read_run
+from .recorder.writer import RunWriter
 from .recorder_process import BackgroundWriter
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS, split_records

@@ -20,8 +20,10 @@ from typing import Any
 from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_RUN_BATCH, DISORDERS, ENGINE_CHOICES, WRITER_CHOICES,
                      ConfigError, ModelConfig, RunConfig)
-from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
-                       unclosed_files)
+from .recorder.claim import check_output, claimed_by
+from .recorder.errors import RunFileError, RunWriteError, reason
+from .recorder.reader import read_run
+from .recorder.writer import unclosed_files
 from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError

@@ -45,7 +45,7 @@ import time
 from typing import Any
 
 from .config import ConfigError
-from .recorder import read_run
+from .recorder.reader import read_run
 from .scenes import SCENES
 
 try:

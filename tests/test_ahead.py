@@ -13,7 +13,7 @@ from taichi_slides import ModelConfig, runner, runtime, simulate
 from taichi_slides.config import ConfigError, RunConfig
 from taichi_slides.dense import DenseEngine
 from taichi_slides.engine import FastEngine
-from taichi_slides.recorder import read_run
+from taichi_slides.recorder.reader import read_run
 from taichi_slides.schema import RECORD_FIELDS
 
 from .cli_helpers import restore_runtime  # noqa: F401 (fixture: main() re-inits Taichi)

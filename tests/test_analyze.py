@@ -1,6 +1,6 @@
 """python -m taichi_slides.analyze: the JSON shape, pooling, several L, mu0*, and every bad input.
 
-The run files are written through recorder.RunWriter (the one writer) from synthetic
+The run files are written through recorder.writer.RunWriter (the one writer) from synthetic
 records with known exponents, so these tests need no engine and run in seconds.
 """
 import hashlib
@@ -15,7 +15,7 @@ import pytest
 
 from taichi_slides import analyze
 from taichi_slides.config import ModelConfig, RunConfig
-from taichi_slides.recorder import RunWriter
+from taichi_slides.recorder.writer import RunWriter
 from taichi_slides.schema import RECORD_FIELDS, TOTAL_FIELDS
 
 TAU_S = 1.4   # P(size >= s) = s^(1 - TAU_S) exactly, floored Pareto

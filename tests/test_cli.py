@@ -11,7 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides.recorder import MODEL_NAME, read_run
+from taichi_slides.recorder.layout import MODEL_NAME
+from taichi_slides.recorder.reader import read_run
 from taichi_slides.schema import RECORD_FIELDS
 
 from .cli_helpers import digest, restore_runtime, run_cli  # noqa: F401 (autouse fixture)

@@ -15,9 +15,12 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides import memory, recorder, simulate
+from taichi_slides import memory, simulate
 from taichi_slides.config import ModelConfig, RunConfig
-from taichi_slides.recorder import read_run
+from taichi_slides.recorder import claim, layout
+from taichi_slides.recorder import writer as run_writer
+from taichi_slides.recorder.errors import RunFileError
+from taichi_slides.recorder.reader import read_run
 from taichi_slides.schema import TOTAL_FIELDS
 
 from .cli_helpers import digest, restore_runtime, run_cli  # noqa: F401 (autouse fixture)
@@ -164,7 +167,7 @@ def test_damaged_metadata_and_renamed_records_are_refused(tmp_path, capsys, good
         refused(capsys, run_cli("--resume", "--out", path, "--grains", 10, "--quiet"), path, word)
         refused(capsys, run_cli(*TINY, "--init", path, "--grains", 10, "--out", tmp_path / "n.h5"),
                 path, word)
-        with pytest.raises(recorder.RunFileError):
+        with pytest.raises(RunFileError):
             read_run(str(path))
     assert digests(tmp_path) == before
 
@@ -194,7 +197,7 @@ def test_a_resume_that_cannot_copy_its_file_keeps_it(tmp_path, capsys, good, mon
 
     def no_space(*a, **k):
         raise OSError(28, "No space left on device")
-    monkeypatch.setattr(recorder.shutil, "copyfileobj", no_space)
+    monkeypatch.setattr(run_writer.shutil, "copyfileobj", no_space)
     refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "copy",
             "No space left on device", status=simulate.EXIT_WRITE_FAILED)
     assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]
@@ -209,7 +212,7 @@ def test_no_room_for_the_temporary_file_is_one_line(tmp_path, capsys, good, monk
         if ".partial-" in str(path):
             raise OSError(28, "No space left on device")
         return real_open(path, *args, **kwargs)
-    monkeypatch.setattr(recorder.os, "open", full)
+    monkeypatch.setattr(claim.os, "open", full)
     refused(capsys, run_cli(*TINY, "--grains", 10, "--out", good, "--force", "--writer", writer), "temp",
             "No space left on device", status=simulate.EXIT_WRITE_FAILED)
     monkeypatch.undo()
@@ -359,7 +362,7 @@ def test_a_format_1_file_is_read_and_resumed(tmp_path):
         del st.attrs["target"], st.attrs["sha256"]
     assert run_cli("--resume", "--out", cut, "--quiet") == 0  # to the configured 300 grains
     a, b = read_run(str(one)), read_run(str(cut))
-    assert b.attrs["format"] == recorder.FORMAT and b.state["target"] == 300
+    assert b.attrs["format"] == layout.FORMAT and b.state["target"] == 300
     for k in a.records:
         assert np.array_equal(a.records[k], b.records[k]), k
     assert a.summary["avalanches"] == b.summary["avalanches"]

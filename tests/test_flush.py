@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from taichi_slides import runner, simulate
-from taichi_slides.recorder import RunWriter, read_run
+from taichi_slides.recorder.reader import read_run
+from taichi_slides.recorder.writer import RunWriter
 
 ARGS = ["--L", "12", "--mu0", "0.6", "--transient", "40", "--grains", "120", "--replicas", "2",
         "--seed", "5", "--init", "random", "--quiet"]

@@ -62,7 +62,7 @@ def run_case(name: str, engine=FastEngine, grains: int | None = None) -> dict[st
 
 def run_cli_case(tmp_dir: str) -> dict[str, np.ndarray]:
     from taichi_slides import simulate
-    from taichi_slides.recorder import read_run
+    from taichi_slides.recorder.reader import read_run
     path = os.path.join(tmp_dir, "golden_cli.h5")
     assert simulate.main([*CLI_ARGS, "--out", path, "--quiet"]) == 0
     data = read_run(path)

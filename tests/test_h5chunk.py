@@ -10,8 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_slides import ModelConfig, RunConfig, h5chunk, recorder, schema
-from taichi_slides.recorder import RunWriter, read_run
+from taichi_slides import ModelConfig, RunConfig, h5chunk, schema
+from taichi_slides.recorder.layout import record_chunk
+from taichi_slides.recorder.reader import read_run
+from taichi_slides.recorder.writer import RunWriter
 from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 
 
@@ -98,7 +100,7 @@ def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor
     """Appends that start and end inside chunks, span several whole chunks, or fit in one
     chunk: the file holds exactly the records, every chunk an append touched was encoded
     whole by h5chunk (a partial one padded), and none went through HDF5's filters."""
-    step = recorder.record_chunk(2)
+    step = record_chunk(2)
     rng = np.random.default_rng(6)
     sizes = [100, step - 100, 3 * step + 17, 5, step, 2 * step - 22, 1]
     blocks = [random_records(rng, 2, n) for n in sizes]
@@ -126,7 +128,7 @@ def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor
 
 def test_other_pipelines_fall_back_to_hdf5s_filters(tmp_path, monkeypatch):
     """A records dataset made without shuffle (as by another version) is written by HDF5."""
-    step = recorder.record_chunk(1)
+    step = record_chunk(1)
     w = new_writer(tmp_path / "run.h5", replicas=1)
     del w.h5["records"]["mass"]
     w.h5["records"].create_dataset("mass", shape=(1, 0), maxshape=(1, None), dtype=np.int64,
@@ -146,7 +148,7 @@ def test_resume_that_trims_records_then_appends_whole_chunks(tmp_path):
     """A resume reads every chunk (into HDF5's chunk cache) and drops records beyond the
     saved state; whole chunks written as stored over the dropped ones must win over any
     cached copy, in this session and in the file."""
-    step = recorder.record_chunk(2)
+    step = record_chunk(2)
     rng = np.random.default_rng(8)
     first = random_records(rng, 2, 3 * step + 5)
     path = tmp_path / "run.h5"
@@ -185,7 +187,7 @@ def test_shuffle_of_a_view_equals_shuffle_of_its_copy():
 def test_encoding_threads_store_the_same_bytes(tmp_path, compressor):
     """Chunks encoded side by side (encode_threads = 3) are stored byte for byte as those
     encoded one at a time, in the same places."""
-    step = recorder.record_chunk(2)
+    step = record_chunk(2)
     rng = np.random.default_rng(10)
     blocks = [random_records(rng, 2, n) for n in (step + 50, 4 * step - 50, 7)]
     paths = []
@@ -208,7 +210,7 @@ def test_encoding_threads_store_the_same_bytes(tmp_path, compressor):
 def test_appending_parts_equals_appending_their_join(tmp_path):
     """The runner hands over consecutive parts (views of the kernels' buffers): chunks that
     span parts are joined, and the file is byte for byte the file of the joined blocks."""
-    step = recorder.record_chunk(2)
+    step = record_chunk(2)
     rng = np.random.default_rng(11)
     parts = [random_records(rng, 2, n) for n in (30, step - 30, 5, 2 * step + 1, 1, step - 6)]
     head, tail = schema.split_records(parts, step + 10)
@@ -233,7 +235,7 @@ def test_appending_parts_equals_appending_their_join(tmp_path):
 
 
 def test_an_empty_append_changes_nothing(tmp_path):
-    step = recorder.record_chunk(2)
+    step = record_chunk(2)
     recs = random_records(np.random.default_rng(12), 2, step + 3)
     w = new_writer(tmp_path / "run.h5")
     w.append_records(recs)

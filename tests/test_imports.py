@@ -29,7 +29,7 @@ def test_readers_renderer_sweep_analysis_and_figure_scripts_import_no_taichi():
             f"for m in {TAICHI_FREE + FIGURE_SCRIPTS!r}:\n"
             "    importlib.import_module(m)\n"
             "    assert 'taichi' not in sys.modules, m\n"
-            "from taichi_slides.recorder import library_versions\n"
+            "from taichi_slides.recorder.layout import library_versions\n"
             "print(library_versions()['taichi'])\n"
             "assert 'taichi' not in sys.modules\n")
     proc = run_python(code)

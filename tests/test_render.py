@@ -180,7 +180,7 @@ def test_pile_movie_has_one_frame_every_n_grains(tmp_path, capsys):
 
 def test_movie_scene_stores_frames_that_render_to_a_gif(tmp_path, capsys):
     from taichi_slides import simulate
-    from taichi_slides.recorder import read_run
+    from taichi_slides.recorder.reader import read_run
     out = tmp_path / "movie.h5"
     assert simulate.main(["--scene", "movie", "--L", "16", "--grains", "800", "--transient", "200",
                           "--out", str(out), "--quiet"]) == 0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from taichi_slides import runtime, simulate, sweep as sw
-from taichi_slides.recorder import read_run
+from taichi_slides.recorder.reader import read_run
 
 from .conftest import THREADS
 

@@ -15,7 +15,7 @@ import pytest
 
 from taichi_slides import runner
 from taichi_slides.config import RunConfig
-from taichi_slides.recorder import read_run
+from taichi_slides.recorder.reader import read_run
 from taichi_slides.recorder_process import BackgroundWriter
 
 from .cli_helpers import digest, restore_runtime, run_cli  # noqa: F401 (autouse fixture)
