@@ -12,7 +12,7 @@ import numpy as np
 
 import paper
 from taichi_slides.analysis import multifractal_spectrum
-from taichi_slides.render import toppling_map_figure
+from taichi_slides.render.maps import toppling_map_figure
 
 INSET = 8       # pt, inset labels and ticks
 LEGEND = 8

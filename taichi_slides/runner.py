@@ -234,6 +234,14 @@ def execute(plan: Plan) -> dict[str, Any]:
             raise
 
 
+class InitReplicasError(RunFileError):
+    """--init names a file of another replica count (render, which has no --replicas, words its own advice)."""
+
+    def __init__(self, path: str, held: int):
+        super().__init__(f"--init: {path} holds {held} replicas; use --replicas {held} or 1")
+        self.path, self.held = path, held
+
+
 def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
     """The one reader of `--init PATH`: its final heights and RNG counters, as `run.replicas`
     copies, validated for `model` (RunFileError, in one line, if they do not fit)."""
@@ -244,7 +252,7 @@ def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.nd
         raise RunFileError(f"--init: {path} holds a {h.shape[1]}x{h.shape[2]} lattice, "
                            f"not {model.L}x{model.W}")
     if h.shape[0] not in (1, replicas):
-        raise RunFileError(f"--init: {path} holds {h.shape[0]} replicas; use --replicas {h.shape[0]} or 1")
+        raise InitReplicasError(path, h.shape[0])
     try:
         heights = check_heights(np.repeat(h, replicas // h.shape[0], axis=0), model, replicas)
     except ConfigError as exc:

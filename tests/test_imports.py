@@ -10,12 +10,28 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # What reads files or draws: the schema, the reader, the renderer, sweeps, the
 # analysis, and the figure scripts (which read the files the sweeps write).
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
-               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder_process",
-               "taichi_slides.render",
+               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder.layout",
+               "taichi_slides.recorder.errors", "taichi_slides.recorder.claim", "taichi_slides.recorder.reader",
+               "taichi_slides.recorder.writer", "taichi_slides.recorder_process",
+               "taichi_slides.render", "taichi_slides.render.maps", "taichi_slides.render.movies",
+               "taichi_slides.render.jobs", "taichi_slides.render.cli",
                "taichi_slides.sweep", "taichi_slides.analysis"]
 FIGURE_SCRIPTS = ["paper", "reproduce", "repro_analysis", "repro_draw", "repro_results"]
-ALL_MODULES = sorted(f"taichi_slides.{f[:-3]}" for f in os.listdir(os.path.join(ROOT, "taichi_slides"))
-                     if f.endswith(".py") and f != "__init__.py")
+
+
+def _modules(folder: str, package: str) -> list[str]:
+    """The package's modules and subpackages, as dotted names (`__main__` runs a command: left out)."""
+    names = []
+    for f in sorted(os.listdir(folder)):
+        path = os.path.join(folder, f)
+        if os.path.isdir(path) and os.path.exists(os.path.join(path, "__init__.py")):
+            names += [f"{package}.{f}", *_modules(path, f"{package}.{f}")]
+        elif f.endswith(".py") and f not in ("__init__.py", "__main__.py"):
+            names.append(f"{package}.{f[:-3]}")
+    return names
+
+
+ALL_MODULES = sorted(_modules(os.path.join(ROOT, "taichi_slides"), "taichi_slides"))
 
 
 def run_python(code: str) -> subprocess.CompletedProcess:
@@ -51,3 +67,15 @@ def test_every_module_imports_alone():
             "    importlib.import_module(m)\n")
     proc = run_python(code)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_every_split_module_is_listed_and_render_runs_as_a_module(tmp_path):
+    """The subpackages' modules are in the lists above, and `python -m taichi_slides.render`
+    (the package's __main__) answers a refusal in one line, exit status 2."""
+    split = [m for m in ALL_MODULES if m.startswith(("taichi_slides.recorder.", "taichi_slides.render."))]
+    assert len(split) == 9 and set(split) <= set(TAICHI_FREE)
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    proc = subprocess.run([sys.executable, "-m", "taichi_slides.render", str(tmp_path / "none.h5")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"render: error: run file {tmp_path / 'none.h5'} does not exist"

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from taichi_slides import ModelConfig, render, runtime
+from taichi_slides import ModelConfig, runtime
+from taichi_slides.render import cli, maps, movies
 from taichi_slides.engine import FastEngine
 from taichi_slides.replay import Criterion, NothingToReplay, find_and_replay
 
@@ -17,12 +18,12 @@ from .conftest import THREADS
 @pytest.fixture(autouse=True)
 def restore_runtime():
     yield
-    runtime.init("cpu", threads=THREADS)  # render.main re-inits Taichi
+    runtime.init("cpu", threads=THREADS)  # render's cli.main re-inits Taichi
 
 
 def test_brick_image_places_odd_rows_half_a_cell_right():
     v = np.array([[1, 2], [3, 4], [5, 6]])
-    img = render.brick_image(v)  # rows of the lattice become columns of the image
+    img = maps.brick_image(v)  # rows of the lattice become columns of the image
     assert img.shape == (5, 3)
     assert img[:, 0].tolist() == [1, 1, 2, 2, 0]   # row 0 (even): pixels 0..3
     assert img[:, 1].tolist() == [0, 3, 3, 4, 4]   # row 1 (odd): shifted by one pixel
@@ -30,12 +31,12 @@ def test_brick_image_places_odd_rows_half_a_cell_right():
 
 
 def test_gray_levels_are_one_two_three_and_four_or_more():
-    assert render.toppling_levels(np.array([0, 1, 2, 3, 4, 9])).tolist() == [0, 1, 2, 3, 4, 4]
+    assert maps.toppling_levels(np.array([0, 1, 2, 3, 4, 9])).tolist() == [0, 1, 2, 3, 4, 4]
 
 
 def test_exact_picture_layout_by_hand_and_read_back(tmp_path):
     count = np.array([[0, 1, 2], [3, 4, 5], [1000, 0, 7]])  # (L=3, W=3)
-    img = render.exact_image(count, block=2)
+    img = maps.exact_image(count, block=2)
     assert img.shape == (3 * 2 + 1, 3 * 2) and img.dtype == np.uint16
     # even row 0: j = 2 on top, shifted down by block // 2 = 1 pixel
     assert img[:, 0].tolist() == [65535, 37008, 37008, 51400, 51400, 65535, 65535]
@@ -43,14 +44,14 @@ def test_exact_picture_layout_by_hand_and_read_back(tmp_path):
     assert img[:, 2].tolist() == [1, 1, 0, 0, 20560, 20560, 65535]
     assert img[:, 4].tolist() == [65535, 3, 3, 65535, 65535, 996, 996]
     path = tmp_path / "m.png"
-    render.write_exact_png(count, str(path), block=2)
+    maps.write_exact_png(count, str(path), block=2)
     with Image.open(path) as im:
         assert im.format == "PNG" and im.mode.startswith("I;16")
-    assert np.array_equal(render.read_exact_png(str(path), block=2), count)
+    assert np.array_equal(maps.read_exact_png(str(path), block=2), count)
     blurred = img.copy()
     blurred[1, 0] = 40000
     with pytest.raises(ValueError, match="not uniform"):
-        render.decode_exact(blurred, 2)
+        maps.decode_exact(blurred, 2)
 
 
 def test_local_slope_uses_the_lattice_neighbours_open_and_periodic():
@@ -58,8 +59,8 @@ def test_local_slope_uses_the_lattice_neighbours_open_and_periodic():
     h = np.array([[1, 0, 0],    # row 0 (even): down neighbours (1, j-1), (1, j)
                   [2, 2, 2],    # row 1 (odd): (2, j), (2, j+1)
                   [9, 0, 9]])   # row 2: the bottom sink below
-    open_ = render.local_slope(h, ModelConfig(L=3, mu0=0.5))
-    periodic = render.local_slope(h, ModelConfig(L=3, mu0=0.5, boundary="periodic"))
+    open_ = movies.local_slope(h, ModelConfig(L=3, mu0=0.5))
+    periodic = movies.local_slope(h, ModelConfig(L=3, mu0=0.5, boundary="periodic"))
     # open: (0, 0) drains to a side sink at j = -1; (1, 2) to one at j = 3
     assert open_.tolist() == [[1, -2, -2], [2, 2, 2], [9, 0, 9]]
     # periodic: (0, 0) sees (1, 2) = 2 instead; (1, 2) sees (2, 0) = 9
@@ -105,28 +106,28 @@ def test_render_by_criterion_writes_the_exact_map_and_a_movie_of_the_same_replay
     png, gif, gif3 = tmp_path / "m.png", tmp_path / "m.gif", tmp_path / "m3.gif"
     flags = ["--L", "12", "--width", "10", "--mu0", "0.6", "--transient", "300", "--seed", "5",
              "--min-duration", "6", "--quiet"]
-    assert render.main([*flags, "--png", str(png), "--exact", "--block", "2", "--gif", str(gif)]) == 0
+    assert cli.main([*flags, "--png", str(png), "--exact", "--block", "2", "--gif", str(gif)]) == 0
     out = capsys.readouterr().out
     assert "grain index" in out and "(seed 5)" in out
-    count = render.read_exact_png(str(png), block=2)
+    count = maps.read_exact_png(str(png), block=2)
     D = int(re.search(r"size \d+, duration (\d+),", out).group(1))
     assert D >= 6 and f"size {(count > 0).sum()}," in out and f"mass {count.sum()}," in out
     frames = gif_frames(gif)
     assert len(frames) == D + 1  # one frame per step, then the final map
-    scale = render.movie_scale(12, 10)
-    assert np.array_equal(render.frame_levels(frames[-1], 12, 10, scale), render.toppling_levels(count))
+    scale = movies.movie_scale(12, 10)
+    assert np.array_equal(movies.frame_levels(frames[-1], 12, 10, scale), maps.toppling_levels(count))
     # the last step's frame shows the map with that step's topplers in red
-    last = render.frame_levels(frames[-2], 12, 10, scale)
-    hot = last == render.PAL_HOT
-    assert hot.any() and np.array_equal(last[~hot], render.toppling_levels(count)[~hot])
+    last = movies.frame_levels(frames[-2], 12, 10, scale)
+    hot = last == movies.PAL_HOT
+    assert hot.any() and np.array_equal(last[~hot], maps.toppling_levels(count)[~hot])
     with Image.open(gif) as im:
         im.seek(1)
         assert im.info["duration"] == 70  # ms per frame at 15 frames per second, in whole 1/100 s
     # --every 3: every third step and the last; the same grain is picked again
-    assert render.main([*flags, "--gif", str(gif3), "--every", "3"]) == 0
+    assert cli.main([*flags, "--gif", str(gif3), "--every", "3"]) == 0
     assert len(gif_frames(gif3)) == math.ceil(D / 3) + 1
     # a frame limit cuts the movie short and says so
-    assert render.main([*flags, "--gif", str(tmp_path / "cut.gif"), "--max-frames", "2"]) == 0
+    assert cli.main([*flags, "--gif", str(tmp_path / "cut.gif"), "--max-frames", "2"]) == 0
     captured = capsys.readouterr()
     assert "cut short" in captured.out and "cut short" in captured.err
     assert len(gif_frames(tmp_path / "cut.gif")) == 3
@@ -157,7 +158,7 @@ def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
          "--grains 50 must be a multiple of --every 7"),
     ]
     for argv, message in cases:
-        assert render.main(argv) == 2, argv
+        assert cli.main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], (argv, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.png"]
@@ -166,14 +167,14 @@ def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
 
 def test_pile_movie_has_one_frame_every_n_grains(tmp_path, capsys):
     gif = tmp_path / "pile.gif"
-    assert render.main(["--pile", "--L", "8", "--mu0", "0.2", "--boundary", "periodic", "--grains", "300",
+    assert cli.main(["--pile", "--L", "8", "--mu0", "0.2", "--boundary", "periodic", "--grains", "300",
                         "--every", "50", "--gif", str(gif), "--show", "slope", "--quiet"]) == 0
     assert "6 frames, one every 50 grains" in capsys.readouterr().out
     frames = gif_frames(gif)
-    assert len(frames) == 6 and frames[0].shape[1] >= 2 * 8 * render.movie_scale(8, 8)
-    assert render.main(["--pile", "--L", "8", "--grains", "300", "--every", "50", "--gif", str(gif),
+    assert len(frames) == 6 and frames[0].shape[1] >= 2 * 8 * movies.movie_scale(8, 8)
+    assert cli.main(["--pile", "--L", "8", "--grains", "300", "--every", "50", "--gif", str(gif),
                         "--quiet"]) == 2  # never overwritten without --force
-    assert render.main(["--pile", "--L", "8", "--grains", "100", "--every", "50", "--gif", str(gif),
+    assert cli.main(["--pile", "--L", "8", "--grains", "100", "--every", "50", "--gif", str(gif),
                         "--quiet", "--force"]) == 0
     assert len(gif_frames(gif)) == 2
 
@@ -195,14 +196,14 @@ def test_movie_scene_stores_frames_that_render_to_a_gif(tmp_path, capsys):
     assert np.array_equal(np.cumsum(toppling, axis=0), count)  # counts so far = sum of topplers
     assert d.state["grains"][0] == 1000  # transient + the searched grains
     gif = tmp_path / "movie.gif"
-    assert render.main([str(out), "--out", str(gif), "--quiet"]) == 0
+    assert cli.main([str(out), "--out", str(gif), "--quiet"]) == 0
     frames = gif_frames(gif)
     assert len(frames) == rec["duration"] + 1
-    assert np.array_equal(render.frame_levels(frames[-1], 16, 16, render.movie_scale(16, 16)),
-                          render.toppling_levels(count[-1]))
+    assert np.array_equal(movies.frame_levels(frames[-1], 16, 16, movies.movie_scale(16, 16)),
+                          maps.toppling_levels(count[-1]))
     before = gif.read_bytes()
-    assert render.main([str(out), "--out", str(gif), "--quiet"]) == 2  # no silent overwrite
-    assert render.main([str(out), "--out", str(tmp_path / "none" / "x.gif")]) == 2  # one line, no traceback
+    assert cli.main([str(out), "--out", str(gif), "--quiet"]) == 2  # no silent overwrite
+    assert cli.main([str(out), "--out", str(tmp_path / "none" / "x.gif")]) == 2  # one line, no traceback
     assert "does not exist" in capsys.readouterr().err.strip().splitlines()[-1]
     assert gif.read_bytes() == before
 
@@ -222,21 +223,21 @@ def test_a_128_by_128_avalanche_movie_stays_within_a_few_megabytes(tmp_path):
         active[max(0, i - 3):i, j0:j0 + width] |= rng.random((min(3, i), min(width, W - j0))) < 0.2
         count = count + active
         frames.append((count.copy(), active))
-    images, cut = render.avalanche_movie(frames, "synthetic", max_frames=1000)
+    images, cut = movies.avalanche_movie(frames, "synthetic", max_frames=1000)
     assert not cut and len(images) == 251
     path = tmp_path / "big.gif"
-    render.avalanche_gif(images, str(path), fps=15)
+    movies.avalanche_gif(images, str(path), fps=15)
     assert path.stat().st_size < 3_000_000
 
 
 def test_pile_strip_shows_the_largest_J_under_each_pixel():
     J = np.array([0, 1, 0, 5, 2, 0, 0, 0, 3, 3])
-    top, edges = render.strip_max(J, 2)
+    top, edges = movies.strip_max(J, 2)
     assert top.tolist() == [5, 3] and edges.tolist() == [0, 5, 10]
-    assert render.pile_scale(np.zeros((3, 4, 4))) == 2          # at least 2
+    assert movies.pile_scale(np.zeros((3, 4, 4))) == 2          # at least 2
     f = np.zeros((1, 100, 100))
     f[0, :3, :] = 6                                              # 0.3 % of the sites at 6
-    assert render.pile_scale(f) == 6
+    assert movies.pile_scale(f) == 6
 
 
 def test_pile_frames_scale_colours_to_the_data_and_keep_discharges_tall():
@@ -250,20 +251,20 @@ def test_pile_frames_scale_colours_to_the_data_and_keep_discharges_tall():
     J = np.ones(4000, np.int64)
     J[100] = 400                 # the discharge
     J[3000] = 200                # half of it
-    frames = render.pile_movie(fields, np.array([2000, 4000]), J, "local slope max(h - h_down)", 4, "t")
+    frames = movies.pile_movie(fields, np.array([2000, 4000]), J, "local slope max(h - h_down)", 4, "t")
     f = frames[-1]
-    scale = render.movie_scale(L, W)
-    lat = f[render.HEADER_PX:render.HEADER_PX + (2 * W + 1) * scale,
-            render.MARGIN_PX:render.MARGIN_PX + 2 * L * scale]
+    scale = movies.movie_scale(L, W)
+    lat = f[movies.HEADER_PX:movies.HEADER_PX + (2 * W + 1) * scale,
+            movies.MARGIN_PX:movies.MARGIN_PX + 2 * L * scale]
     levels = set(np.unique(lat).tolist())
-    assert {16, 16 + render.PILE_LEVELS - 1, 16 + round(2 / 4 * (render.PILE_LEVELS - 1))} <= levels
-    strip_w = f.shape[1] - 2 * render.MARGIN_PX
-    top, edges = render.strip_max(J, strip_w)
-    top_row = render.HEADER_PX + (2 * W + 1) * scale + render.PILE_LEGEND_PX + 16
-    strip = f[top_row:top_row + render.PILE_STRIP_PX, render.MARGIN_PX:render.MARGIN_PX + strip_w]
+    assert {16, 16 + movies.PILE_LEVELS - 1, 16 + round(2 / 4 * (movies.PILE_LEVELS - 1))} <= levels
+    strip_w = f.shape[1] - 2 * movies.MARGIN_PX
+    top, edges = movies.strip_max(J, strip_w)
+    top_row = movies.HEADER_PX + (2 * W + 1) * scale + movies.PILE_LEGEND_PX + 16
+    strip = f[top_row:top_row + movies.PILE_STRIP_PX, movies.MARGIN_PX:movies.MARGIN_PX + strip_w]
     bars = (strip == 2).sum(axis=0)
     x_big, x_half = np.searchsorted(edges, 100, "right") - 1, np.searchsorted(edges, 3000, "right") - 1
-    assert bars[x_big] == render.PILE_STRIP_PX - 1       # the strip's full height
-    assert bars[x_half] == round(200 / 400 * (render.PILE_STRIP_PX - 1))
+    assert bars[x_big] == movies.PILE_STRIP_PX - 1       # the strip's full height
+    assert bars[x_half] == round(200 / 400 * (movies.PILE_STRIP_PX - 1))
     quiet = [x for x in range(strip_w) if x not in (x_big, x_half, strip_w - 1)]
-    assert set(bars[quiet].tolist()) == {round(1 / 400 * (render.PILE_STRIP_PX - 1))}
+    assert set(bars[quiet].tolist()) == {round(1 / 400 * (movies.PILE_STRIP_PX - 1))}

@@ -1,0 +1,4 @@
+"""`python -m taichi_slides.render`: see `cli`."""
+from .cli import main
+
+raise SystemExit(main())
