@@ -133,11 +133,12 @@ def test_render_by_criterion_writes_the_exact_map_and_a_movie_of_the_same_replay
     assert len(gif_frames(tmp_path / "cut.gif")) == 3
 
 
-def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
+def flag_form_refusals(tmp_path):
+    """(argv, words of the one-line message) of refused flag-form commands; writes tmp_path/old.png."""
     base = ["--L", "6", "--mu0", "0.6", "--transient", "0", "--quiet"]
     existing = tmp_path / "old.png"
     existing.write_bytes(b"keep me")
-    cases = [
+    return [
         ([*base, "--min-size", "10000", "--search-limit", "300", "--png", str(tmp_path / "a.png"),
           "--gif", str(tmp_path / "a.gif")], "nothing found: no avalanche with size >= 10000 within "
                                              "the search limit of 300 grains"),
@@ -157,7 +158,11 @@ def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
         (["--pile", *base, "--grains", "50", "--every", "7", "--gif", str(tmp_path / "p.gif")],
          "--grains 50 must be a multiple of --every 7"),
     ]
-    for argv, message in cases:
+
+
+def test_render_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
+    existing = tmp_path / "old.png"
+    for argv, message in flag_form_refusals(tmp_path):
         assert cli.main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], (argv, err)

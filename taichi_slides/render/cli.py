@@ -196,9 +196,9 @@ def _plan(argv: list[str]):
 # --- render RUN.h5 ... --------------------------------------------------------------
 
 def build_file_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=f"{PROG} RUN.h5", description="Draw a run file's stored frames or maps, or an "
+    p = _Parser(prog=PROG, description="Draw a run file's stored frames or maps, or an "
                 "avalanche searched from its final state with its model and seed (docs/cli-render.md).")
-    p.add_argument("file", help="a run file (python -m taichi_slides.simulate)")
+    p.add_argument("file", metavar="RUN.h5", help="a run file (python -m taichi_slides.simulate)")
     p.add_argument("--out", help="stored frames or maps: the picture (default: RUN with .gif or .png)")
     _add_criteria(p, "an avalanche searched from the file's final state (one of)", None)
     p.add_argument_group("where the search starts").add_argument(
