@@ -98,8 +98,7 @@ def _check_search_outputs(a) -> None:
         raise RenderError("--exact makes the --png picture; give --png PATH")
     if a.search_limit < 1:
         raise RenderError(f"--search-limit must be >= 1, got {a.search_limit}")
-    a.kind = chosen[0]
-    a.crit = _criterion(a.kind, getattr(a, a.kind))
+    a.crit = _criterion(chosen[0], getattr(a, chosen[0]))
 
 
 def _check_picture_paths(a) -> None:
