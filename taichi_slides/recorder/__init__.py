@@ -4,7 +4,8 @@
     errors   RunFileError (a file refused), RunWriteError (a write failed), reason
     claim    check_output, OutputClaim (NAME.lock), claimed_by, new_temp (NAME.partial-PID)
     reader   read_run -> RunData
-    writer   RunWriter, unclosed_files
+    writer   RunWriter
+    failures a failed write as one RunWriteError; unclosed_files (a program must os._exit then)
 
 The package itself re-exports the names other modules use, so that
 `from taichi_slides.recorder import read_run` keeps working for scripts; the
@@ -12,9 +13,10 @@ package's own modules import from the module that defines a name.
 """
 from .claim import CLAIM_SUFFIX, OutputClaim, check_output, claimed_by, new_temp
 from .errors import RunFileError, RunWriteError, reason
+from .failures import unclosed_files
 from .layout import FORMAT, MODEL_NAME, library_versions, record_chunk, state_digest
 from .reader import RunData, read_run
-from .writer import RunWriter, unclosed_files
+from .writer import RunWriter
 
 __all__ = ["CLAIM_SUFFIX", "FORMAT", "MODEL_NAME", "OutputClaim", "RunData", "RunFileError", "RunWriteError",
            "RunWriter", "check_output", "claimed_by", "library_versions", "new_temp", "read_run", "reason",

@@ -3,12 +3,10 @@ into place; a failed write raises RunWriteError and leaves the old file as it wa
 from __future__ import annotations
 
 import datetime
-import functools
 import json
 import os
 import platform
 import shutil
-import sys
 from typing import Any
 
 import h5py
@@ -18,7 +16,8 @@ from .. import __version__, h5chunk
 from ..config import ModelConfig
 from ..schema import RECORD_DTYPES, TOTAL_FIELDS
 from .claim import new_temp
-from .errors import RunFileError, RunWriteError, reason
+from .errors import RunFileError, reason
+from .failures import UNCLOSED, writing
 from .layout import (FORMAT, LIBVER, MODEL_NAME, RECORD_GZIP_LEVEL, STATE_CHUNK_BYTES, library_versions,
                      record_chunk, state_digest)
 
@@ -29,26 +28,6 @@ def _leg(run: dict[str, Any], resume: bool, via: str) -> dict[str, Any]:
     return {"started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "resume": resume, "taichi_slides_version": __version__, "host": platform.node(),
             **{k: run[k] for k in ("grains", "threads", "arch", "engine", "batch")}, "writer": via}
-
-
-def _writing(method):
-    """Turns any failure of a write (disk full, size limit, I/O error) into one RunWriteError."""
-    @functools.wraps(method)
-    def wrapper(self, *args, **kwargs):
-        _watch_h5py_deallocs()
-        try:
-            result = method(self, *args, **kwargs)
-            if not _DEALLOC_FAILURES:
-                return result
-            message = _DEALLOC_FAILURES[0]
-        except (RunWriteError, RunFileError, MemoryError):
-            raise
-        except Exception as exc:  # noqa: BLE001 (h5py raises OSError, RuntimeError, ...)
-            message = reason(exc)
-        self._detach()  # before the traceback's HDF5 objects are freed (each flushes)
-        # raised outside the handler: no traceback keeps HDF5 objects of the failed file alive
-        raise RunWriteError(f"writing {self.temp_path} failed ({message}); {self.final_path} is unchanged")
-    return wrapper
 
 
 class _Columns:
@@ -102,7 +81,7 @@ class RunWriter:
         writer._create(model, run, scene, record_fields, maps, via)
         return writer
 
-    @_writing
+    @writing
     def _create(self, model: ModelConfig, run: dict[str, Any], scene: str,
                 record_fields: tuple[str, ...], maps: bool, via: str) -> None:
         self.h5 = h5 = h5py.File(self.temp_path, "w", libver=LIBVER)
@@ -164,7 +143,7 @@ class RunWriter:
             raise
         return writer
 
-    @_writing
+    @writing
     def _copy_and_open(self, run: dict[str, Any], via: str) -> None:
         with open(self.final_path, "rb") as src, open(self.temp_path, "wb") as dst:
             shutil.copyfileobj(src, dst, 16 << 20)
@@ -185,14 +164,14 @@ class RunWriter:
             return reason(exc)
         return None
 
-    @_writing
+    @writing
     def _trim_records(self, recorded: int) -> None:
         for ds in self.h5["records"].values():
             if ds.shape[1] > recorded:
                 ds.resize(recorded, axis=1)
 
     # --- writing --------------------------------------------------------------
-    @_writing
+    @writing
     def append_records(self, records: dict[str, np.ndarray] | list[dict[str, np.ndarray]]) -> None:
         """Append (R, n) blocks, or consecutive parts of them (a list, in driving order).
 
@@ -251,7 +230,7 @@ class RunWriter:
         return (h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
                 and ds.chunks is not None and ds.chunks[0] == ds.shape[0])
 
-    @_writing
+    @writing
     def checkpoint(self, state: dict[str, Any], summary: dict[str, Any],
                    transient: dict[str, Any] | None = None) -> None:
         """Save where the run stands, in one go, and flush: the state (heights, grains,
@@ -291,7 +270,7 @@ class RunWriter:
             else:
                 g.attrs[k] = v
 
-    @_writing
+    @writing
     def update_maps(self, maps: np.ndarray, sizes: np.ndarray, grains: np.ndarray) -> None:
         """Keep, per replica, the larger of the stored and the new largest avalanche."""
         g = self.h5["maps"]
@@ -303,7 +282,7 @@ class RunWriter:
             g["size"][...] = np.where(better, sizes, g["size"][()])
             g["grain"][...] = np.where(better, grains, g["grain"][()])
 
-    @_writing
+    @writing
     def write_frames(self, frames, record: dict[str, int], replica: int, grain: int) -> None:
         """One avalanche, step by step: counts so far and the sites toppling in each step."""
         g = self.h5.create_group("frames")
@@ -314,7 +293,7 @@ class RunWriter:
         g.attrs.update(replica=replica, grain=grain, record=json.dumps(record))
 
     # --- finishing ------------------------------------------------------------
-    @_writing
+    @writing
     def commit(self, status: str) -> None:
         """Close the file with `status` and move it into place (atomic rename)."""
         self.h5.attrs["status"] = status
@@ -348,53 +327,9 @@ class RunWriter:
                 try:
                     h5.close()
                 except Exception:  # noqa: BLE001
-                    _UNCLOSED.append(self.temp_path)
+                    UNCLOSED.append(self.temp_path)
         finally:
             try:
                 os.remove(self.temp_path)
             except OSError:
                 pass
-
-
-_UNCLOSED: list[str] = []
-
-
-def unclosed_files() -> list[str]:
-    """Files HDF5 could not close after a failed write (their data is dropped).
-
-    HDF5 would try again when the interpreter exits, and crash; a program
-    that sees any should end with `os._exit` once it has said what failed.
-    """
-    return list(_UNCLOSED)
-
-
-_DEALLOC_FAILURES: list[str] = []
-
-
-def _watch_h5py_deallocs() -> None:
-    """Catch the writes that fail while h5py frees an object (a dataset's cached chunks
-    are flushed then).  h5py can only print those, with a traceback through both hooks;
-    here they are noted instead, and the writer's next call reports the first one in
-    one line (`_writing`)."""
-    if getattr(sys.unraisablehook, "taichi_slides", False):
-        return
-
-    def noted(exc_type, exc, tb) -> bool:
-        while tb is not None and tb.tb_next is not None:
-            tb = tb.tb_next
-        if exc_type is RuntimeError and tb is not None and "h5py" in tb.tb_frame.f_code.co_filename:
-            _DEALLOC_FAILURES.append(reason(exc) if exc is not None else "HDF5 write failed")
-            return True
-        return False
-
-    old_unraisable, old_except = sys.unraisablehook, sys.excepthook
-
-    def unraisable(info):
-        if not noted(info.exc_type, info.exc_value, info.exc_traceback):
-            old_unraisable(info)
-
-    def excepthook(exc_type, exc, tb):
-        if not noted(exc_type, exc, tb):
-            old_except(exc_type, exc, tb)
-    unraisable.taichi_slides = True
-    sys.unraisablehook, sys.excepthook = unraisable, excepthook
