@@ -22,8 +22,8 @@ from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_RUN_BATCH, DISORDERS, ENG
                      ConfigError, ModelConfig, RunConfig)
 from .recorder.claim import check_output, claimed_by
 from .recorder.errors import RunFileError, RunWriteError, reason
-from .recorder.reader import read_run
 from .recorder.failures import unclosed_files
+from .recorder.reader import read_run
 from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
