@@ -21,8 +21,10 @@ from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_RUN_BATCH, DEFAULT_SIGMA_1,
                      DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS, MODELS,
                      WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
-from .recorder import (RunFileError, RunWriteError, check_output, claimed_by, read_run, reason,
-                       unclosed_files)
+from .recorder.claim import check_output, claimed_by
+from .recorder.errors import RunFileError, RunWriteError, reason
+from .recorder.failures import unclosed_files
+from .recorder.reader import read_run
 from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError

@@ -14,8 +14,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # analysis, and the reproduction but its variant stepper (it reads the files the
 # sweeps write and draws the figures).
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
-               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder_process",
-               "taichi_slides.render",
+               "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder.layout",
+               "taichi_slides.recorder.errors", "taichi_slides.recorder.claim", "taichi_slides.recorder.reader",
+               "taichi_slides.recorder.writer", "taichi_slides.recorder.failures", "taichi_slides.recorder_process",
+               "taichi_slides.render", "taichi_slides.render.maps", "taichi_slides.render.movies",
+               "taichi_slides.render.jobs", "taichi_slides.render.cli",
                "taichi_slides.sweep", "taichi_slides.analysis", "taichi_slides.c_reference"]
 REPRODUCTION = ["taichi_slides.paper", "taichi_slides.paper.numbers", "taichi_slides.paper.campaign",
                 "taichi_slides.paper.experiments", "taichi_slides.paper.draw", "taichi_slides.paper.results",
@@ -52,7 +55,7 @@ def test_readers_renderer_sweep_analysis_and_reproduction_import_no_taichi():
             f"for m in {TAICHI_FREE + REPRODUCTION!r}:\n"
             "    importlib.import_module(m)\n"
             "    assert 'taichi' not in sys.modules, m\n"
-            "from taichi_slides.recorder import library_versions\n"
+            "from taichi_slides.recorder.layout import library_versions\n"
             "print(library_versions()['taichi'])\n"
             "assert 'taichi' not in sys.modules\n")
     proc = run_python(code)
@@ -93,3 +96,15 @@ def test_analysis_modules_import_only_lower_layers():
         assert used <= set(ANALYSIS_ORDER[:k]), f"{name} imports {sorted(used - set(ANALYSIS_ORDER[:k]))}"
         assert not any(isinstance(n, ast.ImportFrom) and n.level == 1 and not n.module for n in ast.walk(tree)), \
             f"{name}: `from . import` reaches the package itself"
+
+
+def test_every_split_module_is_listed_and_render_runs_as_a_module(tmp_path):
+    """The subpackages' modules are in the lists above, and `python -m taichi_slides.render`
+    (the package's __main__) answers a refusal in one line, exit status 2."""
+    split = [m for m in ALL_MODULES if m.startswith(("taichi_slides.recorder.", "taichi_slides.render."))]
+    assert len(split) == 10 and set(split) <= set(TAICHI_FREE)
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    proc = subprocess.run([sys.executable, "-m", "taichi_slides.render", str(tmp_path / "none.h5")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"render: error: run file {tmp_path / 'none.h5'} does not exist"
