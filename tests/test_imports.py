@@ -108,3 +108,17 @@ def test_every_split_module_is_listed_and_render_runs_as_a_module(tmp_path):
                           capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"render: error: run file {tmp_path / 'none.h5'} does not exist"
+
+
+def test_modules_stay_a_size_one_can_read():
+    """No module of the package over 700 lines, none of the analysis over 500 (issue 21)."""
+    too_long = []
+    for module in ALL_MODULES:
+        path = os.path.join(ROOT, *module.split("."))
+        path = os.path.join(path, "__init__.py") if os.path.isdir(path) else path + ".py"
+        with open(path, encoding="utf-8") as f:
+            lines = sum(1 for _ in f)
+        limit = 500 if module.startswith("taichi_slides.analysis") else 700
+        if lines > limit:
+            too_long.append(f"{module}: {lines} > {limit}")
+    assert not too_long, too_long
