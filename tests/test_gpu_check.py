@@ -23,6 +23,7 @@ def gpu_check():
     runtime.init("cpu", threads=THREADS)
 
 
+@pytest.mark.slow  # the whole check script, about 30 s
 def test_check_compares_bit_for_bit_and_benchmarks(gpu_check, capsys):
     # the checked side: 1 thread, batch 37; the reference: 2 threads, batch 64
     assert gpu_check.main(["--arch", "cpu", "--threads", "1", "--batch", "37", "--ref-threads", "2",

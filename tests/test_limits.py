@@ -149,9 +149,14 @@ def test_mu0_zero_only_the_slope_rule_moves_grains():
 
 # --- extreme parameters: they finish and conserve grains -------------------------
 
-@pytest.mark.parametrize("L,W,boundary", [(1, 1, "open"), (1, 1, "periodic"), (1, 7, "open"),
-                                          (9, 1, "open"), (9, 1, "periodic"), (2, 2, "periodic"),
-                                          (2, 9, "open")])
+SLOW = pytest.mark.slow  # each new lattice shape costs a compile: the rest run in the slow tier
+
+
+@pytest.mark.parametrize("L,W,boundary", [(1, 1, "open"), (1, 1, "periodic"), (2, 2, "periodic"),
+                                          pytest.param(1, 7, "open", marks=SLOW),
+                                          pytest.param(9, 1, "open", marks=SLOW),
+                                          pytest.param(9, 1, "periodic", marks=SLOW),
+                                          pytest.param(2, 9, "open", marks=SLOW)])
 def test_tiny_lattices(L, W, boundary):
     cfg = ModelConfig(L=L, W=W, mu0=0.5, sigma_c=2, boundary=boundary)
     eng = FastEngine(cfg, replicas=2, seed=3, batch=500, check_conservation=True)
@@ -164,7 +169,7 @@ def test_tiny_lattices(L, W, boundary):
 
 
 @pytest.mark.parametrize("cfg", [
-    ModelConfig(L=24, W=24, mu0=0.5, sigma_c=1),
+    pytest.param(ModelConfig(L=24, W=24, mu0=0.5, sigma_c=1), marks=SLOW),
     ModelConfig(L=24, W=24, mu0=0.5, hc=1000, sigma_c=8),
     ModelConfig(L=24, W=24, mu0=0.5, hc=7, sigma_c=2, memory=1),
 ], ids=["sigma_c=1", "hc=1000", "hc>sigma_c,memory=1"])
@@ -180,6 +185,7 @@ def test_stiff_parameters_finish_and_conserve(cfg):
     eng.close()
 
 
+@pytest.mark.slow
 def test_tiny_mu0_builds_up_a_slope_limited_pile():
     # mu0 = 1e-6: diffusion is almost never accepted; from empty the pile builds up (about 10^4
     # grains on 16 x 16) until the slope rule alone carries the grains out.  Measured: mean
@@ -198,6 +204,7 @@ def test_tiny_mu0_builds_up_a_slope_limited_pile():
     eng.close()
 
 
+@pytest.mark.slow
 def test_large_lattice_512():
     cfg = ModelConfig(L=512, W=512, mu0=0.7)
     eng = FastEngine(cfg, replicas=1, seed=6, batch=2000, check_conservation=True)
