@@ -44,14 +44,15 @@ from .distributions import (FAMILY_TAIL, ExponentFit, PowerLawFit, cumulative, f
                             fit_power_law, window_estimate)
 from .geometry import CORRECTION_OMEGA, ScalingFit, conditional_mean, fit_conditional, fit_scaling
 from .outflow import CURRENT_WINDOW, CurrentSeries, current_series, mean_interval, outflow_current
-from .state import state_means, time_mean_height
+from .state import (BLOCK_TAU, STEADY_SIGMA, height_series, integrated_time, state_means, steady_state_check,
+                    time_mean_height)
 from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, linear_part, log_moments,
                       moment_analysis, multifractal_spectrum, sigma_of)
 from .pooling import Pool, avalanches, group_runs, pool_runs
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
 from .fss import (COLLAPSED, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P, VERDICT_RULE,
                   Extrapolation, Local, ObservableFSS, check_sizes, extrapolate, fss_observable, fss_pools,
-                  quantile_growth)
+                  quantile_growth, scaled_quantile_growth, SCALED_P0)
 from .criticality import (TAIL_CHI2, TAIL_SIGMA, Y_BRACKET, crossings, fit_profile, order_and_ratio, row_profile,
                           transition_finding)
 from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes
@@ -68,14 +69,15 @@ __all__ = [
     "fit_power_law", "window_estimate",
     "CORRECTION_OMEGA", "ScalingFit", "conditional_mean", "fit_conditional", "fit_scaling",
     "CURRENT_WINDOW", "CurrentSeries", "current_series", "mean_interval", "outflow_current",
-    "state_means", "time_mean_height",
+    "state_means", "time_mean_height", "BLOCK_TAU", "STEADY_SIGMA", "height_series", "integrated_time",
+    "steady_state_check",
     "L0", "LINEAR_Q_MIN", "MOMENT_Q", "X0", "Collapse", "MomentAnalysis", "collapse", "linear_part", "log_moments",
     "moment_analysis", "multifractal_spectrum", "sigma_of",
     "Pool", "avalanches", "group_runs", "pool_runs",
     "MU0_CRITERIA", "ExponentialFit", "fit_exponential", "mu0_star",
     "COLLAPSED", "FSS_OBSERVABLES", "OMEGA_BRACKET", "OMEGA_SCAN", "Q_RANGES", "QUANTILE_P", "VERDICT_RULE",
     "Extrapolation", "Local", "ObservableFSS", "check_sizes", "extrapolate", "fss_observable", "fss_pools",
-    "quantile_growth",
+    "quantile_growth", "scaled_quantile_growth", "SCALED_P0",
     "TAIL_CHI2", "TAIL_SIGMA", "Y_BRACKET", "crossings", "fit_profile", "order_and_ratio", "row_profile",
     "transition_finding",
     "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes",

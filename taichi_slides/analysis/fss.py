@@ -22,7 +22,10 @@ Method (docs/analysis.md, "Finite-size scaling"):
 * Cross-check of D from the cutoff: the quantile x_p with P(X >= x_p) = 10^-3
   grows as L^D (local pairs, the same extrapolation; sys: p = 10^-2.5, 10^-3.5).
   At fixed p the quantile's share of the cutoff shifts with L (x_p / L^D solves
-  y^(1 - tau) F(y) = p L^(D (tau - 1))), so it carries its own slow correction.
+  y^(1 - tau) F(y) = p L^(D (tau - 1))), so it carries its own slow correction
+  and reads low: it is kept as `cutoff`, never quoted as a confirmation.  The
+  consistent one (`scaled_quantile_growth`, `cutoff_scaled`) lets p fall as
+  L^-D (tau - 1), so the quantile stays at one point of the scaling function.
 * Verdict (VERDICT_RULE), from the trend of c(L) rather than one global fit.
 """
 from __future__ import annotations
@@ -87,6 +90,7 @@ class ObservableFSS:
     reason: str
     cutoff: dict[str, Any] | None         # the D cross-check from the quantile
     collapse: dict[str, Any] | None = field(default=None)
+    cutoff_scaled: dict[str, Any] | None = field(default=None)   # the consistent D cross-check
 
     def to_dict(self) -> dict[str, Any]:
         out = {"D": self.D.value.to_dict(), "tau": self.tau.value.to_dict(),
@@ -94,7 +98,7 @@ class ObservableFSS:
                "L": list(self.L), "local": [x.to_dict() for x in self.local],
                "extrapolation": {"D": self.D.to_dict(), "tau": self.tau.to_dict(),
                                  "curvature": self.curvature.to_dict()},
-               "cutoff": self.cutoff}
+               "cutoff": self.cutoff, "cutoff_scaled": self.cutoff_scaled}
         if self.collapse is not None:
             out["collapse"] = self.collapse
         return out
@@ -190,18 +194,17 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
     return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how)
 
 
-def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int = BLOCKS,
-                    replicates: int = BOOTSTRAP, seed: int = SEED, per_decade: int = 40) -> dict[str, Any] | None:
-    """The D cross-check: ln x_p per L (P(X >= x_p) = p, log-interpolated on a fine log grid of
-    per-block counts, so the bootstrap is a matrix product), local D_p = d ln x_p / d ln L on the
-    pairs, extrapolated like D.  None where the largest L has fewer than QUANTILE_MIN_TAIL events
-    above x_p for the smallest p."""
-    Ls = check_sizes(chains_by_L)
-    lx = []                                                  # (nL, R + 1, n_p)
+def _log_quantiles(chains_by_L: Mapping[int, Sequence[np.ndarray]], ps: np.ndarray, blocks: int,
+                   replicates: int, seed: int, per_decade: int) -> np.ndarray | None:
+    """ln x_p per L, replicate and p, (nL, R + 1, n_p), with P(X >= x_p) = ps[L index, p index]
+    (log-interpolated on a fine log grid of per-block counts, so the bootstrap is a matrix
+    product); None where some L has fewer than QUANTILE_MIN_TAIL events above its smallest p."""
+    Ls = sorted(chains_by_L)
+    lx = []
     for k, L in enumerate(Ls):
         chains = _as_chains(chains_by_L[L])
         v = np.concatenate(chains).astype(float)
-        if v.size * min(QUANTILE_P) < QUANTILE_MIN_TAIL or not (v > 0).any():
+        if v.size * np.min(ps[k]) < QUANTILE_MIN_TAIL or not (v > 0).any():
             return None
         label, B = block_index([c.size for c in chains], blocks)
         edges = np.log10(v[v > 0].min()) + np.arange(0, np.log10(v.max() / v[v > 0].min()) + 2 / per_decade,
@@ -213,7 +216,7 @@ def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int
         c = W @ counts                                       # (R+1, nbins)
         tail = np.cumsum(c[:, ::-1], axis=1)[:, ::-1] / c.sum(1, keepdims=True)   # P(X >= edge_j)
         out = []
-        for p in QUANTILE_P:
+        for p in ps[k]:
             # the first edge where the tail falls to p, interpolated in log P between the two edges
             j = np.clip(np.argmax(tail < p, axis=1), 1, edges.size - 1)
             r = np.arange(tail.shape[0])
@@ -221,8 +224,13 @@ def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int
             f = np.clip((t0 - np.log(p)) / np.maximum(t0 - t1, 1e-12), 0, 1)
             out.append((edges[j - 1] + f / per_decade) * np.log(10))
         lx.append(np.stack(out, axis=1))
-    lx = np.array(lx)
-    lL = np.log(Ls)
+    return np.array(lx)
+
+
+def _quantile_exponent(Ls: Sequence[int], lx: np.ndarray) -> tuple[Extrapolation, list[tuple[Estimate, int]]]:
+    """Local D_p = d ln x_p / d ln L on the pairs (column 0 quoted, the others its sys) and their
+    extrapolation, exactly like the moment exponents."""
+    lL = np.log(np.asarray(Ls, float))
     Dp = np.diff(lx, axis=0) / np.diff(lL)[:, None, None]    # (pairs, R+1, n_p)
     L_eff = np.exp(0.5 * (lL[:-1] + lL[1:]))
     locs = []
@@ -230,10 +238,53 @@ def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int
         s = systematic(Dp[i, 0], Dp[i, 1:])
         locs.append((Estimate(float(Dp[i, 0, 0]), float(_std(Dp[i, 1:, 0])), float(s)), i))
     err = [e.error for e, _ in locs]
-    ext = extrapolate(L_eff, Dp[:, :, 0].T, err,
-                      [(L_eff, Dp[:, :, j].T, err) for j in range(1, len(QUANTILE_P))])
+    ext = extrapolate(L_eff, Dp[:, :, 0].T, err, [(L_eff, Dp[:, :, j].T, err) for j in range(1, lx.shape[2])])
+    return ext, locs
+
+
+def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int = BLOCKS,
+                    replicates: int = BOOTSTRAP, seed: int = SEED, per_decade: int = 40) -> dict[str, Any] | None:
+    """The D cross-check at fixed p: ln x_p per L (P(X >= x_p) = p), local D_p = d ln x_p / d ln L
+    on the pairs, extrapolated like D.  Biased: at fixed p the quantile slides along the cutoff
+    (module docstring); `scaled_quantile_growth` is the consistent one.  None where the largest
+    L has fewer than QUANTILE_MIN_TAIL events above x_p for the smallest p."""
+    Ls = check_sizes(chains_by_L)
+    lx = _log_quantiles(chains_by_L, np.tile(QUANTILE_P, (len(Ls), 1)), blocks, replicates, seed, per_decade)
+    if lx is None:
+        return None
+    ext, locs = _quantile_exponent(Ls, lx)
     return {"p": QUANTILE_P[0], "D": ext.value.to_dict(), "how": ext.how,
             "local": [{"L": [Ls[i], Ls[i + 1]], "D": e.to_dict()} for e, i in locs]}
+
+
+SCALED_P0 = (1e-2, 10 ** -1.5, 10 ** -2.5)   # P(X >= x_p) at the smallest L; first: the quoted one
+
+
+def scaled_quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], kappa: Estimate,
+                           blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
+                           per_decade: int = 40) -> dict[str, Any] | None:
+    """The D cross-check from the position of the cutoff: the quantile x_p with
+    P(X >= x_p) = p0 (L / L_min)^-kappa, where kappa = D (tau - 1) is the scaling of the
+    weight of the cutoff region (for P = X^-tau G(X / L^D), the fraction of events above
+    y L^D falls as L^-D (tau - 1)).  So x_p = y* L^D at a fixed point y* of the scaling
+    function, and d ln x_p / d ln L = D with corrections L^-omega only, extrapolated like
+    the moment exponents.  kappa (from the moments) enters only through the slope of ln G
+    at y*: in the cutoff region that slope is steep, so an error in kappa moves D_p by
+    that error divided by it.  sys: p0 over SCALED_P0 and kappa moved by +- 2 total
+    errors (in quadrature).  None where some L has too few events above its x_p."""
+    Ls = check_sizes(chains_by_L)
+    rel = np.asarray(Ls, float) / Ls[0]
+    k0 = max(0.0, float(kappa.value))
+    dk = 2 * kappa.error if np.isfinite(kappa.error) else 0.0
+    kappas = (k0, max(0.0, k0 - dk), k0 + dk)
+    cols = [(p0, k0) for p0 in SCALED_P0] + [(SCALED_P0[0], k) for k in kappas[1:]]
+    ps = np.array([[p0 * r ** -k for p0, k in cols] for r in rel])
+    lx = _log_quantiles(chains_by_L, ps, blocks, replicates, seed, per_decade)
+    if lx is None:
+        return None
+    ext, locs = _quantile_exponent(Ls, lx)
+    return {"p0": SCALED_P0[0], "kappa": k0, "kappa_range": [kappas[1], kappas[2]], "D": ext.value.to_dict(),
+            "how": ext.how, "local": [{"L": [Ls[i], Ls[i + 1]], "D": e.to_dict()} for e, i in locs]}
 
 
 def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
@@ -324,12 +375,16 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
         if any(sum(v.size for v in c) == 0 for c in per_L.values()):
             continue
         r = fss_observable(per_L, replicates=replicates)
+        c = None
         if k in COLLAPSED:
             c = collapse({L: np.concatenate(v) for L, v in per_L.items()},
-                         beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value)
-            r = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
-                                                         "reason", "cutoff")), c.to_dict())
-        out[k] = r
+                         beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value).to_dict()
+        D, tau = r.D.value, r.tau.value
+        kappa = Estimate(D.value * (tau.value - 1), float(np.hypot(D.stat * (tau.value - 1), D.value * tau.stat)),
+                         float(np.hypot(D.sys * (tau.value - 1), D.value * tau.sys)))
+        scaled = scaled_quantile_growth(per_L, kappa, replicates=replicates)
+        out[k] = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
+                                                          "reason", "cutoff")), c, scaled)
     if not out:
         raise AnalysisError("none of " + ", ".join(observables) + " was recorded at every L")
     return out
