@@ -84,37 +84,41 @@ def height_series(current_chains: Sequence[np.ndarray], final_heights: np.ndarra
 # The steady-state check (docs/reproducing.md, "Finite-size campaign"): the mean height of
 # the first half of a record against its second half.
 STEADY_SIGMA = 3.0       # halves must agree within this many errors of their difference
-BLOCK_TAU = 4.0          # bootstrap blocks at least this many integrated correlation times long
+BLOCK_TAU = 4.0          # bootstrap blocks this many integrated correlation times long where they fit
 MAX_BLOCKS = 10          # blocks per chain and half at most
-MIN_BLOCKS = 2           # fewer per chain and half: the error is not trusted ("short")
-TAU_WINDOW = 6.0         # Sokal's automatic window: sum the autocorrelation up to M >= 6 tau
-TAU_POINTS = 1 << 16     # the series is thinned to at most this many points for tau
+MIN_BLOCKS = 2           # and at least (shorter blocks than BLOCK_TAU tau: the check gets stricter)
+TAU_POINTS = 1 << 16     # the series is averaged down to at most this many points for tau
+TAU_MIN_BLOCKS = 32      # blocking: block lengths up to n / 32 (the variance of 32 means: +- 25 %)
 
 
-def integrated_time(x: np.ndarray, window: float = TAU_WINDOW, points: int = TAU_POINTS) -> float:
-    """Integrated autocorrelation time (in elements of x) of a series with its linear trend
-    removed (a drift is what the check tests, not part of the fluctuations' memory):
-    tau = 1/2 + sum_{t=1..M} rho(t), M the first lag >= window tau (Sokal).  The series is
-    thinned by a step s to at most `points` values, so tau is known only down to s."""
+def integrated_time(x: np.ndarray, points: int = TAU_POINTS) -> float:
+    """Integrated autocorrelation time (in elements of x) by blocking (Flyvbjerg and Petersen):
+    tau_b = b Var(means of blocks of b) / (2 Var(x)) for b = 1, 2, 4, ... up to n / TAU_MIN_BLOCKS,
+    and tau = the largest tau_b.  Blocking, not a windowed sum of the autocorrelation: the mean
+    height's autocorrelation drops fast and then carries a long tail (block means of 10 L^2
+    still correlate at 0.5 at L = 32, mu0 = 0.7), which a window cuts off.  The linear trend is
+    removed first (a drift is what the check tests, not part of the fluctuations' memory).  The
+    largest tau_b errs high, which makes the blocks longer and the check more lenient, never
+    stricter.  The series is averaged over steps of s to at most `points` values first."""
     x = np.asarray(x, float)
     step = max(1, int(np.ceil(x.size / points)))
-    y = x[::step]
-    n = y.size
-    if n < 8:
-        raise AnalysisError(f"an autocorrelation time needs 8 or more values, got {n}")
+    n = x.size // step
+    if n < 2 * TAU_MIN_BLOCKS:
+        raise AnalysisError(f"an autocorrelation time needs {2 * TAU_MIN_BLOCKS * step} or more values, got {x.size}")
+    y = x[:n * step].reshape(n, step).mean(axis=1)
     t = np.arange(n)
     y = y - np.polyval(np.polyfit(t, y, 1), t)
-    if not np.any(y):
-        return float(step) / 2
-    f = np.fft.rfft(y, 2 * n)
-    acf = np.fft.irfft(f * np.conj(f))[:n]
-    acf = acf / acf[0]
+    v1 = float(np.mean((x[:n * step].reshape(n, step) - x[:n * step].reshape(n, step).mean(axis=1)[:, None]) ** 2)
+               + np.var(y))                      # Var(x) about the (trend-free) step means
+    if v1 <= 0:
+        return 0.5
     tau = 0.5
-    for M in range(1, n):
-        tau += acf[M]
-        if M >= window * tau:
-            break
-    return float(max(tau, 0.5) * step)
+    b = 1
+    while n // b >= TAU_MIN_BLOCKS:
+        m = y[:(n // b) * b].reshape(-1, b).mean(axis=1)
+        tau = max(tau, b * step * float(np.var(m, ddof=1)) / (2 * v1))
+        b *= 2
+    return float(tau)
 
 
 def steady_state_check(series: Sequence[np.ndarray], sigma: float = STEADY_SIGMA,
@@ -122,30 +126,26 @@ def steady_state_check(series: Sequence[np.ndarray], sigma: float = STEADY_SIGMA
     """Is a record in its steady state?  The mean of the first half of every chain's series
     against that of the second half.
 
-    Each half's error is a block bootstrap over all chains with blocks of >= BLOCK_TAU
-    integrated times (the largest of the chains', `integrated_time`), at most MAX_BLOCKS
-    per chain.  "pass": |second - first| <= sigma x the error of the difference; "fail":
-    beyond it (a drift); "short": fewer than MIN_BLOCKS such blocks fit in a half, so
-    the error cannot be trusted and the steady state is not proved.
+    Each half's error is a block bootstrap over all chains with k blocks per chain,
+    k = half / (BLOCK_TAU tau) within [MIN_BLOCKS, MAX_BLOCKS], tau the largest of the
+    chains' `integrated_time`.  Blocking measures tau only up to about n / 64 (blocks of
+    n / 32), so on a record shorter than its correlation time tau reads low, the blocks
+    are too short and the error too small: the check gets stricter, never more lenient
+    (a fail is then rerun with a longer transient by the campaign, and refused if it
+    fails again).  "pass": |second - first| <= sigma x the error of the difference;
+    "fail": beyond it (a drift).
     """
     chains = _as_chains(series)
     n = min(c.size for c in chains)
-    if n < 16:
-        raise AnalysisError(f"a steady-state check needs 16 or more grains per chain, got {n}")
     half = n // 2
     tau = max(integrated_time(c[:2 * half]) for c in chains)
-    k = min(MAX_BLOCKS, int(half // (BLOCK_TAU * tau)))
-    out = {"tau_int": tau, "half": int(half), "blocks_per_chain": k, "sigma": sigma}
-    if k < MIN_BLOCKS:
-        out.update(status="short", first=None, second=None, z=None,
-                   reason=f"a half holds {half / tau:.1f} integrated times (tau = {tau:.3g} grains), "
-                          f"fewer than {MIN_BLOCKS} blocks of {BLOCK_TAU:g} tau per chain")
-        return out
+    k = int(np.clip(half // (BLOCK_TAU * tau), MIN_BLOCKS, MAX_BLOCKS))
+    out = {"tau_int": tau, "half": int(half), "blocks_per_chain": k, "block_tau": half / k / tau, "sigma": sigma}
     first = mean_per_grain([c[:half] for c in chains], k * len(chains), replicates, seed)
     second = mean_per_grain([c[half:2 * half] for c in chains], k * len(chains), replicates, seed + 1)
     z = (second.value - first.value) / max(np.hypot(first.stat, second.stat), 1e-300)
     ok = abs(z) <= sigma
     out.update(status="pass" if ok else "fail", first=first.to_dict(), second=second.to_dict(), z=float(z),
                reason=f"second half - first half = {second.value - first.value:.3g}, {abs(z):.1f} errors "
-                      f"({'<=' if ok else '>'} {sigma:g})")
+                      f"({'<=' if ok else '>'} {sigma:g}); {k} blocks of {half / k / tau:.1f} tau per chain")
     return out

@@ -4,6 +4,7 @@ in one command.
 
     python scripts/reproduce.py [--quick | --full | --smoke] [--only fig2,fig6,...]
                                 [--runs DIR] [--media DIR] [--workers N] [--scheduler ADDRESS]
+    python scripts/reproduce.py --asymptotics [--smoke] [--runs DIR] [--media DIR] [--workers N]
     python -m taichi_slides.paper ...   (the same)
 
 Writes MEDIA/fig1.png ... fig8.png, slope_vs_mu0.png, convergence.png, results.md
@@ -18,6 +19,12 @@ Modes (grains and replicas of every run: `SIZES` below, and docs/reproducing.md)
            media folder is RUNS/media, never the committed media/.
 Default paths are resolved against the repository, not the current folder:
 RUNS = runs/MODE, MEDIA = media (runs/smoke/media for --smoke).
+
+--asymptotics: the finite-size campaign of issue 19 instead (`paper/asymptotics.py`,
+`paper/asym_run.py`): L = 32 .. 2048, the mu0* grid, the density profile; writes
+MEDIA/fss.md, fss.json and fss_local.png, fss_curvature.png, fss_collapse.png,
+mu0_star.png, profile.png.  RUNS = runs/asymptotics (runs/smoke-asymptotics with
+--smoke, L = 16 .. 64, whose MEDIA is RUNS/media).  docs/reproducing.md.
 
 Runs go through the sweep runner (`taichi_slides.sweep`): each is a file named
 by a hash of its configuration, reused when it is complete, so a second call
@@ -301,6 +308,12 @@ def parse_args(argv=None):
     m = p.add_mutually_exclusive_group()
     for mode in MODES:
         m.add_argument(f"--{mode}", dest="mode", action="store_const", const=mode)
+    p.add_argument("--asymptotics", action="store_true",
+                   help="the finite-size campaign (issue 19): media/fss.md, fss.json and its figures; "
+                        "with --smoke at tiny sizes")
+    p.add_argument("--no-run", action="store_true",
+                   help="with --asymptotics: start no run; outputs from the done points of RUNS/index.json "
+                        "(read only), marked partial where points are missing")
     p.add_argument("--only", help=f"comma-separated parts: {', '.join(PARTS)} (default: all)")
     p.add_argument("--runs", help="folder of the run files (default: REPO/runs/MODE)")
     p.add_argument("--media", help="folder of the outputs (default: REPO/media; REPO/runs/smoke/media "
@@ -309,6 +322,15 @@ def parse_args(argv=None):
     p.add_argument("--scheduler", help="a Dask scheduler address, to run on a cluster")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     a = p.parse_args(argv)
+    if a.asymptotics:
+        if a.mode not in (None, "smoke"):
+            p.exit(2, f"reproduce.py: error: --asymptotics runs its own plan: combine it with --smoke or nothing, "
+                      f"got --{a.mode}\n")
+        if a.only:
+            p.exit(2, "reproduce.py: error: --only does not apply to --asymptotics (it makes every output)\n")
+        a.mode = a.mode or "full"
+    if a.no_run and not a.asymptotics:
+        p.exit(2, "reproduce.py: error: --no-run applies only to --asymptotics\n")
     a.mode = a.mode or "quick"
     if a.only:
         a.parts = [x.strip() for x in a.only.split(",") if x.strip()]
@@ -319,7 +341,8 @@ def parse_args(argv=None):
         a.parts = list(PARTS)
     if a.workers < 0:
         p.exit(2, f"reproduce.py: error: --workers must be >= 0, got {a.workers}\n")
-    a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / a.mode
+    folder = ("asymptotics" if a.mode == "full" else "smoke-asymptotics") if a.asymptotics else a.mode
+    a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / folder
     a.media_dir = Path(a.media).resolve() if a.media else (
         a.runs_dir / "media" if a.mode == "smoke" else REPO / "media")
     for name, path in (("--runs", a.runs_dir), ("--media", a.media_dir)):
@@ -332,6 +355,9 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     import matplotlib
     matplotlib.use("Agg")
+    if a.asymptotics:
+        from taichi_slides.paper import asym_run
+        return asym_run.main(a, Progress, _load)
     from taichi_slides.paper import draw, experiments, results
     t0 = time.perf_counter()
     plan = build_plan(a.mode, a.parts, a.runs_dir, a.media_dir)

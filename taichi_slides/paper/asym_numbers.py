@@ -1,0 +1,166 @@
+"""The numbers of the finite-size campaign (`media/fss.md`, `media/fss.json`, issue 19):
+reads the used points' run files and the profiles, and hands every array to
+`taichi_slides.analysis` (this module fits nothing itself).
+
+`analyse(campaign)` returns one dict: "points" (every run with its steady-state check),
+"exponents" (`analysis.fss_pools` per mu0, as `analyze --fss --json` gives it), "fss"
+(the ObservableFSS objects, for the figures), "control" (mu0 = 1 against the exact
+values), "stats" (the q = 4 moment's relative error at the largest L), "collapse"
+(log-binned densities per L), "mu0_star" (crossings, finding, exponents, the DP
+comparison) and "profile" (per mu0 the rows and the fit).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from taichi_slides import analysis as A
+from taichi_slides.recorder import read_run
+
+# The exact values of the control (Dhar-Ramaswamy, mu0 = 1), docs/MODEL.md
+EXACT = {("duration", "D"): 1.0, ("duration", "tau"): 1.5, ("size", "D"): 1.5, ("size", "tau"): 4 / 3}
+CONTROL_SIGMAS = 2.0
+# 1+1 d directed percolation (the absorbing transition of sticky-grain directed sandpiles,
+# Tadic and Dhar): nu_par, nu_perp, beta
+DP = {"nu_par": 1.734, "nu_perp": 1.097, "beta": 0.276}
+DP_SIGMAS = 2.0
+
+
+def _err(e: dict) -> float:
+    return math.hypot(e.get("stat") or 0.0, e.get("sys") or 0.0)
+
+
+def doubling_run(Ls) -> list:
+    """The longest run of successive sizes in ratio 2 (the larger one on a tie)."""
+    Ls = sorted(set(int(x) for x in Ls))
+    best, cur = [], []
+    for L in Ls:
+        cur = cur + [L] if cur and L == 2 * cur[-1] else [L]
+        if len(cur) >= len(best):
+            best = list(cur)
+    return best
+
+
+def _pools(points) -> dict:
+    return A.group_runs([read_run(p.file) for p in points])
+
+
+def exponents(camp, progress=None) -> tuple[dict, dict, dict, dict]:
+    """Per mu0 of the fss group: fss_pools on the used L, the collapse curves and the q = 4 check."""
+    out, objs, curves, stats = {}, {}, {}, {}
+    used = camp.used("fss")
+    for mu0 in sorted({p.mu0 for p in used}, reverse=True):
+        pts = [p for p in used if p.mu0 == mu0]
+        Ls = doubling_run([p.L for p in pts])
+        if len(Ls) < 3:
+            stats[str(mu0)] = {"L": Ls, "note": f"fewer than 3 used L in ratio 2 (have {sorted(p.L for p in pts)})"}
+            continue
+        if progress is not None:
+            progress.note(f"fss mu0 = {mu0}")
+        pools = _pools([p for p in pts if p.L in Ls])
+        t0 = time.perf_counter()
+        res = A.fss_pools(pools)
+        seconds = time.perf_counter() - t0
+        objs[str(mu0)] = res
+        out[str(mu0)] = {k: v.to_dict() for k, v in res.items()}
+        curves[str(mu0)] = {k: {L: A.log_binned_density(np.concatenate(pool.values(k))) for L, pool in pools.items()}
+                            for k in ("duration", "size") if k in res}
+        _, logm, boot = A.log_moments({L: pools[L].values("size") for L in Ls}, [4.0])
+        rel = float(np.nanstd(boot[-1, :, 0], ddof=1))      # stat of ln <s^4>: its relative error
+        stats[str(mu0)] = {"L": Ls, "q4_rel_stat_at_Lmax": rel, "Lmax": Ls[-1], "fss_seconds": seconds}
+        if progress is not None:
+            progress.step(f"fss mu0 = {mu0}")
+    return out, objs, curves, stats
+
+
+def control(exps: dict) -> list:
+    """mu0 = 1 against D_t = 1, tau_t = 3/2, D_s = 3/2, tau_s = 4/3, within CONTROL_SIGMAS total errors."""
+    one = exps.get("1.0")
+    rows = []
+    for (obs, name), exact in EXACT.items():
+        if one is None or obs not in one:
+            rows.append({"observable": obs, "exponent": name, "exact": exact, "ours": None, "ok": None})
+            continue
+        e = one[obs][name]
+        z = abs(e["value"] - exact) / max(_err(e), 1e-300)
+        rows.append({"observable": obs, "exponent": name, "exact": exact, "ours": e, "sigmas": z,
+                     "ok": bool(z <= CONTROL_SIGMAS)})
+    return rows
+
+
+def mu0_star(camp, progress=None) -> dict | None:
+    """Order parameter and spanning ratio per (L, mu0) of the star group; crossings of successive L
+    (`analysis.crossings`), the finding (`analysis.transition_finding`) and the DP comparison."""
+    used = camp.used("star")
+    if not used:
+        return None
+    Ls_all = sorted({p.L for p in used})
+    grid = sorted(set.intersection(*[{p.mu0 for p in used if p.L == L} for L in Ls_all]))
+    Ls = [L for L in Ls_all if all(any(p.L == L and p.mu0 == m for p in used) for m in grid)]
+    Ls = doubling_run(Ls)
+    order = np.full((len(Ls), len(grid)), np.nan)
+    order_err, ratio, ratio_err = order.copy(), order.copy(), order.copy()
+    for i, L in enumerate(Ls):
+        for j, m in enumerate(grid):
+            if progress is not None:
+                progress.note(f"mu0* L = {L}, mu0 = {m}")
+            pts = [p for p in used if p.L == L and p.mu0 == m]
+            pool = A.pool_runs([read_run(p.file) for p in pts])
+            q = A.order_and_ratio(pool)
+            order[i, j], order_err[i, j] = q["order"].value, q["order"].error
+            ratio[i, j], ratio_err[i, j] = q["ratio"].value, q["ratio"].error
+    out = {"L": Ls, "mu0": grid, "order": order, "order_err": order_err, "ratio": ratio, "ratio_err": ratio_err}
+    if len(Ls) < 2 or len(grid) < 3:
+        out["finding"] = {"finding": "crossover", "value": None, "by_L": [], "exponents": {},
+                          "reason": f"L = {Ls}, {len(grid)} mu0: too few for crossings"}
+        return out
+    cross = A.crossings(grid, Ls, ratio, ratio_err)
+    out["crossings"] = cross
+    out["finding"] = A.transition_finding(cross, grid, Ls, order, order_err)
+    out["dp"] = dp_comparison(out["finding"])
+    return out
+
+
+def dp_comparison(finding: dict) -> dict:
+    """nu against nu_par and nu_perp, beta/nu against beta/nu_par and beta/nu_perp of 1+1 d DP:
+    "consistent" within DP_SIGMAS total errors (the DP values taken as exact)."""
+    exps = finding.get("exponents", {})
+    rows = {}
+    refs = {"nu": {"nu_par": DP["nu_par"], "nu_perp": DP["nu_perp"]},
+            "beta_over_nu": {"beta/nu_par": DP["beta"] / DP["nu_par"], "beta/nu_perp": DP["beta"] / DP["nu_perp"]}}
+    for name, ref in refs.items():
+        e = exps.get(name)
+        if e is None or e.get("value") is None:
+            continue
+        rows[name] = {k: {"dp": v, "sigmas": abs(e["value"] - v) / max(_err(e), 1e-300),
+                          "consistent": bool(abs(e["value"] - v) <= DP_SIGMAS * _err(e))} for k, v in ref.items()}
+    if not rows:
+        verdict = "not measured (no transition exponent)"
+    elif all(any(c["consistent"] for c in r.values()) for r in rows.values()):
+        verdict = "consistent with 1+1 d directed percolation"
+    else:
+        verdict = "not the 1+1 d directed-percolation class"
+    return {"rows": rows, "verdict": verdict, "rule": f"consistent when within {DP_SIGMAS:g} total errors"}
+
+
+def profile(camp) -> dict:
+    out = {}
+    for mu0, p in sorted(camp.profiles.items(), reverse=True):
+        i = np.asarray(p["rows"], float) + 1
+        try:
+            fit = A.fit_profile(p["h"], p["h_err"], i)
+        except A.AnalysisError as exc:
+            fit = {"model": "not fitted", "reason": str(exc)}
+        out[str(mu0)] = {"L": int(p["L"]), "rows": [int(r) for r in p["rows"]], "h": [float(x) for x in p["h"]],
+                         "h_err": [float(x) for x in p["h_err"]], "fit": fit, "wall_seconds": p["wall_seconds"],
+                         "args": p["args"]}
+    return out
+
+
+def analyse(camp, progress=None) -> dict:
+    exps, objs, curves, stats = exponents(camp, progress)
+    return {"mode": camp.mode, "points": [p.to_dict() for p in camp.points], "exponents": exps, "fss": objs,
+            "collapse": curves, "stats": stats, "control": control(exps), "mu0_star": mu0_star(camp, progress),
+            "profile": profile(camp)}

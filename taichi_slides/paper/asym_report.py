@@ -1,0 +1,214 @@
+"""MEDIA/fss.md and MEDIA/fss.json of the finite-size campaign (issue 19), from
+`asym_numbers.analyse`'s data.  fss.json has exactly the issue's four keys:
+`exponents` (as `analyze --fss --json`), `points`, `mu0_star`, `profile`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+
+from taichi_slides.analysis import OMEGA_BRACKET, VERDICT_RULE
+from taichi_slides.analysis.state import BLOCK_TAU, STEADY_SIGMA
+from taichi_slides.paper.asym_numbers import CONTROL_SIGMAS, DP, DP_SIGMAS
+from taichi_slides.paper.asym_run import EXTEND_SCALE
+from taichi_slides.paper.results import _jsonable
+
+OBS = ("duration", "size", "mass", "outflow", "length")
+
+
+def _e(e, digits=3) -> str:
+    if e is None or e.get("value") is None:
+        return "-"
+    f = f"{{:.{digits}f}}"
+    return f"{f.format(e['value'])} ± {f.format(e['stat'] or 0)} ± {f.format(e['sys'] or 0)}"
+
+
+def _err(e) -> float:
+    return math.hypot(e.get("stat") or 0.0, e.get("sys") or 0.0)
+
+
+def _E(est) -> dict:
+    """An analysis Estimate (or None) as the {value, stat, sys, error} of the JSON."""
+    return None if est is None else (est.to_dict() if hasattr(est, "to_dict") else est)
+
+
+def star_json(s) -> dict:
+    if s is None:
+        return {"finding": None, "value": None, "by_L": [], "exponents": {}, "reason": "no star points"}
+    f = s["finding"]
+    out = {"finding": f["finding"], "value": f.get("value"), "by_L": f.get("by_L", []),
+           "exponents": f.get("exponents", {}), "reason": f.get("reason"), "how": f.get("how"),
+           "dp": s.get("dp"), "L": s["L"], "mu0": s["mu0"],
+           "order": {"value": s["order"], "error": s["order_err"]},
+           "ratio": {"value": s["ratio"], "error": s["ratio_err"]},
+           "crossings": [{"L": c["L"], "mu0": _E(c["mu0"]),
+                          "slope": None if c["slope"] is None else [_E(x) for x in c["slope"]]}
+                         for c in s.get("crossings", [])]}
+    return out
+
+
+def build_json(data) -> dict:
+    return _jsonable({"exponents": data["exponents"], "points": data["points"], "mu0_star": star_json(data["mu0_star"]),
+                      "profile": data["profile"]})
+
+
+def _cross_check(r) -> str:
+    D = r["D"]
+    parts = []
+    sc = r.get("cutoff_scaled")
+    if sc is not None:
+        d = sc["D"]
+        z = abs(d["value"] - D["value"]) / max(math.hypot(_err(d), _err(D)), 1e-300)
+        parts.append(f"scaled quantile {_e(d)} ({'agrees' if z <= 2 else 'disagrees'}, {z:.1f} σ)")
+    fx = r.get("cutoff")
+    if fx is not None:
+        parts.append(f"fixed-p quantile {_e(fx['D'])} (biased low by construction: not a check)")
+    c = r.get("collapse")
+    if c is not None and c.get("fss", {}).get("D") is not None:
+        parts.append(f"collapse D {c['fss']['D']:.3f} (no error; supporting only)")
+    return "; ".join(parts) or "-"
+
+
+def markdown(data, made: str, machine: str, partial: str) -> str:
+    L = []
+    exps = data["exponents"]
+    L += ["# Finite-size scaling beyond L = 192 (issue 19)", "",
+          f"Made {made} on {machine} by `scripts/reproduce.py --asymptotics` (mode `{data['mode']}`). "
+          "Every number: value ± stat (block bootstrap) ± sys (docs/analysis.md, \"Finite-size scaling\").", ""]
+    if partial:
+        L += [f"**Partial:** {partial}", ""]
+    # control
+    L += ["## The control: mu0 = 1 against the exact values", "",
+          f"Rule: the extrapolated value contains the exact one within {CONTROL_SIGMAS:g} total errors.", "",
+          "| observable | exponent | exact | ours, L → ∞ | distance (total errors) | holds |", "|---|---|---|---|---|---|"]
+    for c in data["control"]:
+        if c["ours"] is None:
+            L.append(f"| {c['observable']} | {c['exponent']} | {c['exact']:.4g} | not measured | - | - |")
+        else:
+            L.append(f"| {c['observable']} | {c['exponent']} | {c['exact']:.4g} | {_e(c['ours'])} | "
+                     f"{c['sigmas']:.1f} | {'yes' if c['ok'] else '**no**'} |")
+    # exponents
+    L += ["", "## Exponents at L → ∞ and the scaling verdict", "",
+          f"Verdict rule: {VERDICT_RULE}. omega is fitted where >= 4 pairs fix it, else bracketed over "
+          f"[{OMEGA_BRACKET[0]}, {OMEGA_BRACKET[1]}] (half the spread in sys).", "",
+          "| mu0 | observable | L used | D | tau | curvature c | verdict | why | cross-check of D |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for mu, per in exps.items():
+        for o in OBS:
+            if o not in per:
+                continue
+            r = per[o]
+            L.append(f"| {mu} | {o} | {', '.join(map(str, r['L']))} | {_e(r['D'])} | {_e(r['tau'])} | "
+                     f"{_e(r['curvature'], 4)} | **{r['verdict']}** | {r['reason']} | {_cross_check(r)} |")
+    L += ["", "The cross-check of D: the quantile x_p with P(X >= x_p) = p0 (L / L_min)^-kappa, kappa = D (tau - 1) "
+          "(`analysis.scaled_quantile_growth`), sits at one point of the scaling function at every L, so its local "
+          "slopes extrapolate to D. The fixed-p quantile (P = 10^-3 at every L) slides along the cutoff as L grows "
+          "and reads low (in the limit it stops growing); it is listed, never counted as a confirmation.", ""]
+    L += ["### Local values (pairs, then triples)", "",
+          "| mu0 | observable | L | D | tau | c |", "|---|---|---|---|---|---|"]
+    for mu, per in exps.items():
+        for o in OBS:
+            if o not in per:
+                continue
+            for x in per[o]["local"]:
+                L.append(f"| {mu} | {o} | {', '.join(map(str, x['L']))} | {_e(x['D'])} | {_e(x['tau'])} | "
+                         f"{_e(x['curvature'], 4)} |")
+    L += ["", "### Statistics", "",
+          "Target: relative stat error of the q = 4 moment of size at the largest L <= 1 %.", "",
+          "| mu0 | L used | largest L | rel. stat error of <s^4> | analysis s |", "|---|---|---|---|---|"]
+    for mu, s in data["stats"].items():
+        if "q4_rel_stat_at_Lmax" in s:
+            L.append(f"| {mu} | {', '.join(map(str, s['L']))} | {s['Lmax']} | {100 * s['q4_rel_stat_at_Lmax']:.2f} % "
+                     f"| {s['fss_seconds']:.1f} |")
+        else:
+            L.append(f"| {mu} | {', '.join(map(str, s['L']))} | - | {s['note']} | - |")
+    # points
+    L += ["", "## Every run and its steady state", "",
+          f"Check: the mean height (exact from the outflow and the final state) of the first half of the record "
+          f"against the second half; each half's error a block bootstrap with blocks of >= {BLOCK_TAU:g} "
+          f"integrated correlation times (blocking estimate) where they fit; pass within {STEADY_SIGMA:g} errors of "
+          f"the difference. A fail is rerun once with a transient x{EXTEND_SCALE:g} (a new, independent run); "
+          f"failing again, it is refused. Where blocks of {BLOCK_TAU:g} tau do not fit (at least 2 per chain and half "
+          "are used), the error is too small and the check stricter. Transients in units of L^2 grains per replica; grains: all "
+          "replicas; wall: seconds of the run on this machine (shared host).", "",
+          "| group | mu0 | L | grains | transient (L^2) | wall s | tau_int (L^2) | check | z | used |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in data["points"]:
+        ck = p["steady_state"]
+        z = "-" if ck.get("z") is None else f"{ck['z']:+.2f}"
+        used = "yes" if p["used"] else f"no: {p['refused']}"
+        wall = "-" if p["wall_seconds"] is None else f"{p['wall_seconds']:.0f}"
+        L.append(f"| {p['group']} | {p['mu0']} | {p['L']} | {p['grains']} | {p['transient']['L2']:g} | {wall} | "
+                 f"{ck['tau_int'] / p['L'] ** 2:.3f} | {ck['status']} | {z} | {used} |")
+    # mu0*
+    s = data["mu0_star"]
+    L += ["", "## The transition at mu0*", ""]
+    if s is None:
+        L.append("No star points.")
+    else:
+        f = s["finding"]
+        L += ["Order parameter m = <h> - 1/2 (time mean of the height, exact from the outflow); ratio: the spanning "
+              "fraction P(length = L), dimensionless, so at a critical point the curves of different L cross. "
+              f"Grid mu0 = {', '.join(map(str, s['mu0']))} at L = {', '.join(map(str, s['L']))} (figure mu0_star.png).", ""]
+        if s.get("crossings"):
+            L += ["| L | crossing mu0*(L) |", "|---|---|"]
+            for c in s["crossings"]:
+                L.append(f"| {c['L'][0]}, {c['L'][1]} | {_e(_E(c['mu0'])) if c['mu0'] is not None else 'no crossing'} |")
+            L.append("")
+        if f["finding"] == "transition":
+            L.append(f"**Finding: transition** at mu0* = {_e(f['value'])} ({f.get('how', '')}; {f.get('reason', '')}).")
+        else:
+            L.append(f"**Finding: crossover**, no sharp transition on this grid: {f.get('reason', '')}.")
+        ex = f.get("exponents", {})
+        for name in ("nu", "beta_over_nu"):
+            if name in ex:
+                L.append(f"- {name}: {_e(ex[name])}")
+        dp = s.get("dp")
+        if dp:
+            L += ["", f"Against 1+1 d directed percolation (nu_par = {DP['nu_par']}, nu_perp = {DP['nu_perp']}, "
+                      f"beta = {DP['beta']}; consistent within {DP_SIGMAS:g} total errors): **{dp['verdict']}**."]
+            for name, rows in dp["rows"].items():
+                for k, c in rows.items():
+                    L.append(f"- {name} vs {k} = {c['dp']:.3f}: {c['sigmas']:.1f} total errors "
+                             f"({'consistent' if c['consistent'] else 'not consistent'})")
+    # profile
+    L += ["", "## The density profile <h>(i)", ""]
+    if not data["profile"]:
+        L.append("Not sampled.")
+    else:
+        L += ["Sampled by `paper/profile.py` (row means of the heights every `every` grains after the transient; "
+              "errors from batch means of >= 8 L^2 grains). Fit (`analysis.fit_profile`): a constant against "
+              "h_inf + A i^-kappa (figure profile.png).", "",
+              "| mu0 | L | replicas x samples x every | transient | wall s | model | h_inf | kappa | chi2 / dof (constant) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for mu, p in data["profile"].items():
+            a, fit = p["args"], p["fit"]
+            kap = _e(fit["tail"]["kappa"]) if fit.get("model") == "power-law tail" else "-"
+            c = fit.get("constant", {})
+            L.append(f"| {mu} | {p['L']} | {a['replicas']} x {a['samples']} x {a['every']} | {a['transient']} | "
+                     f"{p['wall_seconds']:.0f} | {fit.get('model')} | {_e(fit.get('h_inf'), 4)} | {kap} | "
+                     f"{c.get('chi2', float('nan')):.1f} / {c.get('dof', '-')} |")
+        one = data["profile"].get("1.0")
+        if one is not None:
+            ok = one["fit"].get("model") == "constant 1/2"
+            L += ["", f"Control: at mu0 = 1 the profile is {'' if ok else 'NOT '}1/2 in every row "
+                      f"(model '{one['fit'].get('model')}')."]
+    L.append("")
+    return "\n".join(L)
+
+
+def write(data, media_dir, machine: str, partial: str = "") -> None:
+    made = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    media_dir.mkdir(parents=True, exist_ok=True)
+    for name, text in (("fss.json", json.dumps(build_json(data), indent=1) + "\n"),
+                       ("fss.md", markdown(data, made, machine, partial))):
+        tmp = media_dir / (name + ".tmp")
+        tmp.write_text(text)
+        tmp.replace(media_dir / name)
+
+
+def _finite(x):
+    return x is not None and np.isfinite(x)

@@ -1,0 +1,139 @@
+"""The finite-size campaign (`scripts/reproduce.py --asymptotics`, issue 19): the steady-state
+check on synthetic series, the extension logic, the scaled-quantile cross-check of D, and
+(slow tier) the smoke campaign writing every output with its mu0 = 1 control."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from taichi_slides import analysis as A
+from taichi_slides.analysis.state import steady_state_check
+from taichi_slides.paper import asym_run
+from taichi_slides.paper import asymptotics as plan
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _ar1(rng, n, a):
+    """A stationary AR(1) series: integrated time (1 + a) / (2 (1 - a)) (19.5 at a = 0.95)."""
+    x = lfilter([1], [1, -a], rng.standard_normal(n + 2000))
+    return x[2000:]
+
+
+def test_a_stationary_series_passes_at_the_stated_rate():
+    # 3 sigma: nominally 0.27 % fail; the bootstrap error of 20 blocks is itself noisy
+    # (about t with 19 degrees of freedom: 0.7 %).  Over 150 pairs of chains, at most 5
+    # fails (measured: 2 of 200).
+    rng = np.random.default_rng(11)
+    res = [steady_state_check([_ar1(rng, 20000, 0.95), _ar1(rng, 20000, 0.95)], replicates=200)
+           for _ in range(150)]
+    status = [r["status"] for r in res]
+    assert status.count("fail") <= 5
+    taus = np.array([r["tau_int"] for r in res])
+    assert 14 < np.median(taus) < 26          # blocking reads the true 19.5
+    assert all(r["blocks_per_chain"] == 10 for r in res)
+
+
+def test_a_drifting_series_fails():
+    rng = np.random.default_rng(12)
+    # a relaxation still under way: the mean rises by 3 standard deviations of x over the record
+    sd = np.sqrt(1 / (1 - 0.95 ** 2))
+    res = [steady_state_check([_ar1(rng, 20000, 0.95) + 3 * sd * (1 - np.exp(-np.arange(20000) / 8000))
+                               for _ in range(2)], replicates=200) for _ in range(20)]
+    assert all(r["status"] == "fail" for r in res), [r["z"] for r in res]
+
+
+def test_a_record_shorter_than_its_correlation_time_fails_rather_than_passes():
+    # a = 0.9995: tau = 2000 against 3000 grains per chain; blocking reads tau low, the
+    # error is too small, so the check is stricter: it fails far more often than a
+    # well-resolved one (0.7 %); measured 10 of 40
+    rng = np.random.default_rng(13)
+    res = [steady_state_check([_ar1(rng, 3000, 0.9995) for _ in range(2)], replicates=100)["status"]
+           for _ in range(40)]
+    assert res.count("fail") >= 6
+    assert set(res) <= {"pass", "fail"}
+
+
+def _checked(group, mu0, L, status, extension=False):
+    return asym_run.Checked(group, mu0, L, plan.label(group, mu0, L, 4.0 if extension else 1.0), "f.h5", 10, 2, 1.0,
+                            1.0, {"status": status, "reason": "r", "tau_int": 100.0},
+                            extension_of=plan.label(group, mu0, L) if extension else None)
+
+
+def test_a_failed_point_is_extended_once_then_used_or_refused():
+    pts = [_checked("fss", 1.0, 32, "pass"), _checked("fss", 0.7, 32, "fail")]
+    extend = asym_run.judge(pts)
+    assert extend == {("fss", 0.7, 32): asym_run.EXTEND_SCALE}
+    assert [p.used for p in pts] == [True, False] and pts[1].refused.startswith("drift: extended")
+    # the extension: its own label, a longer transient, and the same seed and grains otherwise
+    ext = [p for p in plan.asymptotics_points("full", extended=extend) if "transient-x" in p.label]
+    assert [p.label for p in ext] == ["fss_mu0-0.7_L-32_transient-x4"]
+    orig = next(p for p in plan.asymptotics_points("full") if p.label == "fss_mu0-0.7_L-32")
+    t = ext[0].argv.index("--transient")
+    assert int(ext[0].argv[t + 1]) == 4 * int(orig.argv[t + 1])
+    assert [a for i, a in enumerate(ext[0].argv) if i != t + 1] == [a for i, a in enumerate(orig.argv) if i != t + 1]
+    for status, used in (("pass", True), ("fail", False)):
+        both = pts[:2] + [_checked("fss", 0.7, 32, status, extension=True)]
+        assert asym_run.judge(both) == {}                              # never extended twice
+        assert both[2].used is used and both[1].used is False
+        assert (both[2].refused is None) is used
+
+
+def test_the_profile_cache_key_follows_every_sampler_argument(tmp_path):
+    a = asym_run.profile_args("full", 0.7)
+    assert a["samples"] // a["batches"] * a["every"] >= 8 * a["L"] ** 2     # the sampler's batch rule
+    p = asym_run.profile_path(tmp_path, a)
+    assert p.parent.name == "profile" and asym_run.profile_path(tmp_path, {**a, "samples": 64}) != p
+
+
+def _family(rng, L, tau, D, n):
+    """Events of P(x) ~ x^-tau exp(-x / L^D) on x >= 1 (inverse transform of a Pareto, thinned)."""
+    out = []
+    while sum(o.size for o in out) < n:
+        x = rng.uniform(size=4 * n) ** (-1 / (tau - 1))
+        out.append(x[rng.uniform(size=x.size) < np.exp(-x / L ** D)])
+    return np.floor(np.concatenate(out)[:n])
+
+
+def test_the_scaled_quantile_reads_D_where_the_fixed_one_reads_low():
+    rng = np.random.default_rng(14)
+    tau, D = 1.4, 1.6
+    chains = {L: [_family(rng, L, tau, D, 200_000) for _ in range(2)] for L in (16, 32, 64, 128)}
+    kappa = A.Estimate(D * (tau - 1), 0.02, 0.0)
+    scaled = A.scaled_quantile_growth(chains, kappa)["D"]
+    fixed = A.quantile_growth(chains)["D"]
+    assert abs(scaled["value"] - D) <= 2 * scaled["error"]
+    assert fixed["value"] < scaled["value"]
+
+
+@pytest.mark.slow
+def test_smoke_campaign_writes_every_output_and_its_control_holds(tmp_path):
+    runs, media = tmp_path / "runs", tmp_path / "media"
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "reproduce.py"), "--asymptotics", "--smoke", "--quiet",
+           "--workers", "0", "--runs", str(runs), "--media", str(media)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1500, cwd=str(tmp_path))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("fss.md", "fss.json", "fss_local.png", "fss_curvature.png", "fss_collapse.png", "mu0_star.png",
+                 "profile.png"):
+        assert (media / name).stat().st_size > 1000, name
+    res = json.loads((media / "fss.json").read_text())
+    assert set(res) == {"exponents", "points", "mu0_star", "profile"}
+    assert len(res["points"]) >= len(plan.asymptotics_points("smoke"))
+    assert all({"mu0", "L", "grains", "transient", "wall_seconds", "steady_state"} <= set(p) for p in res["points"])
+    assert set(res["profile"]) == {str(m) for m in asym_run.PROFILE["smoke"]["mu0"]}
+    assert res["mu0_star"]["finding"] in ("transition", "crossover")
+    one = res["exponents"]["1.0"]
+    # The control at smoke size (2 x 20 000 grains at L = 16, 32, 64: two pairs, omega bracketed):
+    # the extrapolation's own total error, which carries the whole omega bracket, is the
+    # tolerance; within 3 of them (the campaign's rule is 2 at full size).
+    for obs, name, exact in (("duration", "D", 1.0), ("duration", "tau", 1.5), ("size", "D", 1.5),
+                             ("size", "tau", 4 / 3)):
+        e = one[obs][name]
+        assert abs(e["value"] - exact) <= 3 * e["error"], (obs, name, e)
+        assert e["error"] < 0.25, (obs, name, e)     # and the tolerance is not vacuous
+    md = (media / "fss.md").read_text()
+    assert "## The control" in md and "## The transition at mu0*" in md and "## The density profile" in md
