@@ -29,7 +29,7 @@ def _omega(r: dict, name: str) -> float:
     return float(om["value"]) if om else OMEGA_SHOWN
 
 
-def _legend(fig, axes):
+def _legend(fig, axes, y=1.0):
     handles, labels = [], []
     for ax in np.ravel(axes):
         for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -38,7 +38,7 @@ def _legend(fig, axes):
                 labels.append(lab)
     if handles:
         fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 6), fontsize=LEGEND,
-                   bbox_to_anchor=(0.5, 1.0), frameon=False)
+                   bbox_to_anchor=(0.5, y), frameon=False)
 
 
 def local_exponents(data, path, partial=""):
@@ -76,8 +76,8 @@ def local_exponents(data, path, partial=""):
             ax.set_title(f"{name} of {o}", fontsize=10)
             ax.set_xlabel("L_eff^-omega (omega fitted, else 1; L_eff = sqrt(L 2L))", fontsize=8)
             ax.set_ylabel(name)
-    fig.suptitle(f"Local exponents from pairs (L, 2L) and their extrapolation{partial}", y=0.93, fontsize=11)
-    _legend(fig, axes)
+    fig.suptitle(f"Local exponents from pairs (L, 2L) and their extrapolation{partial}", y=0.995, fontsize=11)
+    _legend(fig, axes, 0.965)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     return _save(fig, path)
 
@@ -105,9 +105,9 @@ def curvature(data, path, partial=""):
         ax.set_title(o, fontsize=10)
         ax.set_xlabel("L_eff = sqrt(L 2L)")
         ax.set_ylabel("curvature c of sigma(q)" if col == 0 else "")
-    fig.suptitle(f"Curvature of sigma(q) on pairs of L{partial}", y=0.95, fontsize=11)
-    _legend(fig, axes)
-    fig.tight_layout(rect=(0, 0, 1, 0.84))
+    fig.suptitle(f"Curvature of sigma(q) on pairs of L{partial}", y=0.995, fontsize=11)
+    _legend(fig, axes, 0.93)
+    fig.tight_layout(rect=(0, 0, 1, 0.8))
     return _save(fig, path)
 
 
@@ -143,11 +143,11 @@ def mu0_star(data, path, partial=""):
         for ax in axes:
             ax.text(0.5, 0.5, "no star points", ha="center", transform=ax.transAxes)
         return _save(fig, path)
-    mu = np.asarray(s["mu0"])
     for k, L in enumerate(s["L"]):
         c = plt.cm.viridis(k / max(1, len(s["L"]) - 1))
-        axes[0].errorbar(mu, s["order"][k], s["order_err"][k], fmt="o-", ms=3, capsize=2, color=c, label=f"L = {L}")
-        axes[1].errorbar(mu, s["ratio"][k], s["ratio_err"][k], fmt="o-", ms=3, capsize=2, color=c, label=f"L = {L}")
+        d = s["per_L"][L]
+        axes[0].errorbar(d["mu0"], d["order"], d["order_err"], fmt="o-", ms=3, capsize=2, color=c, label=f"L = {L}")
+        axes[1].errorbar(d["mu0"], d["ratio"], d["ratio_err"], fmt="o-", ms=3, capsize=2, color=c, label=f"L = {L}")
     f = s["finding"]
     for cr in s.get("crossings", []):
         if cr["mu0"] is not None:
@@ -162,9 +162,12 @@ def mu0_star(data, path, partial=""):
     axes[1].set_yscale("log")
     for ax in axes:
         ax.set_xlabel("mu0")
-    axes[0].set_title("order parameter", fontsize=10)
-    axes[1].set_title(f"ratio; {f['finding']}" + (" (dotted: crossings of successive L)" if s.get("crossings") else ""),
-                      fontsize=9)
+    axes[0].set_title("order parameter",
+                      fontsize=10)
+    crossed = any(c["mu0"] is not None for c in s.get("crossings", []))
+    axes[1].set_title(f"ratio; finding: {f['finding']}" + (" (dotted: crossings of successive L)" if crossed else
+                                                           " (no crossing of successive L)"), fontsize=9)
+    axes[0].set_yscale("log")
     axes[1].legend(fontsize=LEGEND, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.suptitle(f"The transition at mu0*: open sides, hc = 2, sigma_c = 8{partial}", fontsize=11)
     fig.tight_layout()

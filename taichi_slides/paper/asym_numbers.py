@@ -91,34 +91,42 @@ def control(exps: dict) -> list:
 
 
 def mu0_star(camp, progress=None) -> dict | None:
-    """Order parameter and spanning ratio per (L, mu0) of the star group; crossings of successive L
-    (`analysis.crossings`), the finding (`analysis.transition_finding`) and the DP comparison."""
+    """Order parameter and spanning ratio per (L, mu0) of the used star points; crossings of
+    successive L (`analysis.crossings`, on the mu0 both sizes have), the finding
+    (`analysis.transition_finding`; beta/nu on the grid common to every L) and the DP comparison."""
     used = camp.used("star")
     if not used:
         return None
-    Ls_all = sorted({p.L for p in used})
-    grid = sorted(set.intersection(*[{p.mu0 for p in used if p.L == L} for L in Ls_all]))
-    Ls = [L for L in Ls_all if all(any(p.L == L and p.mu0 == m for p in used) for m in grid)]
-    Ls = doubling_run(Ls)
-    order = np.full((len(Ls), len(grid)), np.nan)
-    order_err, ratio, ratio_err = order.copy(), order.copy(), order.copy()
-    for i, L in enumerate(Ls):
-        for j, m in enumerate(grid):
+    Ls = doubling_run({p.L for p in used})
+    per = {L: {} for L in Ls}
+    for L in Ls:
+        for m in sorted({p.mu0 for p in used if p.L == L}):
             if progress is not None:
                 progress.note(f"mu0* L = {L}, mu0 = {m}")
-            pts = [p for p in used if p.L == L and p.mu0 == m]
-            pool = A.pool_runs([read_run(p.file) for p in pts])
+            pool = A.pool_runs([read_run(p.file) for p in used if p.L == L and p.mu0 == m])
             q = A.order_and_ratio(pool)
-            order[i, j], order_err[i, j] = q["order"].value, q["order"].error
-            ratio[i, j], ratio_err[i, j] = q["ratio"].value, q["ratio"].error
-    out = {"L": Ls, "mu0": grid, "order": order, "order_err": order_err, "ratio": ratio, "ratio_err": ratio_err}
-    if len(Ls) < 2 or len(grid) < 3:
-        out["finding"] = {"finding": "crossover", "value": None, "by_L": [], "exponents": {},
-                          "reason": f"L = {Ls}, {len(grid)} mu0: too few for crossings"}
-        return out
-    cross = A.crossings(grid, Ls, ratio, ratio_err)
+            per[L][m] = (q["order"].value, q["order"].error, q["ratio"].value, q["ratio"].error)
+    grid = sorted(set.intersection(*[set(per[L]) for L in Ls]))
+    out = {"L": Ls, "mu0": grid, "per_L": {L: {"mu0": sorted(v), "order": [v[m][0] for m in sorted(v)],
+                                               "order_err": [v[m][1] for m in sorted(v)],
+                                               "ratio": [v[m][2] for m in sorted(v)],
+                                               "ratio_err": [v[m][3] for m in sorted(v)]} for L, v in per.items()}}
+    cross = []
+    for L1, L2 in zip(Ls, Ls[1:]):
+        g = sorted(set(per[L1]) & set(per[L2]))
+        if len(g) < 3:
+            cross.append({"L": [L1, L2], "mu0": None, "slope": None})
+            continue
+        val = np.array([[per[L][m][2] for m in g] for L in (L1, L2)])
+        err = np.array([[per[L][m][3] for m in g] for L in (L1, L2)])
+        cross += A.crossings(g, [L1, L2], val, err)
     out["crossings"] = cross
-    out["finding"] = A.transition_finding(cross, grid, Ls, order, order_err)
+    if len(grid) >= 3:
+        order = np.array([[per[L][m][0] for m in grid] for L in Ls])
+        order_err = np.array([[per[L][m][1] for m in grid] for L in Ls])
+        out["finding"] = A.transition_finding(cross, grid, Ls, order, order_err)
+    else:
+        out["finding"] = A.transition_finding(cross)
     out["dp"] = dp_comparison(out["finding"])
     return out
 

@@ -41,18 +41,29 @@ def star_json(s) -> dict:
     f = s["finding"]
     out = {"finding": f["finding"], "value": f.get("value"), "by_L": f.get("by_L", []),
            "exponents": f.get("exponents", {}), "reason": f.get("reason"), "how": f.get("how"),
-           "dp": s.get("dp"), "L": s["L"], "mu0": s["mu0"],
-           "order": {"value": s["order"], "error": s["order_err"]},
-           "ratio": {"value": s["ratio"], "error": s["ratio_err"]},
+           "dp": s.get("dp"), "L": s["L"], "mu0": s["mu0"], "per_L": s["per_L"],
            "crossings": [{"L": c["L"], "mu0": _E(c["mu0"]),
                           "slope": None if c["slope"] is None else [_E(x) for x in c["slope"]]}
                          for c in s.get("crossings", [])]}
     return out
 
 
+def _plain(x):
+    """Arrays as lists and estimates as dicts, so that `_jsonable` can finish the job."""
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if hasattr(x, "to_dict") and not isinstance(x, dict):
+        return x.to_dict()
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
 def build_json(data) -> dict:
-    return _jsonable({"exponents": data["exponents"], "points": data["points"], "mu0_star": star_json(data["mu0_star"]),
-                      "profile": data["profile"]})
+    return _jsonable(_plain({"exponents": data["exponents"], "points": data["points"], "mu0_star": star_json(data["mu0_star"]),
+                      "profile": data["profile"]}))
 
 
 def _cross_check(r) -> str:
@@ -65,7 +76,7 @@ def _cross_check(r) -> str:
         parts.append(f"scaled quantile {_e(d)} ({'agrees' if z <= 2 else 'disagrees'}, {z:.1f} σ)")
     fx = r.get("cutoff")
     if fx is not None:
-        parts.append(f"fixed-p quantile {_e(fx['D'])} (biased low by construction: not a check)")
+        parts.append(f"fixed-p quantile {_e(fx['D'])} (biased: slides along the cutoff; not a check)")
     c = r.get("collapse")
     if c is not None and c.get("fss", {}).get("D") is not None:
         parts.append(f"collapse D {c['fss']['D']:.3f} (no error; supporting only)")
@@ -152,7 +163,9 @@ def markdown(data, made: str, machine: str, partial: str) -> str:
         f = s["finding"]
         L += ["Order parameter m = <h> - 1/2 (time mean of the height, exact from the outflow); ratio: the spanning "
               "fraction P(length = L), dimensionless, so at a critical point the curves of different L cross. "
-              f"Grid mu0 = {', '.join(map(str, s['mu0']))} at L = {', '.join(map(str, s['L']))} (figure mu0_star.png).", ""]
+              f"L = {', '.join(map(str, s['L']))}; mu0 used per L: "
+              + "; ".join(f"L = {L}: {', '.join(map(str, d['mu0']))}" for L, d in s["per_L"].items())
+              + " (figure mu0_star.png).", ""]
         if s.get("crossings"):
             L += ["| L | crossing mu0*(L) |", "|---|---|"]
             for c in s["crossings"]:
@@ -209,6 +222,3 @@ def write(data, media_dir, machine: str, partial: str = "") -> None:
         tmp.write_text(text)
         tmp.replace(media_dir / name)
 
-
-def _finite(x):
-    return x is not None and np.isfinite(x)

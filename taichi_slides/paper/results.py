@@ -26,6 +26,7 @@ RULE = ("agrees: |ours - paper| <= 2 x sqrt(stat^2 + sys^2 + paper_error^2); for
         "that regime (small: x up to the crossover; large: from the crossover to the end of the "
         "automatic window) lies within 2 stat of it, since a fit over any window there returns a "
         "value between the extreme local slopes")
+FIG4_MU0 = 0.7   # Figs. 4, 5, 7 (the fss group of campaign.py)
 ROW_PARTS = {"fig2": "dist", "fig3": "dist", "fig4": "fss", "fig5": "fss", "fig7": "fss", "fig6": "fig6",
              "fig8": "fig8", "slope": "slope", "study": "study", "convergence": "conv"}
 
@@ -94,8 +95,11 @@ def dist_rows(data, study):
                                   ("zeta", "zeta", geo.geometry.get("zeta")))]
     specs += [(f"{SYMBOL[o]}^s@mu0*", f"{SYMBOL[o]}^s, small avalanches", o, True, paper.SMALL_AT_STAR[o], 0.0,
                geo.exponents.get(o)) for o in TAU_OBS]
+    local = (data.get("asymptotics") or {}).get("exponents", {}).get(str(float(star)), {})
     for rid, quantity, key, small, value, perr, fit in specs:
         o = from_fit(fit.small if small and fit is not None else fit)
+        if key in TAU_OBS and not small and key in local:   # ours at L -> inf (media/fss.json)
+            o = {**o, "L_inf": local[key]["tau"], "L_inf_L": local[key]["L"]}
         r = reach(fit, value, small)
         v = judged(o, value, perr, r)
         note = study.explain(key, small) if v == "disagrees" else ""
@@ -176,14 +180,34 @@ def fss_rows(data):
                                                 "beta": c.beta, "D": c.D}, st,
                         "agrees" if better == "multifractal" else "disagrees", "analysis.collapse",
                         checked="smaller mean squared distance of ln P between pairs of L wins"))
-    for k, m in f["moments"].items():
-        rows.append(row(f"moments:{k}", f"moment analysis of {k}: sigma(q) linear (simple FSS) or curved",
-                        where, "not simple FSS (curved)", {"value": "linear" if m.linear else "curved",
-                                                           "curvature": m.curvature.to_dict(),
-                                                           "D": m.D.to_dict(), "tau": m.tau.to_dict()}, st,
-                        "agrees" if not m.linear else "disagrees", "analysis.moment_analysis",
-                        checked="curved when the q^2 coefficient exceeds 3 stat errors"))
+    # The multifractal rows: the verdict of the local-in-L analysis of the campaign (media/fss.json,
+    # `--asymptotics`), not the one global fit over L = 12 .. 192 (dominated by the smallest L, and
+    # blind to a curvature that fades with L).
+    local = (data.get("asymptotics") or {}).get("exponents", {}).get(str(float(FIG4_MU0)), {})
+    for k in f["moments"]:
+        r = local.get(k)
+        if r is None:
+            rows.append(row(f"moments:{k}", f"scaling of {k} across L: multifractal or simple FSS (local in L)",
+                            where, "multifractal", {"value": None}, st, "not measured", "fss.json",
+                            checked="needs media/fss.json: scripts/reproduce.py --asymptotics"))
+            continue
+        v = {"multifractal": "agrees", "simple FSS": "disagrees"}.get(r["verdict"], "undecided")
+        rows.append(row(f"moments:{k}", f"scaling of {k} across L: multifractal or simple FSS (local in L, "
+                        f"L -> inf)", f"mu0 = {FIG4_MU0}, open, L = {', '.join(map(str, r['L']))}",
+                        "multifractal", {"value": r["verdict"], "curvature": r["curvature"], "D": r["D"],
+                                         "tau": r["tau"]}, _fss_stats(data, k), v, "fss.json",
+                        checked=f"c_inf = {_fmt_ours(r['curvature'])}: {r['reason']} (media/fss.md)"))
     return rows
+
+
+def _fss_stats(data, obs) -> dict:
+    """The statistics behind a campaign number: its L range, grains and wall time of the used points."""
+    a = data.get("asymptotics") or {}
+    pts = [p for p in a.get("points", []) if p.get("used") and p["group"] == "fss"
+           and p["mu0"] == FIG4_MU0]
+    return {"L": f"{min(p['L'] for p in pts)}-{max(p['L'] for p in pts)}" if pts else "-",
+            "grains": sum(p["grains"] for p in pts), "replicas": sum(p["replicas"] for p in pts),
+            "wall_seconds": sum(p["wall_seconds"] or 0 for p in pts)}
 
 
 def fig6_rows(data):
@@ -341,12 +365,15 @@ def markdown(result) -> str:
              f"Mode `{result['mode']}`, made {result['made']} on {result['machine']}: {result['wall_seconds']:.0f} s "
              f"wall (this call), load average {result['load']} on this shared host. Ours: value ± stat ± sys (`taichi_slides.analysis`). Verdict: {RULE}; the paper "
              "states an error only for tau_l, D_par, zeta (±0.03).", "",
-             "| quantity | where | paper | ours | L | grains (all replicas) | replicas | wall s | verdict | checked |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| quantity | where | paper | ours | ours, L → ∞ | L | grains (all replicas) | replicas | wall s | verdict "
+             "| checked |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         st = r["stats"]
         pe = f" ± {r['paper_error']}" if r.get("paper_error") else ""
-        lines.append(f"| {r['quantity']} | {r['where']} | {r['paper']}{pe} | {_fmt_ours(r['ours'])} | {st['L']} | "
+        inf = r["ours"].get("L_inf") if isinstance(r["ours"], dict) else None
+        inf = (f"{_fmt_ours(inf)} (L = {', '.join(map(str, r['ours']['L_inf_L']))})" if inf else "")
+        lines.append(f"| {r['quantity']} | {r['where']} | {r['paper']}{pe} | {_fmt_ours(r['ours'])} | {inf} | {st['L']} | "
                      f"{st['grains']} | {st['replicas']} | {st['wall_seconds']:.0f} | **{r['verdict']}** | "
                      f"{r['checked']} |")
     lines += ["", "## The disagreement study", "",
@@ -367,11 +394,48 @@ def markdown(result) -> str:
             lines.append(f"| {r['L']} | {r['quantity']} | {r['seconds']:.0f} | {r['grains']} | {e} | "
                          f"{r['stat']:.2g} | {r['seconds_for_stat']['0.01']:.3g} | "
                          f"{r['seconds_for_stat']['0.005']:.3g} | {b} |")
+    lines += beyond(result.get("asymptotics"))
     lines.append("")
     return "\n".join(lines)
 
 
+def beyond(a) -> list:
+    """"Beyond the paper": what the paper leaves open, from the campaign (media/fss.json, fss.md)."""
+    lines = ["", "## Beyond the paper", ""]
+    if not a:
+        return lines + ["Not measured: run `scripts/reproduce.py --asymptotics` (docs/reproducing.md)."]
+    lines += ["From the finite-size campaign (`scripts/reproduce.py --asymptotics`; every number and its runs in "
+              "[fss.md](fss.md)). Value ± stat ± sys.", "",
+              "| quantity | ours | figure |", "|---|---|---|"]
+    s = a.get("mu0_star") or {}
+    if s.get("finding") == "transition":
+        lines.append(f"| mu0* (crossings of P(length = L) of successive L, L -> inf) | {_fmt_ours(s['value'])} "
+                     f"(L = {', '.join(map(str, s.get('L', [])))}) | [mu0_star.png](mu0_star.png) |")
+    elif s.get("finding"):
+        lines.append(f"| mu0* | crossover, no sharp transition: {s.get('reason')} | [mu0_star.png](mu0_star.png) |")
+    for name, label in (("nu", "nu (shift of the crossings, slopes)"), ("beta_over_nu", "beta/nu (m at mu0*)")):
+        e = (s.get("exponents") or {}).get(name)
+        if e:
+            lines.append(f"| {label} | {_fmt_ours(e)} | [mu0_star.png](mu0_star.png) |")
+    if s.get("dp"):
+        lines.append(f"| universality class | {s['dp']['verdict']} (1+1 d DP: nu_par = 1.734, nu_perp = 1.097, "
+                     f"beta = 0.276) | [mu0_star.png](mu0_star.png) |")
+    for mu, p in sorted((a.get("profile") or {}).items(), reverse=True):
+        fit = p["fit"]
+        h = _fmt_ours(fit["h_inf"]) if fit.get("h_inf") else "-"
+        tail = (f", kappa = {_fmt_ours(fit['tail']['kappa'])}" if fit.get("model") == "power-law tail" else "")
+        lines.append(f"| density profile <h>(i), mu0 = {mu}, L = {p['L']} | {fit.get('model')}: h_inf = {h}{tail} "
+                     f"| [profile.png](profile.png) |")
+    return lines
+
+
 def write(data, plan, media_dir, wall, load=None, figures=None):
+    fss_json = media_dir / "fss.json"   # the campaign's output (--asymptotics), where it was made
+    if "asymptotics" not in data and fss_json.exists():
+        try:
+            data = {**data, "asymptotics": json.loads(fss_json.read_text())}
+        except ValueError:
+            pass
     rows, study = build(data)
     path_json = media_dir / "results.json"
     old = {}
@@ -390,10 +454,16 @@ def write(data, plan, media_dir, wall, load=None, figures=None):
     drawn = dict(old.get("figures", {})) if old.get("mode") == plan.mode else {}
     drawn.update(figures or {})
     conv = convergence_summary(data) or (old.get("convergence") if old.get("mode") == plan.mode else None)
+    if data.get("asymptotics"):
+        a = data["asymptotics"]
+        asym = {"mu0_star": a.get("mu0_star"), "profile": {m: {"L": p["L"], "fit": p["fit"]}
+                                                           for m, p in (a.get("profile") or {}).items()}}
+    else:
+        asym = None
     result = {"mode": plan.mode, "made": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "machine": data["machine"], "wall_seconds": wall, "load": load, "rule": RULE, "rows": _jsonable(rows),
               "study": _jsonable(study), "figures": _jsonable(drawn),
-              "convergence": _jsonable(conv or [])}
+              "convergence": _jsonable(conv or []), "asymptotics": _jsonable(asym)}
     tmp = path_json.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     tmp.replace(path_json)
@@ -406,5 +476,6 @@ def write(data, plan, media_dir, wall, load=None, figures=None):
 def _made_now(r, data) -> bool:
     source_part = {"fig2/fig3": "dist", "geometry": "dist", "analysis.mu0_star": "dist", "fig2/fig3 insets": "dist",
                    "fig3": "dist", "control": "dist", "analysis.collapse": "fss", "analysis.moment_analysis": "fss",
+                   "fss.json": "fss",
                    "analysis.fit_exponential": "fig6", "fig8": "fig8", "slope_vs_mu0": "slope"}
     return source_part.get(r.get("source")) in data
