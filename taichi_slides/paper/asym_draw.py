@@ -85,7 +85,7 @@ def local_exponents(data, path, partial=""):
 def curvature(data, path, partial=""):
     exps = data["exponents"]
     obs = [o for o in ("duration", "size", "mass", "outflow", "length") if any(o in v for v in exps.values())]
-    fig, axes = plt.subplots(1, len(obs), figsize=(3.4 * len(obs), 3.8), dpi=FIG_DPI, squeeze=False)
+    fig, axes = plt.subplots(1, len(obs), figsize=(3.4 * len(obs), 4.4), dpi=FIG_DPI, squeeze=False)
     for col, o in enumerate(obs):
         ax = axes[0, col]
         for k, (mu, per) in enumerate(exps.items()):
@@ -106,8 +106,8 @@ def curvature(data, path, partial=""):
         ax.set_xlabel("L_eff = sqrt(L 2L)")
         ax.set_ylabel("curvature c of sigma(q)" if col == 0 else "")
     fig.suptitle(f"Curvature of sigma(q) on pairs of L{partial}", y=0.995, fontsize=11)
-    _legend(fig, axes, 0.93)
-    fig.tight_layout(rect=(0, 0, 1, 0.8))
+    _legend(fig, axes, 0.94)
+    fig.tight_layout(rect=(0, 0, 1, 0.86))
     return _save(fig, path)
 
 
@@ -174,6 +174,16 @@ def mu0_star(data, path, partial=""):
     return _save(fig, path)
 
 
+def _log_rows(i, h, e, per_decade=12):
+    """Rows averaged in logarithmic bins of i, for display only (512 rows are unreadable): the
+    mean of each bin and its error sqrt(sum e^2) / n (rows taken as independent)."""
+    edges = np.unique(np.floor(np.logspace(0, np.log10(i.max() + 1), int(per_decade * np.log10(i.max() + 1)) + 1)))
+    k = np.clip(np.searchsorted(edges, i, side="right") - 1, 0, edges.size - 1)
+    out = [(i[k == b].mean(), h[k == b].mean(), np.sqrt(np.sum(e[k == b] ** 2)) / np.sum(k == b))
+           for b in np.unique(k)]
+    return tuple(np.array(x) for x in zip(*out))
+
+
 def profile(data, path, partial=""):
     prof = data["profile"]
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=FIG_DPI)
@@ -187,7 +197,8 @@ def profile(data, path, partial=""):
         model = fit.get("model", "")
         h_inf = fit.get("h_inf")
         lab = f"mu0 = {mu}: {model}" + (f", h_inf = {h_inf['value']:.4f}" if h_inf else "")
-        ax.errorbar(i, p["h"], p["h_err"], fmt=".", ms=2, elinewidth=0.5, color=c, label=lab)
+        ib, hb, eb = _log_rows(i, np.asarray(p["h"]), np.asarray(p["h_err"]))
+        ax.errorbar(ib, hb, eb, fmt="o", ms=3, elinewidth=0.8, capsize=1.5, color=c, label=lab)
         if model == "power-law tail":
             t = fit["tail"]
             ax.plot(i, h_inf["value"] + t["A"] * i ** -t["kappa"]["value"], color=c, lw=1)
@@ -195,7 +206,7 @@ def profile(data, path, partial=""):
             ax.axhline(h_inf["value"], color=c, lw=0.8, ls="--")
     ax.axhline(0.5, color="k", lw=0.8, ls=":", label="1/2 (exact at mu0 = 1)")
     ax.set_xscale("log")
-    ax.set_xlabel("row i (1 = top, where grains are added)")
+    ax.set_xlabel("row i (1 = top, where grains are added; rows averaged in log bins)")
     ax.set_ylabel("<h>(i), mean height of row i")
     L = next(iter(prof.values()))["L"]
     ax.set_title(f"Density profile in the steady state, L = {L}, open sides{partial}", fontsize=10)

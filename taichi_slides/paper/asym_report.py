@@ -70,7 +70,9 @@ def _cross_check(r) -> str:
     D = r["D"]
     parts = []
     sc = r.get("cutoff_scaled")
-    if sc is not None:
+    if sc is not None and not (sc["D"]["stat"] or sc["D"]["sys"]):
+        parts.append(f"scaled quantile {_e(sc['D'])}: sits at the lattice bound (x <= L), no check")
+    elif sc is not None:
         d = sc["D"]
         z = abs(d["value"] - D["value"]) / max(math.hypot(_err(d), _err(D)), 1e-300)
         parts.append(f"scaled quantile {_e(d)} ({'agrees' if z <= 2 else 'disagrees'}, {z:.1f} σ)")
@@ -204,6 +206,13 @@ def markdown(data, made: str, machine: str, partial: str) -> str:
             L.append(f"| {mu} | {p['L']} | {a['replicas']} x {a['samples']} x {a['every']} | {a['transient']} | "
                      f"{p['wall_seconds']:.0f} | {fit.get('model')} | {_e(fit.get('h_inf'), 4)} | {kap} | "
                      f"{c.get('chi2', float('nan')):.1f} / {c.get('dof', '-')} |")
+        for mu, p in data["profile"].items():
+            c = p["fit"].get("constant", {})
+            dof = c.get("dof") or 0
+            if dof and c["chi2"] > dof + 3 * math.sqrt(2 * dof):
+                L.append(f"- mu0 = {mu}: chi2 / dof of the constant = {c['chi2'] / dof:.2f}, beyond 3 sigma of 1: the "
+                         f"batch errors are too small by about {math.sqrt(c['chi2'] / dof):.1f} (batches of 8 L^2 are "
+                         f"short against the slowest rows), so the quoted h_inf errors are too.")
         one = data["profile"].get("1.0")
         if one is not None:
             ok = one["fit"].get("model") == "constant 1/2"
