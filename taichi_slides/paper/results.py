@@ -103,6 +103,10 @@ def dist_rows(data, study):
         r = reach(fit, value, small)
         v = judged(o, value, perr, r)
         note = study.explain(key, small) if v == "disagrees" else ""
+        if "L_inf" in o:
+            vi = verdict(o["L_inf"], value, perr)
+            note = (f"ours at L -> inf ({o['L_inf_L'][0]}..{o['L_inf_L'][-1]}, media/fss.md) {vi} with the paper. "
+                    + note).strip()
         if r is not None:
             note = (f"local slopes in this regime span {r['min']:.3f}..{r['max']:.3f} (± 2 stat): the paper's "
                     f"{value} is {'' if r['reachable'] else 'not '}reachable. " + note).strip()
