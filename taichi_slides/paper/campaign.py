@@ -308,6 +308,9 @@ def parse_args(argv=None):
     p.add_argument("--workers", type=int, default=2, help="parallel runs (Dask); 0: one after the other")
     p.add_argument("--scheduler", help="a Dask scheduler address, to run on a cluster")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--scsm", action="store_true", help="instead of the paper: the first measurements of the "
+                   "stochastic critical-slope model (taichi_slides.paper.scsm; runs in REPO/runs/scsm, "
+                   "REPO/runs/scsm-smoke with --smoke)")
     a = p.parse_args(argv)
     a.mode = a.mode or "quick"
     if a.only:
@@ -319,7 +322,8 @@ def parse_args(argv=None):
         a.parts = list(PARTS)
     if a.workers < 0:
         p.exit(2, f"reproduce.py: error: --workers must be >= 0, got {a.workers}\n")
-    a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / a.mode
+    default_runs = ("scsm-smoke" if a.mode == "smoke" else "scsm") if a.scsm else a.mode
+    a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / default_runs
     a.media_dir = Path(a.media).resolve() if a.media else (
         a.runs_dir / "media" if a.mode == "smoke" else REPO / "media")
     for name, path in (("--runs", a.runs_dir), ("--media", a.media_dir)):
@@ -330,6 +334,9 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    if a.scsm:
+        from taichi_slides.paper import scsm
+        return scsm.main(a)
     import matplotlib
     matplotlib.use("Agg")
     from taichi_slides.paper import draw, experiments, results
