@@ -100,7 +100,7 @@ def main(args) -> int:
     """reproduce.py --scsm: the sweep, the numbers, the figures, MEDIA/scsm.md (one progress bar)."""
     import matplotlib
     matplotlib.use("Agg")
-    from taichi_slides.paper import campaign, scsm_draw, scsm_numbers
+    from taichi_slides.paper import campaign, scsm_draw, scsm_numbers, scsm_report
     mode = "smoke" if args.mode == "smoke" else "full"
     t0 = time.perf_counter()
     runs_dir = Path(args.runs_dir)
@@ -120,7 +120,7 @@ def main(args) -> int:
             progress.note(f"drawing {name}")
             scsm_draw.draw(name, data, media_dir / name)
             progress.step(f"wrote {name}")
-        text = scsm_numbers.report(data, wall=time.perf_counter() - t0, load=campaign._load())
+        text = scsm_report.report(data, wall=time.perf_counter() - t0, load=campaign._load())
         (media_dir / "scsm.md").write_text(text)
         (media_dir / "scsm.json").write_text(json.dumps(scsm_numbers.to_json(data), indent=1))
         progress.step("wrote scsm.md, scsm.json")

@@ -189,3 +189,41 @@ def to_json(data: Mapping[str, Any]) -> dict[str, Any]:
             return None
         return x
     return conv(data)
+
+
+CRITICAL_RULE = ("critical when, for the size, the moment analysis gives D more than 3 total errors above 0 "
+                 "(the cutoff grows as a power of L) and tau_eff(size) has a plateau at the largest L "
+                 "(`fit_exponent`'s plateau flag); not critical when D is within 3 errors of 0")
+
+
+def critical_verdict(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The verdict of CRITICAL_RULE for one configuration's analysis (`analyse_config`)."""
+    m = cfg["moments"].get("size")
+    L = max(cfg["per_L"])
+    fit = cfg["per_L"][L]["exponents"].get("size") or {}
+    if not m or m["D"]["value"] is None:
+        return {"verdict": "undecided", "reason": "no moment analysis of the size"}
+    D, err = m["D"]["value"], m["D"]["error"]
+    plateau = bool(fit.get("plateau"))
+    if D > 3 * err and plateau:
+        v = "critical"
+    elif abs(D) <= 3 * err:
+        v = "not critical"
+    else:
+        v = "undecided"
+    return {"verdict": v, "D": m["D"], "plateau": plateau, "L": int(L),
+            "reason": f"D(size) = {D:.3f} ± {err:.3f} (total), tau_eff(size) plateau at L = {L}: "
+                      f"{'yes' if plateau else 'no'}"}
+
+
+def consistency(values: Mapping[Any, Mapping[str, Any]], ref: Any, sigmas: float = 2.0) -> dict[str, Any]:
+    """Is each value of {key: Estimate dict} equal to values[ref] within `sigmas` combined total errors?"""
+    r = values[ref]
+    out = {}
+    for k, v in values.items():
+        if k == ref or v is None or v.get("value") is None:
+            continue
+        z = abs(v["value"] - r["value"]) / max(np.hypot(v["error"] or 0, r["error"] or 0), 1e-12)
+        out[k] = {"z": float(z), "same": bool(z <= sigmas)}
+    return {"all_same": all(x["same"] for x in out.values()), "each": out,
+            "test": f"|X - X(ref)| <= {sigmas:g} sqrt(err^2 + err_ref^2), total errors"}
