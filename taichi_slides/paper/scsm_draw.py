@@ -129,7 +129,7 @@ def _exponents(data, path):
     ax[2].set_xlabel("$L_{\\mathrm{eff}} = \\sqrt{L \\cdot 2L}$")
     ax[2].set_ylabel("local D (size), pairs (L, 2L)")
     ax[2].grid(alpha=0.3)
-    ax[2].legend(fontsize=7)
+    ax[2].legend(fontsize=7, loc="lower left")
     fig.suptitle("scsm exponents of the avalanche size: moment analysis and the local-in-L analysis "
                  "(errors: stat and sys combined)")
     fig.tight_layout()
@@ -155,22 +155,18 @@ def _profile(data, path):
     ax[1].set_xlabel("row i")
     ax[1].set_ylabel("mean larger downward slope of row i")
     ax[0].legend(fontsize=7)
-    for s2, col in ((4, "k"), (3, "tab:blue"), (6, "tab:orange")):
-        for kind, mk in (("bulk_larger", "o"), ("bulk_slope", "s")):
-            pts = [(k[0], data["configs"][k]) for k in sorted(data["configs"]) if k[1] == s2]
-            if not pts:
-                continue
-            for p, cfg in pts:
-                Ls = sorted(int(L) for L in cfg["per_L"])
-                for L, c in zip(Ls, _colors(len(Ls))):
-                    v = cfg["per_L"][L]["profile"][kind]
-                    ax[2].errorbar(p + 0.004 * Ls.index(L), v["value"], v["error"], fmt=mk, color=c, ms=4,
-                                   mfc="none" if s2 != 4 else c, capsize=2)
-    ax[2].set_xlabel("p")
-    ax[2].set_ylabel("bulk slope (rows L/4 .. 3L/4)")
-    ax[2].text(0.02, 0.95, "circles: larger downward slope; squares: mean of both\n"
-               "colour: L (dark = small); filled: $\\sigma_2$ = 4, open: $\\sigma_2$ = 3, 6",
-               transform=ax[2].transAxes, fontsize=7, va="top")
+    Ls = sorted({int(L) for c in data["configs"].values() for L in c["per_L"]})
+    for kind, mk, what in (("pile_larger", "o", "all rows"), ("top_larger", "^", "top L/16 rows"),
+                           ("bulk_larger", "s", "rows L/4 .. 3L/4")):
+        for L, c in zip(Ls, _colors(len(Ls))):
+            ks = [k for k in sorted(data["configs"]) if k[1] == 4 and L in data["configs"][k]["per_L"]]
+            v = [data["configs"][k]["per_L"][L]["profile"][kind] for k in ks]
+            ax[2].errorbar([k[0] for k in ks], [x["value"] for x in v], [x["error"] or 0 for x in v],
+                           fmt=mk + "-", color=c, ms=4, lw=0.8, capsize=2,
+                           label=f"{what}, L = {L}" if kind == "pile_larger" or L == Ls[-1] else None)
+    ax[2].set_xlabel("p ($\\sigma_2$ = 4)")
+    ax[2].set_ylabel("mean larger downward slope")
+    ax[2].legend(fontsize=7, ncol=2)
     for a in ax:
         a.grid(alpha=0.3)
     fig.suptitle("scsm stationary profile (final states of the runs, several replicas): height and slope per row")

@@ -103,11 +103,33 @@ def profile(heights: np.ndarray, periodic: bool = False) -> dict[str, Any]:
     third = slice(L // 3, L - L // 3)
     sys_mean = abs(float(mean[:, third].mean()) - float(bulk_mean[0][0]))
     sys_larger = abs(float(larger[:, third].mean()) - float(bulk_larger[0][0]))
-    return {"rows": list(range(L)), "height": hm.tolist(), "height_err": he.tolist(),
+    pile_mean = _spread(mean.mean(axis=1)[:, None])
+    pile_larger = _spread(larger.mean(axis=1)[:, None])
+    top = slice(0, max(1, L // 16))
+    top_larger = _spread(larger[:, top].mean(axis=1)[:, None])
+    est = lambda m: Estimate(float(m[0][0]), float(m[1][0]), 0.0).to_dict()
+    return {"rows": list(range(L)), "height": hm.tolist(),
+            "pile_slope": est(pile_mean), "pile_larger": est(pile_larger), "top_larger": est(top_larger), "height_err": he.tolist(),
             "slope": sm.tolist(), "slope_err": se.tolist(), "larger": lm.tolist(), "larger_err": le.tolist(),
             "bulk_slope": Estimate(float(bulk_mean[0][0]), float(bulk_mean[1][0]), sys_mean).to_dict(),
             "bulk_larger": Estimate(float(bulk_larger[0][0]), float(bulk_larger[1][0]), sys_larger).to_dict(),
             "chains": int(h.shape[0])}
+
+
+def tau_eff_minimum(effective: Mapping[str, Any] | None, xmin: float = 5.0) -> dict[str, Any] | None:
+    """The smallest local slope tau_eff(x) for x >= xmin (above the small-avalanche regime) and
+    where it lies: with a plateau this is the plateau; without one, the steepest-flattest point,
+    whose drift with L says whether an L-independent exponent is being approached."""
+    if not effective:
+        return None
+    x = np.asarray(effective["x"], float)
+    t = np.asarray([np.nan if v is None else v for v in effective["tau"]], float)
+    st = np.asarray([np.nan if v is None else v for v in effective["stat"]], float)
+    ok = (x >= xmin) & np.isfinite(t)
+    if not ok.any():
+        return None
+    i = np.flatnonzero(ok)[np.argmin(t[ok])]
+    return {"x": float(x[i]), "tau": float(t[i]), "stat": float(st[i])}
 
 
 def _config_runs(files: Mapping[tuple, str], p: float, s2: int) -> dict[int, str]:
@@ -130,6 +152,8 @@ def analyse_config(paths: Mapping[int, str]) -> dict[str, Any]:
             x, P = log_binned_density(np.concatenate(pool.values(k)))
             dens[k] = {"x": x.tolist(), "P": P.tolist()}
         d["density"] = dens
+        d["tau_eff_min"] = {k: tau_eff_minimum((d["exponents"].get(k) or {}).get("effective"))
+                            for k in OBSERVABLES}
         d["steady"] = steady_state(pool.current(), pool.heights)
         d["profile"] = profile(pool.heights)
         d["grains"] = pool.grains

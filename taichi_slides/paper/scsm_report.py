@@ -124,6 +124,34 @@ def _fits_table(data) -> list[str]:
     return lines
 
 
+def _minima_table(data) -> list[str]:
+    Ls = sorted({int(L) for c in data["configs"].values() for L in c["per_L"]})
+    lines = ["| configuration | observable | " + " | ".join(f"L = {L}" for L in Ls) + " |",
+             "|---|---|" + "---|" * len(Ls)]
+    for k in sorted(data["configs"]):
+        c = data["configs"][k]
+        for obs in scsm_numbers.OBSERVABLES:
+            cells = []
+            for L in Ls:
+                m = c["per_L"].get(L, {}).get("tau_eff_min", {}).get(obs)
+                cells.append("-" if not m else f"{m['tau']:.3f} ± {m['stat']:.3f} (x = {m['x']:.0f})")
+            lines.append(f"| {_key(k)} | {obs} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _slope_table(data) -> list[str]:
+    Ls = sorted({int(L) for c in data["configs"].values() for L in c["per_L"]})
+    lines = ["| configuration | region | " + " | ".join(f"L = {L}" for L in Ls) + " |",
+             "|---|---|" + "---|" * len(Ls)]
+    for k in sorted(data["configs"]):
+        c = data["configs"][k]
+        for kind, what in (("pile_larger", "all rows"), ("top_larger", "top L/16 rows"),
+                           ("bulk_larger", "rows L/4 .. 3L/4")):
+            cells = [pm(c["per_L"][L]["profile"][kind]) if L in c["per_L"] else "-" for L in Ls]
+            lines.append(f"| {_key(k)} | {what} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _universal_lines(s) -> list[str]:
     out = []
     for (line, which, q), r in sorted(s["universal"].items()):
@@ -212,6 +240,15 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
         "",
         *_fits_table(data),
         "",
+        "### The flattest local slope, per L",
+        "",
+        "Without a plateau there is no exponent on any window (docs/analysis.md); what the distributions do "
+        "show is the smallest local slope τ_eff(x) above x = 5 (`scsm_numbers.tau_eff_minimum`, ± stat) and "
+        "where it lies. A plateau value would stay put as L grows; a minimum that keeps falling is the "
+        "shoulder of a bump of large avalanches, not an exponent.",
+        "",
+        *_minima_table(data),
+        "",
         "### Moment analysis across L (all L at once)",
         "",
         "σ(q) of <X^q>_L ~ L^σ(q), fitted for q ≥ 1.5 (`moment_analysis`; sys: without the smallest L, "
@@ -246,8 +283,12 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
         "",
         "Final states of every run (each replica one independent sample), per row: mean height, mean slope "
         "(h − h_nb over both downward neighbours, sinks read 0) and the larger downward slope (what the rule "
-        "tests). Bulk: rows L/4 .. 3L/4 (sys: the middle third instead). The bulk values are in the per-L table "
-        "above; the rows in `scsm_profile.png`.",
+        "tests). Bulk: rows L/4 .. 3L/4 (sys: the middle third instead); top: the first L/16 rows. The mean "
+        "larger downward slope (± stat from the spread between replicas ± sys):",
+        "",
+        *_slope_table(data),
+        "",
+        "The rows are drawn in `scsm_profile.png`.",
         "",
         "## Figures",
         "",
