@@ -115,16 +115,22 @@ def _est(v, e):
     return {"value": v, "stat": e, "sys": 0.0, "error": e}
 
 
-def _cfg(D, err, plateau):
+def _cfg(D, err, plateau, minima=(1.30, 1.29)):
     return {"moments": {"size": {"D": _est(D, err)}},
-            "per_L": {32: {"exponents": {"size": {"plateau": False}}}, 64: {"exponents": {"size": {"plateau": plateau}}}}}
+            "per_L": {32: {"exponents": {"size": {"plateau": False}},
+                           "tau_eff_min": {"size": {"tau": minima[0], "stat": 0.01, "x": 10}}},
+                      64: {"exponents": {"size": {"plateau": plateau}},
+                           "tau_eff_min": {"size": {"tau": minima[1], "stat": 0.01, "x": 20}}}}}
 
 
 def test_critical_verdict_follows_its_rule():
     assert scsm_numbers.critical_verdict(_cfg(1.5, 0.1, True))["verdict"] == "critical"
-    assert scsm_numbers.critical_verdict(_cfg(1.5, 0.1, False))["verdict"] == "undecided"
+    no_exp = "cutoff grows, no L-independent exponent"
+    assert scsm_numbers.critical_verdict(_cfg(1.5, 0.1, False))["verdict"] == no_exp
+    assert scsm_numbers.critical_verdict(_cfg(1.5, 0.1, True, (1.40, 1.30)))["verdict"] == no_exp  # drifting
     assert scsm_numbers.critical_verdict(_cfg(0.1, 0.1, True))["verdict"] == "not critical"
-    assert scsm_numbers.critical_verdict(_cfg(1.5, 0.1, True))["L"] == 64     # the plateau at the largest L
+    r = scsm_numbers.critical_verdict(_cfg(1.5, 0.1, True))
+    assert r["L"] == 64 and r["drift"] == pytest.approx(-0.01)     # the plateau at the largest L
 
 
 def test_consistency_uses_the_combined_total_errors():

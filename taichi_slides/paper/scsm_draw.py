@@ -166,6 +166,7 @@ def _profile(data, path):
                            label=f"{what}, L = {L}" if kind == "pile_larger" or L == Ls[-1] else None)
     ax[2].set_xlabel("p ($\\sigma_2$ = 4)")
     ax[2].set_ylabel("mean larger downward slope")
+    ax[2].set_title("colour: L; marker: which rows are averaged", fontsize=9)
     ax[2].legend(fontsize=7, ncol=2)
     for a in ax:
         a.grid(alpha=0.3)

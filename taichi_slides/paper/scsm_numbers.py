@@ -215,29 +215,40 @@ def to_json(data: Mapping[str, Any]) -> dict[str, Any]:
     return conv(data)
 
 
+DRIFT_TOL = 0.02   # the flattest tau_eff(size) counts as settled when it moves less than this per doubling of L
 CRITICAL_RULE = ("critical when, for the size, the moment analysis gives D more than 3 total errors above 0 "
-                 "(the cutoff grows as a power of L) and tau_eff(size) has a plateau at the largest L "
-                 "(`fit_exponent`'s plateau flag); not critical when D is within 3 errors of 0")
+                 "(the cutoff grows as a power of L), tau_eff(size) has a plateau at the largest L "
+                 "(`fit_exponent`'s plateau flag) and the flattest tau_eff(size) moved by less than "
+                 f"{DRIFT_TOL} between the two largest L; 'cutoff grows, no L-independent exponent' when D "
+                 "is more than 3 errors above 0 but either of the other two fails; not critical when D is "
+                 "within 3 errors of 0")
 
 
 def critical_verdict(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """The verdict of CRITICAL_RULE for one configuration's analysis (`analyse_config`)."""
     m = cfg["moments"].get("size")
-    L = max(cfg["per_L"])
+    Ls = sorted(cfg["per_L"])
+    L = Ls[-1]
     fit = cfg["per_L"][L]["exponents"].get("size") or {}
     if not m or m["D"]["value"] is None:
         return {"verdict": "undecided", "reason": "no moment analysis of the size"}
     D, err = m["D"]["value"], m["D"]["error"]
     plateau = bool(fit.get("plateau"))
-    if D > 3 * err and plateau:
-        v = "critical"
-    elif abs(D) <= 3 * err:
+    mins = [(cfg["per_L"][x].get("tau_eff_min") or {}).get("size") for x in Ls[-2:]]
+    drift = mins[1]["tau"] - mins[0]["tau"] if len(Ls) > 1 and all(mins) else None
+    settled = drift is not None and abs(drift) < DRIFT_TOL
+    if abs(D) <= 3 * err:
         v = "not critical"
+    elif D > 3 * err and plateau and settled:
+        v = "critical"
+    elif D > 3 * err:
+        v = "cutoff grows, no L-independent exponent"
     else:
         v = "undecided"
-    return {"verdict": v, "D": m["D"], "plateau": plateau, "L": int(L),
-            "reason": f"D(size) = {D:.3f} ± {err:.3f} (total), tau_eff(size) plateau at L = {L}: "
-                      f"{'yes' if plateau else 'no'}"}
+    drift_text = "-" if drift is None else f"{drift:+.3f} from L = {Ls[-2]} to {L}"
+    return {"verdict": v, "D": m["D"], "plateau": plateau, "L": int(L), "drift": drift,
+            "reason": f"D(size) = {D:.3f} ± {err:.3f} (total); tau_eff(size) plateau at L = {L}: "
+                      f"{'yes' if plateau else 'no'}; flattest tau_eff(size): {drift_text}"}
 
 
 def consistency(values: Mapping[Any, Mapping[str, Any]], ref: Any, sigmas: float = 2.0) -> dict[str, Any]:
