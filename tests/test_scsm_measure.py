@@ -77,6 +77,17 @@ def test_steady_state_passes_a_stationary_run_and_fails_a_filling_one():
     assert bad["drift"] > 0
 
 
+def test_late_part_drops_the_first_share_of_every_chain_and_keeps_the_final_state():
+    from taichi_slides.analysis import Pool
+    chains = tuple({"size": np.arange(10) + 100 * k, "outflow_bottom": np.ones(10, int)} for k in range(2))
+    pool = Pool(None, chains, np.zeros((2, 4, 4)), ("a", "a"), ("size", "outflow_bottom"))
+    late = scsm_numbers.late_part(pool, 0.5)
+    assert [list(c["size"]) for c in late.chains] == [list(range(5, 10)), list(range(105, 110))]
+    assert late.heights is pool.heights and late.fields == pool.fields
+    with pytest.raises(ValueError, match="discard"):
+        scsm_numbers.late_part(pool, 1.0)
+
+
 # --- the profile ---------------------------------------------------------------------
 
 def test_row_slopes_of_the_periodic_ramp_are_sigma_1_minus_1_everywhere():

@@ -16,6 +16,13 @@ from taichi_slides.analysis import AnalysisError, Estimate, mean_per_grain
 from taichi_slides.analysis.state import _downward_tables
 
 OBSERVABLES = ("duration", "size", "mass")
+# The share of each chain's record analysed as further transient.  The ramp fills its top
+# boundary layer slowly (most grains roll off: 1 - <J> ~ 1e-3): measured at p = 0.5, L = 32 the
+# mean height rises from 11.42 to 11.70 over the first ~250 000 grains and then fluctuates
+# (11.65-11.80), at L = 64 from 21.95 to ~22.07 over ~300 000; the 3 L^2 transient of the plan
+# is far shorter, so the first half of every 500 000-grain record is dropped and the steady-state
+# check runs on the second half.
+DISCARD = 0.5
 STEADY_SIGMAS = 3.0      # the halves' mean heights, and <J> against 1, within this many errors
 STEADY_BLOCKS = 10       # blocks per chain for the errors of the halves
 
@@ -132,6 +139,16 @@ def tau_eff_minimum(effective: Mapping[str, Any] | None, xmin: float = 5.0) -> d
     return {"x": float(x[i]), "tau": float(t[i]), "stat": float(st[i])}
 
 
+def late_part(pool: Any, discard: float = DISCARD) -> Any:
+    """The pool with the first `discard` share of every chain's records dropped (the final
+    states, which end the records, are unchanged)."""
+    from taichi_slides.analysis import Pool
+    if not 0 <= discard < 1:
+        raise ValueError(f"discard must be in [0, 1), got {discard}")
+    chains = tuple({k: np.asarray(v)[int(len(v) * discard):] for k, v in c.items()} for c in pool.chains)
+    return Pool(pool.model, chains, pool.heights, pool.sources, pool.fields)
+
+
 def _config_runs(files: Mapping[tuple, str], p: float, s2: int) -> dict[int, str]:
     return {L: f for (pp, ss, L), f in sorted(files.items()) if pp == p and ss == s2}
 
@@ -142,7 +159,7 @@ def analyse_config(paths: Mapping[int, str]) -> dict[str, Any]:
     from taichi_slides.analysis.scaling import moment_analysis
     from taichi_slides.recorder import read_run
     runs = [read_run(paths[L]) for L in sorted(paths)]
-    pools = group_runs(runs)
+    pools = {L: late_part(p) for L, p in group_runs(runs).items()}
     per_L: dict[int, Any] = {}
     for L, pool in pools.items():
         a = analyze_pool(pool, observables=OBSERVABLES + ("outflow",))

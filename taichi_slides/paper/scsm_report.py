@@ -84,7 +84,7 @@ def _steady(data) -> list[str]:
             lines.append(f"| {_key(k)} | {L} | {s['first_half']:.4f} | {s['second_half']:.4f} | "
                          f"{s['drift']:+.4f} ± {s['drift_se']:.4f} | {pm(s['J'], 4)} | "
                          f"{'yes' if s['ok'] else '**no**'} |")
-    head = [f"Test: {next(iter(next(iter(data['configs'].values()))['per_L'].values()))['steady']['test']}. "
+    head = [f"On the analysed part of each record (its last {1 - scsm_numbers.DISCARD:.0%}). Test: {next(iter(next(iter(data['configs'].values()))['per_L'].values()))['steady']['test']}. "
             f"Runs failing it: {bad}."]
     return head + [""] + lines
 
@@ -214,12 +214,17 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
         f"at σ₂ = {scsm.SIGMA_2}; σ₂ = {', '.join(str(k[1]) for k in sorted(C) if k[1] != scsm.SIGMA_2)} at p = 0.5. "
         f"Records: {scsm.RECORD}.",
         "",
-        "Why `ramp` and why a transient in units of L²: from the ramp the pile is already within a surface "
-        "layer of its steady state. Whatever p, the grains a grain sets moving roll down to the sinks and the "
-        "bulk stays at the loose angle (the larger downward slope is σ₁ − 1 in the bulk, table below); the "
-        "content in excess of the ramp was 0.33, 0.11, 0.07 grains per site at L = 64, 128, 256 in the sizing "
-        "runs. So the fill is not L³ grains, and a few L² per replica suffice; the check on every run is the "
-        "next table.",
+        "Why `ramp`, and the transient: from the ramp the bulk of the pile is already in its steady state "
+        "(the bulk's larger downward slope stays at σ₁ − 1 for every p, table \"Stationary profile\"); what "
+        "fills is a boundary layer at the top rows, and it fills slowly, because almost every grain rolls off "
+        "(1 − <J> ~ 10⁻³). Measured on these runs at p = 0.5: the mean height rises from 11.42 (the ramp) to "
+        "11.70 over the first ~250 000 grains at L = 32 and then fluctuates (11.65-11.80), and from 21.95 to "
+        "~22.07 over ~300 000 grains at L = 64. The content to fill is not L³ (the excess over the ramp is a "
+        "few tenths of a grain per site and falls with L), but its time is long against the plan's "
+        f"{scsm.TRANSIENT_L2:g} L² grains. So the analysis drops the first {scsm_numbers.DISCARD:.0%} of "
+        "every replica's record as further transient (`scsm_numbers.late_part`), and every number below, the "
+        "steady-state check included, is from the rest. A next campaign should start recording after "
+        "~3 × 10⁵ grains per replica at every L.",
         "",
         "### Cost",
         "",
