@@ -124,6 +124,42 @@ def _fits_table(data) -> list[str]:
     return lines
 
 
+def _reading(data, s) -> list[str]:
+    """What the verdicts rest on, with the numbers of this call (the wording is the reading of the
+    2026-12-20 runs; the numbers are recomputed on every call)."""
+    C = data["configs"]
+    drifts = [v["drift"] for v in s["critical"].values() if v.get("drift") is not None]
+    taus = [C[k][w]["size"]["tau"]["value"] for k in C for w in ("moments", "fss")
+            if C[k][w].get("size") and k[0] >= 0.3]
+    Ds = [C[k][w]["size"]["D"]["value"] for k in C for w in ("moments", "fss") if C[k][w].get("size") and k[0] >= 0.3]
+    low = [k for k in C if k[0] < 0.3]
+    out = ["Reading (the wording is that of the runs of 2026-12-20; the numbers are this call's):", ""]
+    if drifts:
+        out.append(f"- **No L-independent exponent at L ≤ {max(max(c['per_L']) for c in C.values())}.** In every "
+                   f"configuration the flattest τ_eff(size) still falls with each doubling of L (by "
+                   f"{-max(drifts):.3f} to {-min(drifts):.3f} between the two largest L; table \"The flattest local "
+                   f"slope\"), toward 1: the automatic windows find a flat run at the largest L, but its value "
+                   f"moves with L.")
+    if taus and Ds:
+        out.append(f"- **The large avalanches are a bump, not a power law.** For p ≥ 0.3 the size exponents from "
+                   f"the moments and from the local pairs lie at τ_s = {min(taus):.2f}-{max(taus):.2f} and D_s = "
+                   f"{min(Ds):.2f}-{max(Ds):.2f}: τ near 1, where a power law cannot be normalised, and D near 1, a "
+                   f"cutoff that grows like L. P(s) is a steep part of small avalanches (τ_eff about 2 below "
+                   f"s = 10) plus a shoulder of large avalanches whose size grows like L: streaks that run the "
+                   f"length of the pile down the ridges of the roof (`scsm_map.png`). σ(q) of the duration gives "
+                   f"τ_t < 1 at p ≥ 0.5, the same shoulder.")
+    for k in low:
+        m = C[k]["moments"].get("size", {})
+        out.append(f"- **{_key(k)}** is the extreme: τ_eff(size) stays within 0.1 of 1 over two decades (a flat "
+                   f"shoulder; P(J) has a second peak at J of several hundred grains, `scsm_outflow.png`), and "
+                   f"the moments give D_s = {pm(m.get('D'))}, τ_s = {pm(m.get('tau'))}: the scaling of the "
+                   f"shoulder's position and weight, not the slope of a power law.")
+    out.append("- So, for 0 < p < 1 at these sizes: the cutoff of the size distribution grows as a power of L "
+               "(the pile is scale-free in that sense), but the distribution is not an L-independent power law; "
+               "whether one emerges at larger L (the minima still fall) is open.")
+    return out
+
+
 def _minima_table(data) -> list[str]:
     Ls = sorted({int(L) for c in data["configs"].values() for L in c["per_L"]})
     lines = ["| configuration | observable | " + " | ".join(f"L = {L}" for L in Ls) + " |",
@@ -240,6 +276,8 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
         "",
         *[f"- {_key(k)}: **{v['verdict']}**: {v['reason']}" for k, v in sorted(crit.items())],
         "",
+        *_reading(data, s),
+        "",
         "Per L: τ from `fit_exponent` on the automatic window (the plateau of τ_eff; \"no plateau\": τ_eff has no "
         "flat run, the window is a guess), and the stationary slopes:",
         "",
@@ -328,7 +366,9 @@ def results_section(data: Mapping[str, Any], s: Mapping[str, Any] | None = None)
     m, f = c["moments"].get("size", {}), c["fss"].get("size", {})
     crit = s["critical"]
     n_crit = sum(v["verdict"] == "critical" for v in crit.values())
-    slopes = ", ".join(f"{k[0]:g}: {pm(C[k]['per_L'][max(C[k]['per_L'])]['profile']['bulk_larger'], 3)}"
+    L_slope = max(L for k in C if k[1] == ref[1] for L in C[k]["per_L"] if all(L in C[kk]["per_L"] for kk in C
+                                                                              if kk[1] == ref[1]))
+    slopes = ", ".join(f"{k[0]:g}: {pm(C[k]['per_L'][L_slope]['profile']['top_larger'], 3)}"
                        for k in sorted(C) if k[1] == ref[1])
     uni = s["universal"]
     verdicts = "; ".join(f"{_key(k)}: {v['verdict']}" for k, v in sorted(crit.items()))
@@ -343,12 +383,17 @@ def results_section(data: Mapping[str, Any], s: Mapping[str, Any] | None = None)
         f"exist for it. Measured here for the first time (media/scsm.md, `scripts/reproduce.py --scsm`): σ₁ = 2, "
         f"open sides, the ramp start, L = {Ls[0]}-{Ls[-1]}.",
         "",
-        f"- Criticality ({scsm_numbers.CRITICAL_RULE}): {n_crit} of {len(crit)} configurations critical "
-        f"({verdicts}).",
+        f"- Criticality: {n_crit} of {len(crit)} configurations pass the rule of media/scsm.md (a cutoff "
+        f"growing as a power of L, a plateau of τ_eff(size), and a plateau value that stays put when L doubles); "
+        f"verdicts: {verdicts}. The cutoff grows (D_s > 0 everywhere), but the flattest τ_eff(size) still "
+        f"falls with every doubling of L, toward 1: the large avalanches form a shoulder of system-length "
+        f"streaks, not an L-independent power law, at L ≤ {Ls[-1]}.",
         f"- Exponents of the size at {_key(ref)}: moments D = {pm(m.get('D'))}, τ = {pm(m.get('tau'))}; "
         f"local-in-L, L → ∞: D = {pm(f.get('D'))}, τ = {pm(f.get('tau'))} (verdict: {f.get('verdict', '-')}). "
         f"Tadić at L = 128: τ_s = 1.303 (μ0 = 0.7), 1.221 (μ0 = 0.4); 1D rice pile τ ≈ {RICE_PILE_TAU} "
         f"(another class).",
         f"- Along p: {said('p')}; along σ₂ − σ₁: {said('sigma_2')} (media/scsm.md, \"Universal\").",
-        f"- The stationary pile sits at the loose angle: bulk larger downward slope by p ({slopes}).",
+        f"- The stationary pile sits at the loose angle: the larger downward slope is σ₁ − 1 = 1 in the bulk "
+        f"for every p; only a top layer is steeper, the more so the smaller p (its first L/16 rows at "
+        f"L = {L_slope}, by p: {slopes}), and that layer thins as L grows.",
     ])
