@@ -136,10 +136,11 @@ def _reading(data, s) -> list[str]:
     out = ["Reading (the wording is that of the runs of 2026-12-20; the numbers are this call's):", ""]
     if drifts:
         out.append(f"- **No L-independent exponent at L ≤ {max(max(c['per_L']) for c in C.values())}.** In every "
-                   f"configuration the flattest τ_eff(size) still falls with each doubling of L (by "
-                   f"{-max(drifts):.3f} to {-min(drifts):.3f} between the two largest L; table \"The flattest local "
-                   f"slope\"), toward 1: the automatic windows find a flat run at the largest L, but its value "
-                   f"moves with L.")
+                   f"configuration but {sum(abs(d) < scsm_numbers.DRIFT_TOL for d in drifts)} the flattest "
+                   f"τ_eff(size) still moves when L doubles ({min(drifts):+.3f} to {max(drifts):+.3f} between "
+                   f"the two largest L, {sum(d < 0 for d in drifts)} of {len(drifts)} falling; table \"The "
+                   f"flattest local slope\"), toward 1: the automatic windows find a flat run at the largest L, "
+                   f"but its value moves with L.")
     if taus and Ds:
         out.append(f"- **The large avalanches are a bump, not a power law.** For p ≥ 0.3 the size exponents from "
                    f"the moments and from the local pairs lie at τ_s = {min(taus):.2f}-{max(taus):.2f} and D_s = "
