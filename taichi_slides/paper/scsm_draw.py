@@ -138,13 +138,14 @@ def _exponents(data, path):
 
 
 def _profile(data, path):
-    """Mean height and slope per row at the largest L; the bulk slope against p."""
+    """Mean height and slope per row at the largest L every configuration has; the slopes against p."""
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
     keys = sorted(data["configs"], key=lambda k: (k[1] != 4, k))
+    common = sorted(set.intersection(*({int(L) for L in c["per_L"]} for c in data["configs"].values())))
+    L = common[-1]   # one L for every curve, so the rows line up
     for key, c in zip(keys, _colors(len(keys))):
         cfg = data["configs"][key]
-        L = _largest_L(cfg)
         pr = cfg["per_L"][L]["profile"]
         rows = np.asarray(pr["rows"]) + 1
         ls = "-" if key[1] == 4 else "--"
@@ -152,22 +153,26 @@ def _profile(data, path):
         ax[1].plot(rows, pr["larger"], ls, color=c, lw=1)
     ax[0].set_xlabel("row i (1 = top, L = next to the bottom sinks)")
     ax[0].set_ylabel("mean height of row i")
-    ax[1].set_xlabel("row i")
+    ax[1].set_xscale("log")
+    ax[1].set_xlabel("row i (log scale: the top layer)")
     ax[1].set_ylabel("mean larger downward slope of row i")
     ax[0].legend(fontsize=7)
-    Ls = sorted({int(L) for c in data["configs"].values() for L in c["per_L"]})
-    for kind, mk, what in (("pile_larger", "o", "all rows"), ("top_larger", "^", "top L/16 rows"),
-                           ("bulk_larger", "s", "rows L/4 .. 3L/4")):
-        for L, c in zip(Ls, _colors(len(Ls))):
-            ks = [k for k in sorted(data["configs"]) if k[1] == 4 and L in data["configs"][k]["per_L"]]
-            v = [data["configs"][k]["per_L"][L]["profile"][kind] for k in ks]
+    from matplotlib.lines import Line2D
+    Ls = common
+    regions = (("pile_larger", "o", "all rows"), ("top_larger", "^", "top L/16 rows"),
+               ("bulk_larger", "s", "rows L/4 .. 3L/4"))
+    for kind, mk, what in regions:
+        for L_, c in zip(Ls, _colors(len(Ls))):
+            ks = [k for k in sorted(data["configs"]) if k[1] == 4]
+            v = [data["configs"][k]["per_L"][L_]["profile"][kind] for k in ks]
             ax[2].errorbar([k[0] for k in ks], [x["value"] for x in v], [x["error"] or 0 for x in v],
-                           fmt=mk + "-", color=c, ms=4, lw=0.8, capsize=2,
-                           label=f"{what}, L = {L}" if kind == "pile_larger" or L == Ls[-1] else None)
+                           fmt=mk + "-", color=c, ms=4, lw=0.8, capsize=2)
+    handles = [Line2D([], [], color=c, lw=1.5, label=f"L = {L_}") for L_, c in zip(Ls, _colors(len(Ls)))]
+    handles += [Line2D([], [], color="k", marker=mk, ls="none", label=what) for _, mk, what in regions]
+    ax[2].legend(handles=handles, fontsize=7, ncol=2)
     ax[2].set_xlabel("p ($\\sigma_2$ = 4)")
     ax[2].set_ylabel("mean larger downward slope")
     ax[2].set_title("colour: L; marker: which rows are averaged", fontsize=9)
-    ax[2].legend(fontsize=7, ncol=2)
     for a in ax:
         a.grid(alpha=0.3)
     fig.suptitle("scsm stationary profile (final states of the runs, several replicas): height and slope per row")

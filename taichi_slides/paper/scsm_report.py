@@ -124,6 +124,10 @@ def _fits_table(data) -> list[str]:
     return lines
 
 
+def _but(n: int) -> str:
+    return "" if n == 0 else f" but {n}"
+
+
 def _reading(data, s) -> list[str]:
     """What the verdicts rest on, with the numbers of this call (the wording is the reading of the
     2026-12-20 runs; the numbers are recomputed on every call)."""
@@ -136,7 +140,7 @@ def _reading(data, s) -> list[str]:
     out = ["Reading (the wording is that of the runs of 2026-12-20; the numbers are this call's):", ""]
     if drifts:
         out.append(f"- **No L-independent exponent at L ≤ {max(max(c['per_L']) for c in C.values())}.** In every "
-                   f"configuration but {sum(abs(d) < scsm_numbers.DRIFT_TOL for d in drifts)} the flattest "
+                   f"configuration{_but(sum(abs(d) < scsm_numbers.DRIFT_TOL for d in drifts))} the flattest "
                    f"τ_eff(size) still moves when L doubles ({min(drifts):+.3f} to {max(drifts):+.3f} between "
                    f"the two largest L, {sum(d < 0 for d in drifts)} of {len(drifts)} falling; table \"The "
                    f"flattest local slope\"), toward 1: the automatic windows find a flat run at the largest L, "
