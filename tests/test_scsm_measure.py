@@ -181,3 +181,11 @@ def test_scsm_smoke_call_writes_every_output(tmp_path):
     assert proc2.returncode == 0
     idx = json.loads((runs / "index.json").read_text())
     assert idx["sweep"]["counts"]["done"] == len(scsm.PLANS["smoke"])
+
+
+def test_to_json_names_configurations_and_drops_nan():
+    out = scsm_numbers.to_json({"configs": {(0.5, 4): {"x": np.float64(1.23456789), "y": float("nan"),
+                                                     "per_L": {32: [np.int64(3)]}}}})
+    c = out["configs"]["p=0.5,sigma_2=4"]
+    assert c["x"] == 1.23457 and c["y"] is None and c["per_L"]["32"] == [3]
+    json.dumps(out)   # plain JSON

@@ -218,16 +218,16 @@ def costs(files: Mapping[tuple, str]) -> list[dict[str, Any]]:
 
 
 def to_json(data: Mapping[str, Any]) -> dict[str, Any]:
-    """data with string keys (JSON has no tuple keys)."""
+    """data with string keys (JSON has no tuple keys) and floats to 6 significant digits."""
     def conv(x):
         if isinstance(x, Mapping):
             return {(f"p={k[0]},sigma_2={k[1]}" if isinstance(k, tuple) else str(k)): conv(v) for k, v in x.items()}
         if isinstance(x, (list, tuple)):
             return [conv(v) for v in x]
         if isinstance(x, np.generic):
-            return x.item()
-        if isinstance(x, float) and not np.isfinite(x):
-            return None
+            return conv(x.item())
+        if isinstance(x, float):   # 6 significant digits: far below every error, a smaller file
+            return float(f"{x:.6g}") if np.isfinite(x) else None
         return x
     return conv(data)
 
