@@ -399,8 +399,26 @@ def markdown(result) -> str:
                          f"{r['stat']:.2g} | {r['seconds_for_stat']['0.01']:.3g} | "
                          f"{r['seconds_for_stat']['0.005']:.3g} | {b} |")
     lines += beyond(result.get("asymptotics"))
+    if result.get("scsm_section"):
+        lines += ["", result["scsm_section"].rstrip("\n")]
     lines.append("")
     return "\n".join(lines)
+
+
+SCSM_SECTION = "## Section for media/results.md"
+
+
+def scsm_section(media_dir) -> str | None:
+    """The section on the second model that `--scsm` writes into media/scsm.md for this
+    table (paper/scsm_report.results_section), or None where that campaign has not run."""
+    path = media_dir / "scsm.md"
+    if not path.exists():
+        return None
+    text = path.read_text()
+    head = text.find(SCSM_SECTION)
+    start = text.find("```markdown\n", head) if head >= 0 else -1
+    end = text.find("\n```", start + 12) if start >= 0 else -1
+    return text[start + 12:end + 1] if end > start else None
 
 
 def beyond(a) -> list:
@@ -467,7 +485,8 @@ def write(data, plan, media_dir, wall, load=None, figures=None):
     result = {"mode": plan.mode, "made": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "machine": data["machine"], "wall_seconds": wall, "load": load, "rule": RULE, "rows": _jsonable(rows),
               "study": _jsonable(study), "figures": _jsonable(drawn),
-              "convergence": _jsonable(conv or []), "asymptotics": _jsonable(asym)}
+              "convergence": _jsonable(conv or []), "asymptotics": _jsonable(asym),
+              "scsm_section": scsm_section(media_dir)}
     tmp = path_json.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     tmp.replace(path_json)
