@@ -3,27 +3,37 @@
     python -m taichi_slides.analyze RUN.h5 [RUN2.h5 ...] [--json] [--window OBS=LO:HI ...]
                                     [--small-window OBS=LO:HI ...] [--observables OBS,...] [--mu0-star]
     python -m taichi_slides.analyze --fss RUN.h5 ... [--json]
+    python -m taichi_slides.analyze RUN.h5 --watch SECONDS [...]
 
 Files with the same model parameters are pooled (seeds, replicas); files that
 differ only in L feed the moment analysis and the collapses (the other numbers
 are those of the largest L); with --mu0-star the files are a grid over mu0; with --fss they are runs at three or more L
 in ratio 2 (L, 2L, 4L, ...), at one or more mu0, and the command prints the local
 exponents of successive pairs and triples of L and their extrapolation to L -> inf.
-Files are read only through `recorder.reader.read_run`; all numbers come from
-`taichi_slides.analysis`.  Bad input: one line on stderr, exit status 2.
+Files are read only through `recorder.reader` (`read_run` for the state, `iter_records`
+streaming the records in chunks into `analysis.PoolTallies`: memory stays bounded
+whatever the file's length, and the numbers are those of the records in memory to the
+last bit).  While a run writes RUN.h5, its last checkpoint is read (`recorder.live`),
+and one line on stderr says so.  All numbers come from `taichi_slides.analysis`.  Bad
+input: one line on stderr, exit status 2.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import time
 from typing import Any, Sequence
 
 import numpy as np
 
 from . import analysis as A
 from .config import ConfigError
-from .recorder.reader import read_run
+from .recorder.errors import RunFileError
+from .recorder.live import RETRY_SECONDS, TRIES, live_partial, read_newest
+from .recorder.reader import CHUNK_VALUES, iter_records, read_run
 
 WINDOW_NAMES = A.OBSERVABLES + tuple(A.GEOMETRY)
 
@@ -49,16 +59,70 @@ def _parse_windows(items: Sequence[str] | None, flag: str) -> dict[str, tuple[in
     return out
 
 
-def _read(paths: Sequence[str]):
+def _read(paths: Sequence[str], records: bool = False):
+    """The runs, their records loaded only with `records` (the in-memory path: `analyze`
+    itself streams them, `_stream`)."""
     runs = []
     for p in paths:
-        d = read_run(p)
+        d = read_run(p, records=records)
         recorded = int(d.state.get("recorded", 0))
         sizes = [np.asarray(v).shape[-1] for v in d.records.values()]
         if recorded == 0 or (sizes and min(sizes) == 0):
             raise _Refusal(f"{p} has no recorded grains (a run with --grains 0, or one cut in its transient)")
         runs.append(d)
     return runs
+
+
+def _stream(runs, chunk_values: int = CHUNK_VALUES):
+    """A pool of runs as `analysis.PoolTallies`, the records read in chunks of about
+    `chunk_values` values per field, twice (peak memory: a few chunks, whatever the length)."""
+    fields = A.pool_fields(runs)
+    use = [f for f in fields if f in A.ANALYSED_FIELDS]
+    first, records = [], []
+    for r in runs:
+        first.append(len(records))
+        records += [int(r.state["recorded"])] * int(r.state["heights"].shape[0])
+    heights = np.concatenate([r.state["heights"] for r in runs])
+    sources = tuple(r.path for r in runs for _ in range(r.state["heights"].shape[0]))
+
+    def chunks():
+        for off, r in zip(first, runs):
+            for k, chunk in iter_records(r.path, use, chunk_values):
+                yield off + k, chunk
+    return A.tally_pool(runs[0].model, fields, records, heights, sources, chunks)
+
+
+class _Pools:
+    """How runs become pools: streamed tallies (the command), or records in memory; and
+    which file of each run is read (the newest consistent data: `recorder.live`)."""
+
+    def __init__(self, in_memory: bool = False, chunk_values: int = CHUNK_VALUES):
+        self.in_memory, self.chunk_values = in_memory, chunk_values
+        self.live, self.live_read, self.notes = True, False, []
+
+    def read(self, paths):
+        runs, self.live_read = [], False
+        for p in paths:
+            if not self.live:
+                runs += _read([p], records=self.in_memory)
+                continue
+            d, note = read_newest(p, self._read_one)
+            if note:
+                self.notes.append(note)
+                self.live_read = self.live_read or d.path != p
+            runs.append(d)
+        return runs
+
+    def _read_one(self, path: str, live: bool):
+        if not live:
+            return _read([path], records=self.in_memory)[0]
+        d = read_run(path, records=self.in_memory, locking=False)
+        if int(d.state.get("recorded", 0)) == 0:   # nothing recorded yet: RUN.h5 may hold more
+            raise RunFileError(f"{path} has no recorded grains yet")
+        return d
+
+    def __call__(self, runs):
+        return A.pool_runs(runs) if self.in_memory else _stream(runs, self.chunk_values)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,12 +138,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="analyse only these (each must have been recorded)")
     p.add_argument("--mu0-star", action="store_true",
                    help="the files are runs over mu0 (all else equal): estimate mu0*")
+    p.add_argument("--watch", type=float, metavar="SECONDS",
+                   help="reprint the table every SECONDS while a run writes the files, until they are complete")
     p.add_argument("--fss", action="store_true",
                    help="finite-size scaling: files at 3+ L in ratio 2 (one or more mu0, all else equal)")
     return p
 
 
-def _fss(runs, observables=None) -> dict[str, Any]:
+def _fss(runs, observables=None, make=None) -> dict[str, Any]:
     """{"exponents": {str(mu0): {OBS: ...}}}: `analysis.fss_pools` per mu0 (docs/analysis.md)."""
     by_mu: dict[float, list] = {}
     ref = runs[0].model.to_dict()
@@ -92,7 +158,7 @@ def _fss(runs, observables=None) -> dict[str, Any]:
         by_mu.setdefault(float(m["mu0"]), []).append(r)
     out = {}
     for mu, rs in sorted(by_mu.items(), reverse=True):
-        pools = A.group_runs(rs)
+        pools = A.group_runs(rs, make)
         try:
             A.check_sizes(pools)
         except A.AnalysisError as exc:
@@ -125,7 +191,7 @@ def _fss_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _mu0_star(runs) -> dict[str, Any]:
+def _mu0_star(runs, make=None) -> dict[str, Any]:
     by_mu: dict[float, list] = {}
     ref = runs[0].model.to_dict()
     for r in runs:
@@ -137,19 +203,18 @@ def _mu0_star(runs) -> dict[str, Any]:
         by_mu.setdefault(float(m["mu0"]), []).append(r)
     rows = []
     for mu, rs in sorted(by_mu.items(), reverse=True):
-        pool = A.pool_runs(rs)
+        pool = (make or A.pool_runs)(rs)
         plateau = spanning = interval = None
         if pool.has("size"):
-            fit = A.fit_exponent(pool.values("size"), name="size")
+            fit = A.fit_exponent(pool.tally("size"), name="size")
             lo, hi = fit.xmin, fit.xmax
             e = fit.effective
             inside = (e.lo >= lo / A.FAMILY_FACTORS[-1] - 1) & (e.hi <= hi * A.FAMILY_FACTORS[-1] + 2)
             plateau = float(np.median(e.value[inside])) if inside.any() else fit.tau
         if pool.has("length"):
-            lengths = np.concatenate(pool.values("length"))
-            spanning = float((lengths >= pool.L).mean())
+            spanning = A.spanning_fraction(pool.tally("length"), pool.L)
         if pool.has("outflow"):
-            interval = A.mean_interval(pool.current()).value
+            interval = A.mean_interval(pool.intervals()).value
         rows.append({"mu0": mu, "plateau": plateau, "spanning": spanning, "interval": interval})
     cols = {k: (None if any(r[k] is None for r in rows) else [r[k] for r in rows])
             for k in ("plateau", "spanning", "interval")}
@@ -218,8 +283,102 @@ def _table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _text(args, make: "_Pools", windows, small, observables) -> str:
+    """What the command prints for `args` (raises _Refusal, AnalysisError, ConfigError)."""
+    runs = make.read(args.files)
+    if args.fss and args.mu0_star:
+        raise _Refusal("--fss and --mu0-star are different analyses; give one")
+    if args.fss:
+        if windows or small:
+            raise _Refusal("--fss takes no --window or --small-window (moments need no window)")
+        result = _fss(runs, observables, make)
+        return json.dumps(result) if args.json else _fss_table(result)
+    if args.mu0_star:
+        result = _mu0_star(runs, make)
+        if args.json:
+            return json.dumps(result)
+        lines = []
+        for k, v in result["mu0_star"].items():
+            val = "not on the grid" if v["value"] is None else f"{v['value']:.3f} +- {v['error']:.3f}"
+            lines.append(f"mu0* ({k}): {val}  [{v['criterion']}]")
+        return "\n".join(lines)
+    pools = A.group_runs(runs, make)
+    top = max(pools)
+    result = A.analyze_pool(pools[top], windows, small, observables).to_dict()
+    if len(pools) > 1:
+        sizes = A.analyze_sizes(pools)
+        result["moments"] = {k: m.to_dict() for k, m in sizes["moments"].items()}
+        result["collapse"] = {k: c.to_dict() for k, c in sizes["collapse"].items()}
+    return json.dumps(result) if args.json else _table(result)
+
+
+def _live_text(args, make: "_Pools", *rest) -> str:
+    """`_text` of the newest consistent data; a live partial that tears while its records
+    stream is read again (recorder.live.TRIES times), then RUN.h5 is read instead."""
+    for k in range(TRIES):
+        make.notes = []
+        try:
+            text = _text(args, make, *rest)
+            break
+        except RunFileError:
+            if not make.live_read:   # nothing live was read: the error is the file's own
+                raise
+            time.sleep(RETRY_SECONDS * (k + 1))
+    else:
+        make.notes, make.live = [], False
+        text = _text(args, make, *rest)
+        make.live = True
+        make.notes = [f"{p}: a run is writing it; its partial did not read consistently; read {p}"
+                      for p in args.files if live_partial(p)]
+    for n in make.notes:
+        print(n, file=sys.stderr)
+    return text
+
+
+def _complete(paths: Sequence[str]) -> bool:
+    """Every file is in place, complete, and no run is writing it."""
+    for p in paths:
+        if live_partial(p) or not os.path.exists(p):
+            return False
+        try:
+            if read_run(p, records=False).status != "complete":
+                return False
+        except RunFileError:
+            return False
+    return True
+
+
+def _watch(args, make: "_Pools", *rest) -> int:
+    """Reprint the table every --watch seconds until every file is complete, then exit 0."""
+    waiting = False
+    while True:
+        missing = [p for p in args.files if not os.path.exists(p) and not live_partial(p)]
+        done = not missing and _complete(args.files)
+        if missing:
+            if not waiting:
+                print(f"waiting for {', '.join(missing)}: no run file yet", file=sys.stderr)
+                waiting = True
+        else:
+            waiting = False
+            try:
+                text = _live_text(args, make, *rest)
+                stamp = time.strftime("%H:%M:%S")
+                if _emit(text if args.json else f"--- {stamp}\n{text}") or sys.stdout is None:
+                    return 0
+            except (_Refusal, A.AnalysisError, ConfigError) as exc:
+                if done:
+                    print(f"error: {exc}", file=sys.stderr)
+                    return 2
+                print(f"waiting: {exc}", file=sys.stderr)   # e.g. nothing recorded yet
+        if done:
+            return 0
+        time.sleep(args.watch)
+
+
+def main(argv: Sequence[str] | None = None, pools: _Pools | None = None) -> int:
+    """The command; `pools` (tests) picks how runs become pools (default: streamed)."""
     args = build_parser().parse_args(argv)
+    make = pools or _Pools()
     try:
         windows = _parse_windows(args.window, "--window")
         small = _parse_windows(args.small_window, "--small-window")
@@ -227,34 +386,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         for o in observables or ():
             if o not in WINDOW_NAMES:
                 raise _Refusal(f"--observables: unknown observable {o!r}; known: {', '.join(WINDOW_NAMES)}")
-        runs = _read(args.files)
-        if args.fss and args.mu0_star:
-            raise _Refusal("--fss and --mu0-star are different analyses; give one")
-        if args.fss:
-            if windows or small:
-                raise _Refusal("--fss takes no --window or --small-window (moments need no window)")
-            result = _fss(runs, observables)
-            return _emit(json.dumps(result) if args.json else _fss_table(result))
-        if args.mu0_star:
-            result = _mu0_star(runs)
-            if args.json:
-                return _emit(json.dumps(result))
-            lines = []
-            for k, v in result["mu0_star"].items():
-                val = "not on the grid" if v["value"] is None else f"{v['value']:.3f} +- {v['error']:.3f}"
-                lines.append(f"mu0* ({k}): {val}  [{v['criterion']}]")
-            return _emit("\n".join(lines))
-        pools = A.group_runs(runs)
-        top = max(pools)
-        result = A.analyze_pool(pools[top], windows, small, observables).to_dict()
-        if len(pools) > 1:
-            sizes = A.analyze_sizes(pools)
-            result["moments"] = {k: m.to_dict() for k, m in sizes["moments"].items()}
-            result["collapse"] = {k: c.to_dict() for k, c in sizes["collapse"].items()}
+        if args.watch is not None:
+            if not (math.isfinite(args.watch) and args.watch > 0):
+                raise _Refusal(f"--watch must be a number of seconds > 0, got {args.watch:g}")
+            return _watch(args, make, windows, small, observables)
+        text = _live_text(args, make, windows, small, observables)
     except (_Refusal, A.AnalysisError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return _emit(json.dumps(result) if args.json else _table(result))
+    return _emit(text)
 
 
 def _emit(text: str) -> int:

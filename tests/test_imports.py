@@ -40,7 +40,7 @@ def _modules() -> list:
 ALL_MODULES = _modules()
 ANALYSIS = [m for m in ALL_MODULES if m.startswith("taichi_slides.analysis.")]
 # the analysis' layers, lowest first: a module imports only modules before it (no cycles)
-ANALYSIS_ORDER = ["bootstrap", "histograms", "estimators", "windows", "distributions", "geometry", "outflow",
+ANALYSIS_ORDER = ["bootstrap", "tally", "histograms", "estimators", "windows", "distributions", "geometry", "outflow",
                   "state", "scaling", "pooling", "transition", "fss", "criticality", "pipeline"]
 
 

@@ -9,6 +9,8 @@ of its job, which documents its conventions:
 =================  ==========================================================
 `bootstrap`        chains, blocks, the block bootstrap (stat), `systematic`
                    (sys), `Estimate`, `AnalysisError`; the conventions
+`tally`            events as exact integer counts per (block, value): what the
+                   estimators sum over, built at once or chunk by chunk
 `histograms`       per-block histograms on integer log bins, log-binned densities
 `estimators`       MLE and cumulative-slope estimators of tau on a window
 `windows`          effective exponents, the window rule, families of windows
@@ -17,7 +19,8 @@ of its job, which documents its conventions:
 `outflow`          the outflow J: intervals between events, J(t)
 `state`            mean height and slope of the pile (final states, over a run)
 `scaling`          across L: moment analysis, data collapses
-`pooling`          runs pooled into chains (`Pool`), by configuration and by L
+`pooling`          runs pooled into chains (`Pool`), by configuration and by L;
+                   the same pooled as tallies from streamed records (`PoolTallies`)
 `transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
 `fss`              finite-size scaling local in L: pairs and triples of L,
                    extrapolation, the cutoff cross-check, the scaling verdict
@@ -35,6 +38,7 @@ name here is a copy, so a test that changes one patches that module
 """
 from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, block_index, bootstrap_weights,
                         mean_per_grain, systematic)
+from .tally import JointTally, Tally, joint_tally, tally
 from .histograms import PER_DECADE, BlockHistogram, block_histogram, log_binned_density
 from .estimators import binned_mle_tau, mle_tau
 from .windows import (EFF_PER_DECADE, FAMILY_FACTORS, FAMILY_MIN_SPAN, LARGE_XMIN, MIN_TAIL, MIN_WINDOW_EVENTS,
@@ -43,22 +47,25 @@ from .windows import (EFF_PER_DECADE, FAMILY_FACTORS, FAMILY_MIN_SPAN, LARGE_XMI
 from .distributions import (FAMILY_TAIL, ExponentFit, PowerLawFit, cumulative, fit_cumulative, fit_exponent,
                             fit_power_law, window_estimate)
 from .geometry import CORRECTION_OMEGA, ScalingFit, conditional_mean, fit_conditional, fit_scaling
-from .outflow import CURRENT_WINDOW, CurrentSeries, current_series, mean_interval, outflow_current
+from .outflow import (CURRENT_WINDOW, CurrentSeries, WindowSums, current_series, interval_tally, mean_interval,
+                      outflow_current, window_sums)
 from .state import state_means, time_mean_height
 from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, collapse, linear_part, log_moments,
                       moment_analysis, multifractal_spectrum, sigma_of)
-from .pooling import Pool, avalanches, group_runs, pool_runs
+from .pooling import (ANALYSED_FIELDS, Pool, PoolTallies, TallyBuilder, avalanches, group_runs, pool_fields,
+                      pool_runs, tally_pool)
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
 from .fss import (COLLAPSED, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P, VERDICT_RULE,
                   Extrapolation, Local, ObservableFSS, check_sizes, extrapolate, fss_observable, fss_pools,
                   quantile_growth)
 from .criticality import (TAIL_CHI2, TAIL_SIGMA, Y_BRACKET, crossings, fit_profile, order_and_ratio, row_profile,
                           transition_finding)
-from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes
+from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes, spanning_fraction
 
 __all__ = [
     "BLOCKS", "BOOTSTRAP", "SEED", "AnalysisError", "Estimate", "block_index", "bootstrap_weights",
     "mean_per_grain", "systematic",
+    "JointTally", "Tally", "joint_tally", "tally",
     "PER_DECADE", "BlockHistogram", "block_histogram", "log_binned_density",
     "binned_mle_tau", "mle_tau",
     "EFF_PER_DECADE", "FAMILY_FACTORS", "FAMILY_MIN_SPAN", "LARGE_XMIN", "MIN_TAIL", "MIN_WINDOW_EVENTS",
@@ -67,16 +74,18 @@ __all__ = [
     "FAMILY_TAIL", "ExponentFit", "PowerLawFit", "cumulative", "fit_cumulative", "fit_exponent",
     "fit_power_law", "window_estimate",
     "CORRECTION_OMEGA", "ScalingFit", "conditional_mean", "fit_conditional", "fit_scaling",
-    "CURRENT_WINDOW", "CurrentSeries", "current_series", "mean_interval", "outflow_current",
+    "CURRENT_WINDOW", "CurrentSeries", "WindowSums", "current_series", "interval_tally", "mean_interval",
+    "outflow_current", "window_sums",
     "state_means", "time_mean_height",
     "L0", "LINEAR_Q_MIN", "MOMENT_Q", "X0", "Collapse", "MomentAnalysis", "collapse", "linear_part", "log_moments",
     "moment_analysis", "multifractal_spectrum", "sigma_of",
-    "Pool", "avalanches", "group_runs", "pool_runs",
+    "ANALYSED_FIELDS", "Pool", "PoolTallies", "TallyBuilder", "avalanches", "group_runs", "pool_fields",
+    "pool_runs", "tally_pool",
     "MU0_CRITERIA", "ExponentialFit", "fit_exponential", "mu0_star",
     "COLLAPSED", "FSS_OBSERVABLES", "OMEGA_BRACKET", "OMEGA_SCAN", "Q_RANGES", "QUANTILE_P", "VERDICT_RULE",
     "Extrapolation", "Local", "ObservableFSS", "check_sizes", "extrapolate", "fss_observable", "fss_pools",
     "quantile_growth",
     "TAIL_CHI2", "TAIL_SIGMA", "Y_BRACKET", "crossings", "fit_profile", "order_and_ratio", "row_profile",
     "transition_finding",
-    "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes",
+    "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes", "spanning_fraction",
 ]

@@ -65,6 +65,19 @@ def _as_chains(chains: np.ndarray | Sequence[np.ndarray]) -> list[np.ndarray]:
     return [np.asarray(c).ravel() for c in chains]
 
 
+def block_layout(lengths: Sequence[int], blocks: int = BLOCKS) -> tuple[list[int], list[int], int]:
+    """The first block and the number of blocks of each chain, and the number of blocks
+    (`block_index`; streamed tallies cut the same blocks from the counts alone)."""
+    per = max(1, int(np.ceil(blocks / max(1, len(lengths)))))
+    first, ks, offset = [], [], 0
+    for n in lengths:
+        k = min(per, max(1, int(n)))
+        first.append(offset)
+        ks.append(k)
+        offset += k
+    return first, ks, offset
+
+
 def block_index(lengths: Sequence[int], blocks: int = BLOCKS) -> tuple[np.ndarray, int]:
     """Block label of every element of the concatenated chains, and the number of blocks.
 
@@ -72,13 +85,9 @@ def block_index(lengths: Sequence[int], blocks: int = BLOCKS) -> tuple[np.ndarra
     (consecutive grains stay together, so their correlation stays inside a block);
     with more, each chain is one block (a bootstrap over replicas and seeds).
     """
-    per = max(1, int(np.ceil(blocks / max(1, len(lengths)))))
-    labels, offset = [], 0
-    for n in lengths:
-        k = min(per, max(1, n))
-        labels.append(offset + (np.arange(n) * k) // max(n, 1))
-        offset += k
-    return (np.concatenate(labels) if labels else np.zeros(0, np.int64)), offset
+    first, ks, B = block_layout(lengths, blocks)
+    labels = [f + (np.arange(n) * k) // max(n, 1) for n, f, k in zip(lengths, first, ks)]
+    return (np.concatenate(labels) if labels else np.zeros(0, np.int64)), B
 
 
 def bootstrap_weights(blocks: int, replicates: int = BOOTSTRAP, seed: int = SEED) -> np.ndarray:

@@ -26,6 +26,7 @@ from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, _as_chains, _num
                         systematic)
 from .estimators import _cumulative_tau, _support, binned_mle_tau, mle_tau
 from .histograms import BlockHistogram, _tails, block_histogram
+from .tally import Tally
 from .windows import (MIN_TAIL, Effective, _check_finite, _check_window_data, _edge_index, _family,
                       choose_windows, effective_exponents, window_family)
 
@@ -74,41 +75,46 @@ class ExponentFit:
                 f"on [{self.xmin}, {self.xmax}] (n = {self.n})")
 
 
-def fit_exponent(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int, int] | None = None,
+def fit_exponent(chains: np.ndarray | Sequence[np.ndarray] | Tally, window: tuple[int, int] | None = None,
                  small_window: tuple[int, int] | None = None, x_limit: float | None = None,
                  blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
                  name: str = "x") -> ExponentFit:
     """tau of one observable, with stat and sys errors, the crossover and the small window.
 
-    `chains`: positive integer events of each chain in driving order.  `window`
+    `chains`: positive integer events of each chain in driving order, or their `Tally`.  `window`
     and `small_window` override the rule (inclusive ends); `x_limit` keeps the
     automatic windows below it (e.g. L/2 for lengths, which end at L).
     """
-    chains = _as_chains(chains)
-    allv = np.concatenate(chains) if chains else np.zeros(0)
-    if allv.size == 0:
+    if isinstance(chains, Tally):
+        t, n = chains, chains.n
+        values, counts = t.value, t.count
+    else:
+        t = chains = _as_chains(chains)
+        values = np.concatenate(chains) if chains else np.zeros(0)
+        n, counts = values.size, None
+    if n == 0:
         raise AnalysisError(f"no {name} events to fit")
-    vmax = int(allv.max())
+    vmax = int(values.max())
     for label, w in (("window", window), ("small-window", small_window)):
         if w is not None:
             a, b = int(w[0]), int(w[1])
             if not (1 <= a < b <= vmax):
                 raise AnalysisError(f"--{label} {name}={a}:{b} lies outside the data: {name} spans 1 .. {vmax} "
                                     f"(need 1 <= LO < HI <= {vmax})")
-            _check_window_data(allv, (a, b), f"--{label}", name)
+            _check_window_data(values, (a, b), f"--{label}", name, counts)
     # every window end of the families must be a histogram edge
     extra: list[int] = []
     for w in (window, small_window):
         if w is not None:
             for a, b in window_family(int(w[0]), int(w[1]), 1, vmax):
                 extra += [a, b + 1]
-    hist = block_histogram(chains, blocks, extra)
+    hist = block_histogram(t, blocks, extra)
     W = bootstrap_weights(hist.counts.shape[0], replicates, seed)
     eff = effective_exponents(hist, W)
     auto = choose_windows(eff, x_limit)
     large = window if window is not None else auto.large
     if large is None:
-        raise AnalysisError(f"too few {name} events for an exponent ({allv.size}; need >= {3 * MIN_TAIL} "
+        raise AnalysisError(f"too few {name} events for an exponent ({n}; need >= {3 * MIN_TAIL} "
                             f"spread over a decade)")
     sw = small_window if small_window is not None else auto.small
     # ends of windows the rule chose snap to the fine grid (given ones are edges already)
@@ -132,13 +138,13 @@ def window_estimate(chains: np.ndarray | Sequence[np.ndarray], window: tuple[int
                     mle: bool = True) -> ExponentFit:
     """Both estimators (the MLE only if `mle`) on one given window with their bootstrap
     errors, and no family (sys = 0): the statistical core of `fit_exponent`."""
-    chains = _as_chains(chains)
     a, b = int(window[0]), int(window[1])
     if not 1 <= a < b:
         raise AnalysisError(f"need a window 1 <= xmin < xmax, got [{a}, {b}]")
     # values above the window matter only through their number: one bin [b + 1, ...) keeps it;
     # the bins reach b, so that the MLE is truncated to the window even where the data end below it
-    hist = block_histogram([np.minimum(c, b + 1) for c in chains], blocks, (a, b + 1), top=b)
+    capped = chains.capped(b + 1) if isinstance(chains, Tally) else [np.minimum(c, b + 1) for c in _as_chains(chains)]
+    hist = block_histogram(capped, blocks, (a, b + 1), top=b)
     W = bootstrap_weights(hist.counts.shape[0], replicates, seed)
     return _fit_on(hist, W, [(a, b)], False, None, mle=mle)
 

@@ -34,6 +34,7 @@ import numpy as np
 
 from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _std, block_index, \
     bootstrap_weights, systematic
+from .tally import Tally
 from .scaling import LINEAR_Q_MIN, MOMENT_Q, collapse, linear_part, log_moments, sigma_of
 
 Q_RANGES = ((LINEAR_Q_MIN, 4.0), (LINEAR_Q_MIN + 0.5, 4.0), (LINEAR_Q_MIN, 3.0))   # first: the quoted one
@@ -199,16 +200,21 @@ def quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], blocks: int
     Ls = check_sizes(chains_by_L)
     lx = []                                                  # (nL, R + 1, n_p)
     for k, L in enumerate(Ls):
-        chains = _as_chains(chains_by_L[L])
-        v = np.concatenate(chains).astype(float)
-        if v.size * min(QUANTILE_P) < QUANTILE_MIN_TAIL or not (v > 0).any():
+        t = chains_by_L[L]
+        if isinstance(t, Tally):   # integer counts: the same bits as event by event
+            v, label, B, w, n = t.value.astype(float), t.block, t.B, t.count.astype(float), t.n
+        else:
+            chains = _as_chains(t)
+            v = np.concatenate(chains).astype(float)
+            label, B = block_index([c.size for c in chains], blocks)
+            w, n = 1.0, v.size
+        if n * min(QUANTILE_P) < QUANTILE_MIN_TAIL or not (v > 0).any():
             return None
-        label, B = block_index([c.size for c in chains], blocks)
         edges = np.log10(v[v > 0].min()) + np.arange(0, np.log10(v.max() / v[v > 0].min()) + 2 / per_decade,
                                                      1 / per_decade)
         b = np.clip(np.searchsorted(edges, np.log10(np.maximum(v, 1e-300)), side="right") - 1, 0, edges.size - 1)
         counts = np.zeros((B, edges.size))
-        np.add.at(counts, (label, b), 1.0)
+        np.add.at(counts, (label, b), w)
         W = _with_central(np.ones(B), bootstrap_weights(B, replicates, seed + k))
         c = W @ counts                                       # (R+1, nbins)
         tail = np.cumsum(c[:, ::-1], axis=1)[:, ::-1] / c.sum(1, keepdims=True)   # P(X >= edge_j)
@@ -320,12 +326,12 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
     for k in observables:
         if not all(p.has(k) for p in pools.values()):
             continue
-        per_L = {L: p.values(k) for L, p in pools.items()}
-        if any(sum(v.size for v in c) == 0 for c in per_L.values()):
+        per_L = {L: p.tally(k) for L, p in pools.items()}
+        if any(t.n == 0 for t in per_L.values()):
             continue
         r = fss_observable(per_L, replicates=replicates)
         if k in COLLAPSED:
-            c = collapse({L: np.concatenate(v) for L, v in per_L.items()},
+            c = collapse(per_L,
                          beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value)
             r = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
                                                          "reason", "cutoff")), c.to_dict())

@@ -14,6 +14,7 @@ import numpy as np
 from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _num, _std, block_index,
                         bootstrap_weights, systematic)
 from .histograms import PER_DECADE, _even_edges
+from .tally import JointTally, joint_tally
 from .windows import (MIN_TAIL, Effective, _check_finite, _check_window_data, _coarse, _edge_index, _family,
                       choose_windows, window_family)
 
@@ -37,7 +38,7 @@ class ScalingFit:
         return {**self.estimate.to_dict(), "xmin": int(self.xmin), "xmax": int(self.xmax), "n": int(self.n)}
 
 
-def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarray],
+def fit_conditional(x_chains: Sequence[np.ndarray] | JointTally, y_chains: Sequence[np.ndarray] | None,
                     window: tuple[int, int] | None = None, x_limit: float | None = None,
                     blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
                     name: str = "x", relation: tuple[float, np.ndarray] | None = None,
@@ -55,32 +56,41 @@ def fit_conditional(x_chains: Sequence[np.ndarray], y_chains: Sequence[np.ndarra
     exponents is free of that correction.  Events with
     x > `x_limit` are left out (pass L - 1 for lengths: those that reach the
     bottom are cut by it).  `window_name` names a given window in messages (e.g. zeta).
+    `x_chains` may be the events' `JointTally` (cut at the same `x_limit`), `y_chains` then None.
     """
-    xc, yc = _as_chains(x_chains), _as_chains(y_chains)
-    if x_limit is not None:  # events cut by the lattice (length = L) do not follow the scaling form
-        keep = [c <= x_limit for c in xc]
-        xc, yc = [c[k] for c, k in zip(xc, keep)], [c[k] for c, k in zip(yc, keep)]
-    x = np.concatenate(xc)
-    y = np.concatenate(yc).astype(float)
-    if x.size == 0:
-        raise AnalysisError(f"no events for <y | {name}>")
+    if isinstance(x_chains, JointTally):
+        t = joint_tally(x_chains, None, x_limit)   # refuses a tally cut at another x_limit
+        if t.n == 0:
+            raise AnalysisError(f"no events for <y | {name}>")
+        x, y, label, B, w = t.x, t.y.astype(float), t.block, t.B, t.count
+    else:
+        xc, yc = _as_chains(x_chains), _as_chains(y_chains)
+        if x_limit is not None:  # events cut by the lattice (length = L) do not follow the scaling form
+            keep = [c <= x_limit for c in xc]
+            xc, yc = [c[k] for c, k in zip(xc, keep)], [c[k] for c, k in zip(yc, keep)]
+        x = np.concatenate(xc)
+        y = np.concatenate(yc).astype(float)
+        if x.size == 0:
+            raise AnalysisError(f"no events for <y | {name}>")
+        label, B = block_index([c.size for c in xc], blocks)
+        w = None
     if x.min() < 1 or y.min() <= 0:
         raise AnalysisError("conditional means need positive x and y")
-    label, B = block_index([c.size for c in xc], blocks)
     vmax = int(x.max())
     extra = []
     if window is not None:
         a, b = int(window[0]), int(window[1])
         if not (1 <= a < b <= vmax):
             raise AnalysisError(f"--window {window_name or name}={a}:{b} lies outside the data: {name} spans 1 .. {vmax}")
-        _check_window_data(x, (a, b), "--window", window_name or name)
+        _check_window_data(x, (a, b), "--window", window_name or name, w)
         for a2, b2 in window_family(a, b, 1, vmax):
             extra += [a2, b2 + 1]
     edges = np.unique(np.concatenate([_even_edges(vmax, PER_DECADE), np.asarray(extra, np.int64)]))
     M = edges.size - 1
     idx = label * M + np.searchsorted(edges, x, side="right") - 1
-    sums = [np.bincount(idx, weights=w, minlength=B * M).reshape(B, M)
-            for w in (None, y, np.log(y), np.log(x))]
+    # a tally's sums run over its (block, x, y) entries: exact counts, so any order of arrival gives the same bits
+    weights = (None, y, np.log(y), np.log(x)) if w is None else (w, w * y, w * np.log(y), w * np.log(x))
+    sums = [np.bincount(idx, weights=v, minlength=B * M).reshape(B, M) for v in weights]
     W = bootstrap_weights(B, replicates, seed)
     full = [s.sum(axis=0) for s in sums]
     boot = [W @ s for s in sums]

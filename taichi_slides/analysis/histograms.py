@@ -8,6 +8,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .bootstrap import BLOCKS, AnalysisError, _as_chains, block_index
+from .tally import Tally
 
 PER_DECADE = 20        # fine log grid of the histograms (window ends snap to it)
 
@@ -25,18 +26,25 @@ def _even_edges(vmax: int, per_decade: int) -> np.ndarray:
     return np.append(edges[edges <= vmax], vmax + 1)
 
 
-def _binned_counts(values: np.ndarray, bins_per_decade: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    v = np.asarray(values).ravel()
-    v = v[v > 0]
+def _binned_counts(values: np.ndarray | Tally, bins_per_decade: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if isinstance(values, Tally):   # counts of integers: the same numbers as from the events
+        pos = values.value > 0
+        v, w = values.value[pos], values.count[pos]
+    else:
+        v = np.asarray(values).ravel()
+        v = v[v > 0]
+        w = None
     if v.size == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+    n = v.size if w is None else int(w.sum())
     edges = _even_edges(v.max(), bins_per_decade)
-    counts = np.bincount(np.searchsorted(edges, v, side="right") - 1, minlength=edges.size - 1)
+    counts = np.bincount(np.searchsorted(edges, v, side="right") - 1, weights=w, minlength=edges.size - 1)
+    counts = counts.astype(np.int64)
     centres = np.sqrt(edges[:-1] * (edges[1:] - 1).clip(min=1))
-    return centres, counts / np.diff(edges) / v.size, counts
+    return centres, counts / np.diff(edges) / n, counts
 
 
-def log_binned_density(values: np.ndarray, bins_per_decade: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def log_binned_density(values: np.ndarray | Tally, bins_per_decade: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Probability per integer of positive integer values in logarithmic bins (centres, P)."""
     c, p, counts = _binned_counts(values, bins_per_decade)
     keep = counts > 0
@@ -56,26 +64,35 @@ class BlockHistogram:
         return self.counts.sum(axis=1)
 
 
-def block_histogram(chains: np.ndarray | Sequence[np.ndarray], blocks: int = BLOCKS,
+def block_histogram(chains: np.ndarray | Sequence[np.ndarray] | Tally, blocks: int = BLOCKS,
                     extra_edges: Iterable[int] = (), per_decade: int = PER_DECADE,
                     top: int | None = None) -> BlockHistogram:
     """Histogram of positive integer events, one row per bootstrap block; the bins reach
-    `top` (default: the largest value)."""
-    chains = _as_chains(chains)
-    values = np.concatenate(chains) if chains else np.zeros(0, np.int64)
-    if values.size == 0:
-        raise AnalysisError("no events to analyse")
+    `top` (default: the largest value).  `chains`: the events of each chain, or their `Tally`;
+    the sums run over its (block, value) entries, so any order of arrival gives the same bits."""
+    if isinstance(chains, Tally):
+        t = chains
+        if t.n == 0:
+            raise AnalysisError("no events to analyse")
+        label, values, B, weights = t.block, t.value, t.B, t.count
+    else:
+        chains = _as_chains(chains)
+        values = np.concatenate(chains) if chains else np.zeros(0, np.int64)
+        if values.size == 0:
+            raise AnalysisError("no events to analyse")
+        label, B = block_index([c.size for c in chains], blocks)
+        weights = None
     if values.min() < 1:
         raise AnalysisError("event values must be positive integers")
-    label, B = block_index([c.size for c in chains], blocks)
     vmax = max(int(values.max()), int(top or 0))
     edges = _even_edges(vmax, per_decade)
     extra = [int(e) for e in extra_edges if 1 <= int(e) <= vmax]
     edges = np.unique(np.concatenate([edges, np.asarray(extra, np.int64)])) if extra else edges
     M = edges.size - 1
     idx = label * M + (np.searchsorted(edges, values, side="right") - 1)
-    counts = np.bincount(idx, minlength=B * M).reshape(B, M).astype(float)
-    sumlog = np.bincount(idx, weights=np.log(values), minlength=B * M).reshape(B, M)
+    counts = np.bincount(idx, weights=weights, minlength=B * M).reshape(B, M).astype(float)
+    logs = np.log(values) if weights is None else weights * np.log(values)
+    sumlog = np.bincount(idx, weights=logs, minlength=B * M).reshape(B, M)
     return BlockHistogram(edges, counts, sumlog)
 
 

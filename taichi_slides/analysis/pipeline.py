@@ -13,7 +13,8 @@ from .distributions import ExponentFit, fit_exponent
 from .geometry import ScalingFit, fit_conditional
 from .histograms import log_binned_density
 from .outflow import CurrentSeries, current_series, mean_interval
-from .pooling import Pool, avalanches
+from .pooling import Pool, PoolTallies
+from .tally import Tally
 from .scaling import collapse, moment_analysis
 from .state import state_means
 
@@ -55,10 +56,17 @@ class PoolAnalysis:
                 "notes": list(self.notes)}
 
 
-def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = None,
+def spanning_fraction(lengths: Tally, L: int) -> float | None:
+    """The fraction of avalanches whose length reaches L (the bottom row)."""
+    n = lengths.n
+    return float(int(lengths.count[lengths.value >= L].sum()) / n) if n else None
+
+
+def analyze_pool(pool: Pool | PoolTallies, windows: Mapping[str, tuple[int, int]] | None = None,
                  small_windows: Mapping[str, tuple[int, int]] | None = None,
                  observables: Sequence[str] | None = None) -> PoolAnalysis:
-    """Exponents (OBSERVABLES), D_par, zeta, outflow and state of one pool.
+    """Exponents (OBSERVABLES), D_par, zeta, outflow and state of one pool (of records, or
+    of their tallies: the same numbers to the last bit).
 
     `windows` / `small_windows` override the rule per observable (D_par and zeta
     take windows of length).  Observables that were not recorded are skipped
@@ -84,8 +92,7 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
     if pool.grains == 0 and any(pool.has(n) for n in needs["size"] + ["outflow"]):
         raise AnalysisError(f"{', '.join(sorted(set(pool.sources)))}: no recorded grains")
     if any(pool.has(n) for n in needs["size"] + ["mass", "duration", "length"]):
-        n_aval = sum(int(avalanches(c).sum()) for c in pool.chains)
-        if n_aval == 0:  # every table entry would be empty: say so instead
+        if pool.n_avalanches == 0:  # every table entry would be empty: say so instead
             raise AnalysisError(f"{', '.join(sorted(set(pool.sources)))}: no avalanches in {pool.grains} "
                                 f"recorded grains (nothing toppled); nothing to analyse")
     notes: list[str] = []
@@ -99,7 +106,7 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
             notes.append(f"{k}: not recorded")
             continue
         try:
-            exps[k] = fit_exponent(pool.values(k), windows.get(k), small_windows.get(k),
+            exps[k] = fit_exponent(pool.tally(k), windows.get(k), small_windows.get(k),
                                    x_limit=L if k == "length" else None, name=k)
         except AnalysisError as exc:
             if k in windows or k in small_windows:
@@ -124,7 +131,7 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
         try:
             if k == "zeta" and geo.get("D_par") is not None and geo["D_par"].boot is not None:
                 relation["zeta"] = (geo["D_par"].estimate.value - 1, geo["D_par"].boot - 1)
-            geo[k] = fit_conditional(pool.values("length"), pool.values(y), windows.get(k), x_limit=L - 1,
+            geo[k] = fit_conditional(pool.joint(y), None, windows.get(k), x_limit=L - 1,
                                      name="length", relation=relation[k], window_name=k)
         except AnalysisError as exc:
             if k in windows:
@@ -133,19 +140,17 @@ def analyze_pool(pool: Pool, windows: Mapping[str, tuple[int, int]] | None = Non
             notes.append(f"{k}: {exc}")
     interval = current = density = None
     if pool.has("outflow"):
-        J = pool.current()
-        interval = mean_interval(J)
-        events = np.concatenate([j[j > 0] for j in J])
-        density = log_binned_density(events) if events.size else None
+        interval = mean_interval(pool.intervals())
+        events = pool.tally("outflow")
+        density = log_binned_density(events) if events.n else None
         try:
-            current = current_series(J)
+            current = current_series(pool.windows())
         except AnalysisError as exc:
             notes.append(f"J(t): {exc}")
     height, slope = state_means(pool.heights, pool.model.boundary == "periodic")
     spanning = None
     if pool.has("length"):
-        lengths = np.concatenate(pool.values("length"))
-        spanning = float((lengths >= L).mean()) if lengths.size else None
+        spanning = spanning_fraction(pool.tally("length"), L)
     return PoolAnalysis(L, exps, geo, interval, current, height, slope, spanning, notes, density)
 
 
@@ -156,10 +161,10 @@ def analyze_sizes(pools: Mapping[int, Pool], observables: Sequence[str] = ("dura
     for k in observables:
         if not all(p.has(k) for p in pools.values()):
             continue
-        per_L = {L: p.values(k) for L, p in pools.items()}
+        per_L = {L: p.tally(k) for L, p in pools.items()}
         m = moment_analysis(per_L)
         moments[k] = m
         if k in ("duration", "size", "outflow"):
-            collapses[k] = collapse({L: np.concatenate(v) for L, v in per_L.items()},
+            collapses[k] = collapse(per_L,
                                     beta0=m.tau.value * m.D.value, D0=m.D.value)
     return {"moments": moments, "collapse": collapses}

@@ -12,6 +12,7 @@ from scipy import optimize
 from .bootstrap import (BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_chains, _num, _std, block_index,
                         bootstrap_weights)
 from .histograms import _binned_counts
+from .tally import Tally
 
 MOMENT_Q = tuple(np.round(np.arange(0.5, 4.01, 0.25), 2))
 LINEAR_Q_MIN = 1.5     # simple FSS: sigma(q) = D (q - tau + 1) for q > tau - 1 (tau < 2); the
@@ -84,15 +85,21 @@ def log_moments(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[flo
     q = np.asarray(q, float)
     logm, boot = [], []
     for k, L in enumerate(Ls):
-        chains = _as_chains(chains_by_L[int(L)])
-        v = np.concatenate(chains).astype(float)
+        t = chains_by_L[int(L)]
+        if isinstance(t, Tally):   # sums over the (block, value) entries: any order of arrival, the same bits
+            v, label, B, w = t.value.astype(float), t.block, t.B, t.count
+        else:
+            chains = _as_chains(t)
+            v = np.concatenate(chains).astype(float)
+            label, B = block_index([c.size for c in chains], blocks)
+            w = None
         if v.size == 0:
             raise AnalysisError(f"no events at L = {int(L)} for the moment analysis")
-        label, B = block_index([c.size for c in chains], blocks)
         # per-block sums of x^q, scaled by the largest value to stay in floating range
         scale = v.max()
-        S = np.stack([np.bincount(label, weights=(v / scale) ** qq, minlength=B) for qq in q], axis=1)
-        n = np.bincount(label, minlength=B).astype(float)
+        S = np.stack([np.bincount(label, weights=(v / scale) ** qq if w is None else w * (v / scale) ** qq,
+                                  minlength=B) for qq in q], axis=1)
+        n = np.bincount(label, weights=w, minlength=B).astype(float)
         W = bootstrap_weights(B, replicates, seed + k)
         logm.append(np.log(S.sum(0) / n.sum()) + q * np.log(scale))
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -187,7 +194,8 @@ def collapse(values_by_L: Mapping[int, np.ndarray], min_count: int = 10, beta0: 
     `min_count` events are left out (their noise would dominate the measures)."""
     curves = {}
     for L, v in sorted(values_by_L.items()):
-        v = np.concatenate(_as_chains(v)) if not isinstance(v, np.ndarray) else v.ravel()
+        if not isinstance(v, Tally):
+            v = np.concatenate(_as_chains(v)) if not isinstance(v, np.ndarray) else v.ravel()
         c, p, n = _binned_counts(v, bins_per_decade)
         keep = n >= min_count
         if keep.sum() >= 2:

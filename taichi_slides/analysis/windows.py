@@ -176,13 +176,16 @@ def _edge_index(edges: np.ndarray, x: int) -> int:
     return int(np.searchsorted(edges, x))
 
 
-def _check_window_data(values: np.ndarray, window: tuple[int, int], flag: str, name: str) -> None:
-    """Refuse a given window that holds too few events or distinct values for a slope."""
+def _check_window_data(values: np.ndarray, window: tuple[int, int], flag: str, name: str,
+                       counts: np.ndarray | None = None) -> None:
+    """Refuse a given window that holds too few events or distinct values for a slope
+    (`counts`: the events of each value, where `values` are a tally's)."""
     a, b = int(window[0]), int(window[1])
-    inside = values[(values >= a) & (values <= b)]
-    distinct = np.unique(inside).size
-    if inside.size < MIN_WINDOW_EVENTS or distinct < MIN_WINDOW_VALUES:
-        raise AnalysisError(f"{flag} {name}={a}:{b} holds {inside.size} events with {distinct} distinct values "
+    sel = (values >= a) & (values <= b)
+    n = int(sel.sum()) if counts is None else int(counts[sel].sum())
+    distinct = np.unique(values[sel]).size
+    if n < MIN_WINDOW_EVENTS or distinct < MIN_WINDOW_VALUES:
+        raise AnalysisError(f"{flag} {name}={a}:{b} holds {n} events with {distinct} distinct values "
                             f"(need >= {MIN_WINDOW_EVENTS} events and >= {MIN_WINDOW_VALUES} distinct values)")
 
 

@@ -9,7 +9,7 @@ import json
 import os
 import stat
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -42,14 +42,16 @@ class RunData:
     summary: dict[str, Any] = field(default_factory=dict)
     maps: dict[str, np.ndarray] = field(default_factory=dict)
     frames: dict[str, Any] = field(default_factory=dict)
+    fields: tuple[str, ...] = ()       # the recorded observables (also without `records`)
 
 
 def _attrs(obj) -> dict[str, Any]:
     return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in obj.attrs.items()}
 
 
-def read_run(path: str, records: bool = True) -> RunData:
-    """Read a run file (records optional: state-only reads are cheap).
+def read_run(path: str, records: bool = True, locking: bool = True) -> RunData:
+    """Read a run file (records optional: state-only reads are cheap).  `locking=False`
+    reads a file a live run is writing (`recorder.live`) without HDF5's file lock.
 
     A missing, unreadable, damaged, inconsistent or foreign file raises
     RunFileError with a one-line message, whatever HDF5 made of it.
@@ -63,7 +65,7 @@ def read_run(path: str, records: bool = True) -> RunData:
     if not stat.S_ISREG(mode):  # h5py would block on a FIFO
         raise RunFileError(f"run file {path} is not a regular file")
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(path, "r", locking=locking)
     except MemoryError:
         raise
     except Exception as exc:  # noqa: BLE001 (h5py: OSError, and others on damage)
@@ -128,6 +130,7 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
                                f"({R}, >= {state['recorded']}) {np.dtype(RECORD_DTYPES[name])}")
     data.state = state
     data.summary = summary
+    data.fields = stored
     if "transient" in f:
         data.transient = {**_attrs(f["transient"]), **{k: f["transient"][k][()] for k in f["transient"]}}
     if "maps" in f:
@@ -139,3 +142,39 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
         data.records = {k: f["records"][k][()] for k in stored}
     return data
 
+
+
+CHUNK_VALUES = 1 << 22   # record values per field in one chunk of `iter_records` (32 MiB of int64)
+
+
+def iter_records(path: str, fields: Sequence[str], chunk_values: int = CHUNK_VALUES,
+                 grains: int | None = None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """The records of `fields` in stretches of grains: (replica, {name: values}) in driving
+    order within each replica, all replicas of one stretch before the next.
+
+    At most about `chunk_values` values per field are in memory at once, so a file of any
+    length streams in bounded memory.  `grains` (default: the state's `recorded`) is where
+    the records end.  Damage shows as RunFileError in one line, as in `read_run`.  The file
+    is opened without HDF5's lock, so that a live run's partial can be read (`recorder.live`).
+    """
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            recs = f["records"]
+            R = int(f["state"]["grains"].shape[0])
+            n = int(f["state"].attrs["recorded"]) if grains is None else int(grains)
+            for name in fields:
+                if recs[name].shape[1] < n:
+                    raise RunFileError(f"{path} is damaged: /records/{name} holds fewer than {n} grains")
+            step = max(1, chunk_values // max(R, 1))
+            chunks = recs[fields[0]].chunks if fields else None
+            if chunks:   # whole HDF5 chunks per stretch: each is decompressed once
+                step = max(chunks[1], step // chunks[1] * chunks[1])
+            for a in range(0, n, step):
+                b = min(n, a + step)
+                block = {name: recs[name][:, a:b] for name in fields}
+                for r in range(R):
+                    yield r, {name: v[r] for name, v in block.items()}
+    except (RunFileError, MemoryError, GeneratorExit):
+        raise
+    except Exception as exc:  # noqa: BLE001 (damage shows as OSError, KeyError, RuntimeError, ...)
+        raise RunFileError(f"{path} is damaged or of another format ({reason(exc)})") from None
