@@ -87,7 +87,9 @@ def _stream(runs, chunk_values: int = CHUNK_VALUES):
 
     def chunks():
         for off, r in zip(first, runs):
-            for k, chunk in iter_records(r.path, use, chunk_values):
+            # the grains of the state read (a live run checkpoints on meanwhile)
+            for k, chunk in iter_records(r.path, use, chunk_values, grains=int(r.state["recorded"]),
+                                         live=getattr(r, "live", False)):
                 yield off + k, chunk
     return A.tally_pool(runs[0].model, fields, records, heights, sources, chunks)
 
@@ -116,7 +118,8 @@ class _Pools:
     def _read_one(self, path: str, live: bool):
         if not live:
             return _read([path], records=self.in_memory)[0]
-        d = read_run(path, records=self.in_memory, locking=False)
+        d = read_run(path, records=self.in_memory, live=True)
+        d.live = True
         if int(d.state.get("recorded", 0)) == 0:   # nothing recorded yet: RUN.h5 may hold more
             raise RunFileError(f"{path} has no recorded grains yet")
         return d

@@ -21,6 +21,7 @@ from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_RUN_BATCH, DEFAULT_SIGMA_1,
                      DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS, MODELS,
                      WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
+from .recorder.recovery import recover_partial
 from .recorder.claim import check_output, claimed_by
 from .recorder.errors import RunFileError, RunWriteError, reason
 from .recorder.failures import unclosed_files
@@ -226,12 +227,11 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
     if holder is not None:
         raise UsageError(f"--resume: {out} is being written by another run (pid {holder}); "
                          "wait for it to end")
+    note = recover_partial(out)   # a killed run's newer partial is adopted, a damaged one set aside
+    if note:
+        print(f"simulate: {note}", file=sys.stderr)
     if not os.path.lexists(out):
-        folder = os.path.dirname(os.path.abspath(out))
-        stale = sorted(n for n in (os.listdir(folder) if os.path.isdir(folder) else [])
-                       if n.startswith(os.path.basename(out) + ".partial-"))
-        hint = f" ({stale[0]} is left from a killed run: rename it to {out} to resume it)" if stale else ""
-        raise UsageError(f"--resume: run file {out} does not exist{hint}")
+        raise UsageError(f"--resume: run file {out} does not exist")
     out = check_output(out, resume=True)
     old = read_run(out, records=False)
     if old.run.get("movie"):

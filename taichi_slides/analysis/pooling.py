@@ -156,6 +156,8 @@ class _Events:
         """Blocks of the next m events of `chain` (the labels of `bootstrap.block_index`)."""
         i = self.seen[chain] + np.arange(m, dtype=np.int64)
         self.seen[chain] += m
+        if self.seen[chain] > self.n[chain]:   # the second pass must see what the first saw
+            raise AnalysisError(f"chain {chain} streamed {self.seen[chain]} events, its scan counted {self.n[chain]}")
         return self.first[chain] + (i * self.k[chain]) // max(int(self.n[chain]), 1)
 
 

@@ -19,6 +19,7 @@ from ..config import ModelConfig
 from ..schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 from .errors import RunFileError, reason
 from .layout import FORMAT, MODEL_NAME, MODEL_NAMES, state_digest
+from .live import ClosedView
 
 
 @dataclass
@@ -49,9 +50,9 @@ def _attrs(obj) -> dict[str, Any]:
     return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in obj.attrs.items()}
 
 
-def read_run(path: str, records: bool = True, locking: bool = True) -> RunData:
-    """Read a run file (records optional: state-only reads are cheap).  `locking=False`
-    reads a file a live run is writing (`recorder.live`) without HDF5's file lock.
+def read_run(path: str, records: bool = True, live: bool = False) -> RunData:
+    """Read a run file (records optional: state-only reads are cheap).  `live` reads a file
+    a live run is writing (`recorder.live.ClosedView`: no lock, never written).
 
     A missing, unreadable, damaged, inconsistent or foreign file raises
     RunFileError with a one-line message, whatever HDF5 made of it.
@@ -65,7 +66,7 @@ def read_run(path: str, records: bool = True, locking: bool = True) -> RunData:
     if not stat.S_ISREG(mode):  # h5py would block on a FIFO
         raise RunFileError(f"run file {path} is not a regular file")
     try:
-        f = h5py.File(path, "r", locking=locking)
+        f = _open(path, live)
     except MemoryError:
         raise
     except Exception as exc:  # noqa: BLE001 (h5py: OSError, and others on damage)
@@ -147,18 +148,21 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
 CHUNK_VALUES = 1 << 22   # record values per field in one chunk of `iter_records` (32 MiB of int64)
 
 
+def _open(path: str, live: bool) -> h5py.File:
+    return h5py.File(ClosedView(path), "r") if live else h5py.File(path, "r")
+
+
 def iter_records(path: str, fields: Sequence[str], chunk_values: int = CHUNK_VALUES,
-                 grains: int | None = None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+                 grains: int | None = None, live: bool = False) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """The records of `fields` in stretches of grains: (replica, {name: values}) in driving
     order within each replica, all replicas of one stretch before the next.
 
     At most about `chunk_values` values per field are in memory at once, so a file of any
     length streams in bounded memory.  `grains` (default: the state's `recorded`) is where
-    the records end.  Damage shows as RunFileError in one line, as in `read_run`.  The file
-    is opened without HDF5's lock, so that a live run's partial can be read (`recorder.live`).
+    the records end.  Damage shows as RunFileError in one line, as in `read_run`; `live` as there.
     """
     try:
-        with h5py.File(path, "r", locking=False) as f:
+        with _open(path, live) as f:
             recs = f["records"]
             R = int(f["state"]["grains"].shape[0])
             n = int(f["state"].attrs["recorded"]) if grains is None else int(grains)

@@ -251,10 +251,13 @@ def _render_file(argv: list[str]) -> int:
                 raise RenderError(f"--{flag.replace('_', '-')} is for an avalanche searched from the file: "
                                   "give --min-size N, --min-duration T or --largest-in K (stored frames or "
                                   "maps go to --out PATH)")
+    from ..recorder.live import read_newest
     try:
-        d = read_run(a.file, records=False)
+        d, note = read_newest(a.file, lambda f, live: read_run(f, records=False, live=live))
     except (RunFileError, OSError) as exc:
         raise RenderError(str(exc)) from None
+    if note:
+        print(f"render: {note}", file=sys.stderr)
     if searched:
         return _search_file(a, d)
     stem = a.file[:-3] if a.file.endswith(".h5") else a.file

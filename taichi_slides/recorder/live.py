@@ -1,0 +1,153 @@
+"""Reading a run while it is written: the newest consistent data of RUN.h5.
+
+A live run writes `RUN.h5.partial-PID` and holds the claim `RUN.h5.lock` (its pid).
+Readers open the partial without HDF5's file lock (h5py `locking=False`), so they
+never block the writer (whose own lock would refuse a locking reader) and never
+write to either file.  What makes a read consistent is verification, not locks:
+the state must match its SHA-256 and every record chunk its Fletcher-32, which a
+checkpoint half written or a chunk being rewritten fails; such a torn read is
+retried, and after `TRIES` failures the reader falls back to RUN.h5.
+"""
+from __future__ import annotations
+
+import io
+import os
+import re
+import time
+from typing import Callable, TypeVar
+
+from .claim import claimed_by
+from .errors import RunFileError
+
+TRIES = 5            # torn reads of a live partial retried before falling back to RUN.h5
+RETRY_SECONDS = 0.2
+
+T = TypeVar("T")
+
+
+def live_partial(path: str) -> str | None:
+    """The file the live run on `path` writes, or None: while the run holds its claim, the
+    newest `path.partial-PID` of a live process (the PID is that of the process that writes
+    it: the run's, or its background writer's)."""
+    if claimed_by(path) is None:
+        return None
+    folder, base = os.path.split(os.path.abspath(path))
+    mine = []
+    for name in os.listdir(folder):
+        m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)(\.\d+)?", name)
+        if m and _alive(int(m.group(1))):
+            mine.append(os.path.join(os.path.dirname(path), name))
+    try:
+        return max(mine, key=os.path.getmtime) if mine else None
+    except OSError:   # renamed into place meanwhile
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def read_newest(path: str, read: Callable[[str, bool], T], tries: int = TRIES,
+                wait: float = RETRY_SECONDS) -> tuple[T, str | None]:
+    """`read(file, live)` of the newest consistent data of `path`: the live run's partial
+    if one is there and reads consistently within `tries`, else `path` itself.  Returns
+    (what read returned, a one-line note saying which file was read, or None when no run
+    is live).  `read` raises RunFileError on a torn or damaged read (and on a partial
+    with nothing recorded yet, where RUN.h5 may hold more)."""
+    part = live_partial(path)
+    if part is None:
+        return read(path, False), None
+    why = None
+    for k in range(tries):
+        try:
+            out = read(part, True)
+            return out, f"{path}: a run is writing it; read its last checkpoint, {os.path.basename(part)}"
+        except RunFileError as exc:
+            why = str(exc)
+            if not os.path.exists(part):  # the run ended (renamed it into place): read that
+                break
+            time.sleep(wait * (k + 1))
+    if not os.path.exists(path):
+        raise RunFileError(f"{path}: a run is writing it and has no consistent checkpoint yet ({why})")
+    return read(path, False), (f"{path}: a run is writing it; its partial did not read consistently "
+                               f"({why}); read {os.path.basename(path)}")
+
+
+# --- opening a file a writer holds open ---------------------------------------------------
+# HDF5 >= 1.10 marks the superblock (version 3, our v110 files) "open for write" while a
+# writer has the file, and refuses any other opener (h5py `locking=False` included) unless
+# the writer is in SWMR mode, which our checkpoints (new groups and attributes) cannot use.
+# A live reader therefore reads the file through a view whose superblock says "closed":
+# the status byte zeroed and the superblock checksum recomputed, in memory only; the file
+# is opened read-only and never written.
+
+SUPERBLOCK_FLAGS = 11        # offset of the file consistency flags in superblock versions 2 and 3
+
+
+def _rot(x: int, k: int) -> int:
+    return ((x << k) | (x >> (32 - k))) & 0xFFFFFFFF
+
+
+def lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 hashlittle, HDF5's metadata checksum (H5_checksum_lookup3)."""
+    M = 0xFFFFFFFF
+    n = len(data)
+    a = b = c = (0xDEADBEEF + n + initval) & M
+    k = 0
+
+    def word(i, m):
+        return int.from_bytes(data[i:i + m].ljust(4, b"\0"), "little")
+    while n > 12:
+        a, b, c = (a + word(k, 4)) & M, (b + word(k + 4, 4)) & M, (c + word(k + 8, 4)) & M
+        a = (a - c) & M; a ^= _rot(c, 4); c = (c + b) & M          # noqa: E702 (Jenkins' mix, line by line)
+        b = (b - a) & M; b ^= _rot(a, 6); a = (a + c) & M          # noqa: E702
+        c = (c - b) & M; c ^= _rot(b, 8); b = (b + a) & M          # noqa: E702
+        a = (a - c) & M; a ^= _rot(c, 16); c = (c + b) & M         # noqa: E702
+        b = (b - a) & M; b ^= _rot(a, 19); a = (a + c) & M         # noqa: E702
+        c = (c - b) & M; c ^= _rot(b, 4); b = (b + a) & M          # noqa: E702
+        n -= 12
+        k += 12
+    if n == 0:
+        return c
+    a = (a + word(k, min(n, 4))) & M
+    if n > 4:
+        b = (b + word(k + 4, min(n - 4, 4))) & M
+    if n > 8:
+        c = (c + word(k + 8, n - 8)) & M
+    c ^= b; c = (c - _rot(b, 14)) & M                              # noqa: E702 (Jenkins' final)
+    a ^= c; a = (a - _rot(c, 11)) & M                              # noqa: E702
+    b ^= a; b = (b - _rot(a, 25)) & M                              # noqa: E702
+    c ^= b; c = (c - _rot(b, 16)) & M                              # noqa: E702
+    a ^= c; a = (a - _rot(c, 4)) & M                               # noqa: E702
+    b ^= a; b = (b - _rot(a, 14)) & M                              # noqa: E702
+    c ^= b; c = (c - _rot(b, 24)) & M                              # noqa: E702
+    return c
+
+
+class ClosedView(io.FileIO):
+    """A read-only file whose HDF5 superblock reads as closed (see above); h5py opens it as a
+    file object (`h5py.File(ClosedView(path), "r")`)."""
+
+    def __init__(self, path: str):
+        super().__init__(path, "rb")
+        head = os.pread(self.fileno(), 64, 0)
+        self.patch = b""
+        if head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] in (2, 3):
+            end = 12 + 4 * head[9]                      # base, extension, EOF, root addresses
+            sb = bytearray(head[:end])
+            sb[SUPERBLOCK_FLAGS] = 0
+            self.patch = bytes(sb) + lookup3(bytes(sb)).to_bytes(4, "little")
+
+    def readinto(self, buf) -> int:
+        at = self.tell()
+        n = super().readinto(buf)
+        if n and at < len(self.patch):
+            m = min(n, len(self.patch) - at)
+            memoryview(buf)[:m] = self.patch[at:at + m]
+        return n

@@ -1,0 +1,94 @@
+"""After a run was killed with no chance to clean up (SIGKILL, power loss): its
+`NAME.partial-PID` holds the newest consistent data, up to its last checkpoint.
+
+`recover_partial` (what `simulate --resume` calls first) adopts the newest such file
+of a dead process when it reads back whole and is further on than NAME, and sets
+aside (renames, never deletes) one that is damaged or behind.  Only for runs on this
+host: a PID says nothing about another machine's processes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+
+import h5py
+
+from .errors import RunFileError, reason
+from .live import _alive
+from .reader import read_run
+
+
+def _progress(d) -> tuple:
+    st = d.state
+    return (bool(st["transient_done"]), int(st["recorded"]), int(st["grains"].sum()))
+
+
+def _same_run(a, b) -> bool:
+    return a.model == b.model and json.dumps(a.run, sort_keys=True, default=str) == \
+        json.dumps(b.run, sort_keys=True, default=str)
+
+
+def verify_records(path: str, recorded: int) -> None:
+    """Read every record chunk up to `recorded` (HDF5 checks each Fletcher-32); RunFileError if any fails."""
+    try:
+        with h5py.File(path, "r") as f:
+            for ds in f["records"].values():
+                for start in range(0, recorded, 1 << 20):
+                    ds[:, start:start + (1 << 20)]
+    except Exception as exc:  # noqa: BLE001 (damage shows as OSError and others)
+        raise RunFileError(f"{path} is damaged ({reason(exc)})") from None
+
+
+def _aside(path: str, why: str) -> str:
+    """Rename a partial out of the way (never delete it): NAME.partial-PID -> NAME.WHY-PID."""
+    target = path.replace(".partial-", f".{why}-", 1)
+    k = 0
+    while os.path.lexists(target + (f".{k}" if k else "")):
+        k += 1
+    target += f".{k}" if k else ""
+    os.rename(path, target)
+    return target
+
+
+def recover_partial(path: str) -> str | None:
+    """Adopt or set aside the partials that dead runs left beside `path`; one line saying
+    what was done, or None when there were none."""
+    folder, base = os.path.split(os.path.abspath(path))
+    found = []
+    for name in os.listdir(folder):
+        m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)(\.\d+)?", name)
+        if m and not _alive(int(m.group(1))):
+            found.append(os.path.join(os.path.dirname(path), name))
+    if not found:
+        return None
+    try:
+        current = read_run(path, records=False) if os.path.lexists(path) else None
+    except RunFileError:
+        current = None   # the resume itself will refuse it in one line
+    said = []
+    best = None
+    for p in sorted(found, key=os.path.getmtime, reverse=True):
+        try:
+            d = read_run(p, records=False)
+            if current is not None and not _same_run(d, current):
+                said.append(f"left {os.path.basename(p)} alone (a different run than {base})")
+                continue
+            if best is not None or (current is not None and _progress(d) <= _progress(current)):
+                said.append(f"set aside {os.path.basename(p)} as {os.path.basename(_aside(p, 'stale'))} "
+                            f"(no further than {base})")
+                continue
+            verify_records(p, int(d.state["recorded"]))
+        except RunFileError as exc:
+            said.append(f"set aside the damaged {os.path.basename(p)} as "
+                        f"{os.path.basename(_aside(p, 'damaged'))} ({exc})")
+            continue
+        best = (p, d)
+    if best is not None:
+        p, d = best
+        os.replace(p, path)
+        said.insert(0, f"adopted {os.path.basename(p)}, left by a killed run at its last checkpoint "
+                       f"({int(d.state['recorded']):,} grains recorded per replica"
+                       + (f"; {base} had {int(current.state['recorded']):,}" if current is not None else "")
+                       + ")")
+    return "; ".join(said) or None
