@@ -52,6 +52,28 @@ def _dataset(group, name: str, **kwargs):
     return group.create_dataset(name, fletcher32=True, **kwargs)
 
 
+def copy_file(src_path: str, dst_path: str) -> None:
+    """Copy a run file for a resume: in the kernel (os.copy_file_range: no trip through user
+    memory, and a reflink, O(1), on file systems that share extents, XFS and Btrfs), else
+    through a buffer.  Measured on ext4 here: 760 MB/s against 236 MB/s (docs/reliability.md)."""
+    with open(src_path, "rb") as src, open(dst_path, "wb") as dst:
+        left = os.fstat(src.fileno()).st_size
+        try:
+            while left > 0:
+                n = os.copy_file_range(src.fileno(), dst.fileno(), min(left, 1 << 30))
+                if n == 0:
+                    break
+                left -= n
+            if left == 0:
+                return
+        except OSError:   # another file system, or no such call: the portable way
+            pass
+        src.seek(0)
+        dst.seek(0)
+        dst.truncate()
+        shutil.copyfileobj(src, dst, 16 << 20)
+
+
 class RunWriter:
     """Writes one run file through a private sibling, renamed into place by `commit`.
 
@@ -145,8 +167,7 @@ class RunWriter:
 
     @writing
     def _copy_and_open(self, run: dict[str, Any], via: str) -> None:
-        with open(self.final_path, "rb") as src, open(self.temp_path, "wb") as dst:
-            shutil.copyfileobj(src, dst, 16 << 20)
+        copy_file(self.final_path, self.temp_path)
         self.h5 = h5 = h5py.File(self.temp_path, "r+", libver=LIBVER)
         h5.attrs["status"] = "running"
         h5.attrs["format"] = FORMAT  # the first checkpoint writes what format 2 adds

@@ -1,0 +1,19 @@
+"""The soak test, short: a run killed at random moments (SIGKILL, SIGTERM, SIGINT) and resumed
+each time equals, byte for byte, the same run done in one go (taichi_slides.soak)."""
+import os
+
+import pytest
+
+from taichi_slides.soak import soak
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.slow
+def test_a_run_cut_many_times_equals_the_run_done_in_one_go(tmp_path):
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    run = ["--L", "64", "--mu0", "0.7", "--replicas", "2", "--grains", "300000", "--seed", "64",
+           "--transient", "20000", "--init", "random", "--threads", "1"]
+    r = soak(run, str(tmp_path), faults=8, seed=1, min_s=1.0, max_s=8.0, env=env, log=lambda s: None)
+    assert r["faults"] == 8 and r["grains_per_replica"] == 300_000
+    assert r["equal"] == {"records": True, "state": True, "summary": True}
