@@ -16,7 +16,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.lattice",
                "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder.layout",
                "taichi_slides.recorder.errors", "taichi_slides.recorder.claim", "taichi_slides.recorder.reader",
-               "taichi_slides.recorder.writer", "taichi_slides.recorder.failures", "taichi_slides.recorder_process",
+               "taichi_slides.recorder.writer", "taichi_slides.recorder.failures", "taichi_slides.recorder.live",
+               "taichi_slides.recorder.recovery", "taichi_slides.soak", "taichi_slides.recorder_process",
                "taichi_slides.render", "taichi_slides.render.maps", "taichi_slides.render.movies",
                "taichi_slides.render.jobs", "taichi_slides.render.cli",
                "taichi_slides.sweep", "taichi_slides.analysis", "taichi_slides.c_reference"]
