@@ -198,6 +198,7 @@ def test_a_resume_that_cannot_copy_its_file_keeps_it(tmp_path, capsys, good, mon
     def no_space(*a, **k):
         raise OSError(28, "No space left on device")
     monkeypatch.setattr(run_writer.shutil, "copyfileobj", no_space)
+    monkeypatch.setattr(run_writer.os, "copy_file_range", no_space)   # the copy in the kernel, tried first
     refused(capsys, run_cli("--resume", "--out", good, "--grains", 10, "--quiet"), "copy",
             "No space left on device", status=simulate.EXIT_WRITE_FAILED)
     assert digest(good) == before and os.listdir(tmp_path) == ["good.h5"]

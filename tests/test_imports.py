@@ -103,7 +103,7 @@ def test_every_split_module_is_listed_and_render_runs_as_a_module(tmp_path):
     """The subpackages' modules are in the lists above, and `python -m taichi_slides.render`
     (the package's __main__) answers a refusal in one line, exit status 2."""
     split = [m for m in ALL_MODULES if m.startswith(("taichi_slides.recorder.", "taichi_slides.render."))]
-    assert len(split) == 10 and set(split) <= set(TAICHI_FREE)
+    assert len(split) == 12 and set(split) <= set(TAICHI_FREE)
     env = {**os.environ, "PYTHONPATH": ROOT}
     proc = subprocess.run([sys.executable, "-m", "taichi_slides.render", str(tmp_path / "none.h5")],
                           capture_output=True, text=True, env=env, timeout=120)

@@ -3,6 +3,7 @@ into place; a failed write raises RunWriteError and leaves the old file as it wa
 from __future__ import annotations
 
 import datetime
+import errno
 import json
 import os
 import platform
@@ -66,8 +67,9 @@ def copy_file(src_path: str, dst_path: str) -> None:
                 left -= n
             if left == 0:
                 return
-        except OSError:   # another file system, or no such call: the portable way
-            pass
+        except OSError as exc:   # no such call here, or not between these files: the portable way
+            if exc.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL, errno.EBADF):
+                raise   # a real failure (no space, I/O error): the resume fails in one line
         src.seek(0)
         dst.seek(0)
         dst.truncate()
