@@ -68,6 +68,8 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     legs: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     while True:
+        if legs and _done(path):   # complete (perhaps killed after its last rename, before it exited)
+            break
         resume = os.path.exists(path) or bool(_partials(path))
         size = os.path.getsize(path) if os.path.exists(path) else 0
         start = time.perf_counter()
@@ -93,8 +95,6 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
             raise RuntimeError(f"leg {len(legs)} failed (exit {p.returncode}): {err.strip()[-500:]}")
         log(f"leg {len(legs)}: {leg['signal'] or 'finished'} after {leg['seconds']:.1f} s "
             f"(file {size / 1e6:.1f} MB{', resumed' if resume else ''})" + "".join(f"; {n}" for n in leg["notes"]))
-        if leg["signal"] is None and _done(path):
-            break
     faulted = time.perf_counter() - t0
     t1 = time.perf_counter()
     q = _simulate([*run_args, "--out", ref], env)
