@@ -182,9 +182,13 @@ def _fss_table(result: dict[str, Any]) -> str:
                                                                   for x in ("D", "tau", "curvature")))
             lines.append(f"  {'L -> inf':<16} " + " ".join(f"{_fmt(r[x]):>24}" for x in ("D", "tau", "curvature"))
                          + f"   [{r['extrapolation']['D']['how']}]")
+            scaled = r.get("cutoff_scaled")
+            if scaled is not None:
+                lines.append(f"  cross-check: D from the scaled quantile P(X >= x_p) = {scaled['p0']:g} "
+                             f"(L/L_min)^-{scaled['kappa']:.3f}: {_fmt(scaled['D'])}")
             cut = r.get("cutoff")
-            if cut is not None:
-                lines.append(f"  cross-check: D from the quantile P(X >= x_p) = {cut['p']:g}: {_fmt(cut['D'])}")
+            if cut is not None:   # listed, never a confirmation: at fixed p the quantile slides along the cutoff
+                lines.append(f"  (fixed-p quantile P(X >= x_p) = {cut['p']:g}, biased low: {_fmt(cut['D'])})")
             c = r.get("collapse")
             if c is not None:
                 lines.append(f"  collapse: multifractal {_n(c['multifractal']['measure'], '.3g')}, FSS "
