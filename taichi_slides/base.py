@@ -27,6 +27,9 @@ from .workspace import POOL, TOTALS_STRIDE, run_params
 AHEAD_BATCHES = 2
 # The kernels index record columns with 32-bit integers.
 MAX_RECORD_COLUMNS = 2**31 - 1
+# A memory of at least this many steps is the infinite memory for every avalanche: a
+# record's duration is an int32, so no window T1 - a reaches it.
+MEMORY_INF_STEPS = 2**31
 
 
 class EngineBase:
@@ -54,12 +57,15 @@ class EngineBase:
                               "results would need to be held back too)")
         self.config, self.replicas, self.seed, self.batch = config, replicas, int(seed), batch
         self.ahead = bool(ahead)
+        # the sides and whether memory is finite are compiled in (neighbours by arithmetic;
+        # the fast engine's stamps exist only for a finite memory)
+        periodic, timed = config.boundary == "periodic", config.memory_steps < MEMORY_INF_STEPS
         self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
-                     bool(capture_largest), bool(check_conservation), self.ahead)
+                     bool(capture_largest), bool(check_conservation), self.ahead, periodic, timed)
         start = time.perf_counter()
         self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
-            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead))
-        self._ws.load_neighbours(config)
+            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead,
+            periodic, timed))
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
         # Running ahead, a replica may drive up to AHEAD_BATCHES batches in one call.

@@ -27,9 +27,11 @@ N_SUMS = len(AVALANCHE_FIELDS)
 @ti.data_oriented
 class DenseWorkspace(Workspace):
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
-                 ahead: bool = False):
-        super().__init__(replicas, L, W, batch, capture, check, ahead)
+                 ahead: bool = False, periodic: bool = False, timed: bool = False):
+        super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed)
         n = self.N
+        self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
+        self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected (-1: never)
         self.to_left = ti.field(ti.i32, shape=(replicas, n))   # grains each site sends left this step
         self.to_right = ti.field(ti.i32, shape=(replicas, n))  # ... and right
         self.changed = ti.field(ti.i32, shape=(replicas, n))   # 1 if the height changed this step
@@ -45,6 +47,12 @@ class DenseWorkspace(Workspace):
     def reset(self) -> None:
         super().reset()
         self.running.fill(0)
+
+    @ti.func
+    def reset_site_fields(self):
+        for r, s in self.count:
+            self.count[r, s] = 0
+            self.last_affected[r, s] = -1
 
     @ti.kernel
     def drive(self, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
@@ -95,9 +103,9 @@ class DenseWorkspace(Workspace):
         """Grains site u sends to site s this step (0 if u does not feed s)."""
         got = 0
         if u >= 0:
-            if self.down_left[u] == s:
+            if self.neighbour(u, True, 0) == s:
                 got += self.to_left[r, u]
-            if self.down_right[u] == s:
+            if self.neighbour(u, True, 1) == s:
                 got += self.to_right[r, u]
         return got
 
@@ -107,9 +115,11 @@ class DenseWorkspace(Workspace):
             self.changed[r, s] = 0
             if self.running[r] and self.toppled_any[r] > 0:
                 sent = self.to_left[r, s] + self.to_right[r, s]
-                got = self.received_from(r, self.up_a[s], s)
-                if self.up_b[s] != self.up_a[s]:
-                    got += self.received_from(r, self.up_b[s], s)
+                up_a = self.neighbour(s, False, 0)
+                up_b = self.neighbour(s, False, 1)
+                got = self.received_from(r, up_a, s)
+                if up_b != up_a:
+                    got += self.received_from(r, up_b, s)
                 self.h[r, s] += got - sent
                 self.changed[r, s] = ti.i32(got != sent)
                 if sent > 0:
@@ -117,7 +127,7 @@ class DenseWorkspace(Workspace):
                     ti.atomic_add(self.acc[r, A["mass"]], 1)
                     ti.atomic_add(self.acc[r, A["grains_moved"]], sent)
                 for side in ti.static(range(2)):
-                    x = self.down_left[s] if side == 0 else self.down_right[s]
+                    x = self.neighbour(s, True, side)
                     out = self.to_left[r, s] if side == 0 else self.to_right[r, s]
                     if x == BOTTOM_SINK:
                         ti.atomic_add(self.acc[r, A["outflow_bottom"]], out)
@@ -128,8 +138,8 @@ class DenseWorkspace(Workspace):
     def affect_all(self):
         for r, s in self.h:
             if self.running[r] and self.toppled_any[r] > 0:
-                if self.changed[r, s] or self.at_site(self.changed, r, self.down_left[s]) or \
-                        self.at_site(self.changed, r, self.down_right[s]):
+                if self.changed[r, s] or self.at_site(self.changed, r, self.neighbour(s, True, 0)) or \
+                        self.at_site(self.changed, r, self.neighbour(s, True, 1)):
                     self.last_affected[r, s] = self.start[r] + self.steps[r] + 1
         for r in range(self.R):
             if self.running[r]:
@@ -146,8 +156,9 @@ class DenseWorkspace(Workspace):
         for r, s in self.count:
             if self.count[r, s] > 0:
                 ti.atomic_add(self.acc[r, A["size"]], 1)
-                ti.atomic_max(self.acc[r, A["length"]], self.row[s] + 1)
-                ti.atomic_add(self.row_count[r, self.row[s]], 1)
+                i = self.row_of(s)
+                ti.atomic_max(self.acc[r, A["length"]], i + 1)
+                ti.atomic_add(self.row_count[r, i], 1)
         for r, i in self.row_count:
             ti.atomic_max(self.acc[r, A["width"]], self.row_count[r, i])
         for r in range(self.R):

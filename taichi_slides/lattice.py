@@ -86,21 +86,53 @@ def down_heights(heights: np.ndarray, config: ModelConfig) -> tuple[np.ndarray, 
                  for down in (nb.down_left, nb.down_right))
 
 
+# Whole-lattice checks work in slabs of about this many sites (int64 temporaries), so that
+# they add a few MiB to a run, not tens of bytes per site.
+SLAB_SITES = 1 << 18
+
+
+def _down_columns(i0: int, i1: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Columns (i1 - i0, W) of the left and right downward neighbours of rows i0 .. i1-1,
+    before wrapping or the side sinks: j - 1 + (i odd) and j + (i odd)."""
+    odd = (np.arange(i0, i1) % 2)[:, None]
+    j = np.arange(W)[None, :]
+    return j - 1 + odd, j + odd
+
+
 def slopes_stable(heights: np.ndarray, config: ModelConfig) -> bool:
-    """True if every slope h - h_nb is below sigma_c (scsm: sigma_2; sinks read 0)."""
-    h = np.asarray(heights).astype(np.int64)
-    worst = max(int((h - nb).max(initial=0)) for nb in down_heights(h, config))
-    return worst < config.stable_slope
+    """True if every slope h - h_nb is below sigma_c (scsm: sigma_2; sinks read 0).
+
+    In slabs of rows (SLAB_SITES), with the neighbours by arithmetic: no table, no whole-lattice
+    int64 copy."""
+    L, W = config.L, config.W
+    h = np.asarray(heights).reshape(-1, L, W)
+    rows = max(1, SLAB_SITES // max(1, W * h.shape[0]))
+    limit = config.stable_slope
+    for i0 in range(0, L, rows):
+        i1 = min(L, i0 + rows)
+        own = h[:, i0:i1].astype(np.int64)
+        # the rows below, and a row of zeros below row L-1: the bottom sink comes first
+        below = np.zeros((h.shape[0], i1 - i0, W + 2), np.int64)  # columns -1 .. W: side sinks read 0
+        below[:, :min(i1, L - 1) - i0, 1:W + 1] = h[:, i0 + 1:min(i1 + 1, L)]
+        for cols in _down_columns(i0, i1, W):
+            cols = cols % W if config.boundary == "periodic" else cols
+            nb = np.take_along_axis(below, np.broadcast_to(cols + 1, own.shape), axis=2)
+            if own.size and (own - nb).max() >= limit:
+                return False
+    return True
 
 
 def sink_distance(config: ModelConfig) -> np.ndarray:
     """d(x), (L, W) int64: the fewest downward steps from x to a sink (d = 0 for a sink,
     d(x) = 1 + min(d(left), d(right))).  Row L-1 has d = 1; with open sides the side
-    sinks make it a roof, not a plane."""
-    nb = build_neighbours(config)
-    d = np.zeros(config.sites + 1, np.int64)  # index `sites` stands for every sink (d = 0)
-    for i in range(config.L - 1, -1, -1):
-        s = np.arange(i * config.W, (i + 1) * config.W)
-        left, right = (np.where(t[s] < 0, config.sites, t[s]) for t in (nb.down_left, nb.down_right))
-        d[s] = 1 + np.minimum(d[left], d[right])
-    return d[:-1].reshape(config.L, config.W)
+    sinks make it a roof, not a plane.  Row by row from the bottom, by arithmetic."""
+    L, W = config.L, config.W
+    d = np.zeros((L, W), np.int64)
+    below = np.zeros(W + 2, np.int64)  # the row below, columns -1 .. W (side sinks: 0); the bottom sink: 0
+    for i in range(L - 1, -1, -1):
+        left, right = (c[0] for c in _down_columns(i, i + 1, W))
+        if config.boundary == "periodic":
+            left, right = left % W, right % W
+        d[i] = 1 + np.minimum(below[left + 1], below[right + 1])
+        below[1:W + 1] = d[i]
+    return d

@@ -16,15 +16,20 @@ from .config import ConfigError, ModelConfig, RunConfig
 
 MiB, GiB = 1 << 20, 1 << 30
 BASE_BYTES = 300 * MiB       # Python, NumPy, h5py, Taichi and LLVM with compiled kernels
-LATTICE_SITE_BYTES = 160     # per site: neighbour tables (built with int64 temporaries) and their fields
-HOST_SITE_BYTES = 40         # per site and replica: the start state (hash draws, slope check in int64)
+LATTICE_SITE_BYTES = 24      # per site: the ramp start's int64 sink distances (no neighbour tables)
+HOST_SITE_BYTES = 8          # per site and replica: the start state, and the state read back for the file
+#                              (random draws and slope checks work in slabs of lattice.SLAB_SITES)
 MAPS_SITE_BYTES = 12         # ... and with --maps, the map read back each batch
 AHEAD_SITE_BYTES = 4         # ... and running ahead, the heights at the records returned
-# Taichi fields per site and replica: heights, counts, stamps (all engines);
-# active lists, topplers and net changes (fast) or moves and changes (dense);
-# the largest-avalanche map when maps are kept.
-ENGINE_SITE_BYTES = {"fast": 44, "dense": 28}
-CAPTURE_SITE_BYTES = 4
+# Taichi fields per site and replica.  fast: heights 4, net changes 4, the toppling
+# count 1 (a saturating byte), two candidate lists 4 + 4, and the toppled list (1/8 of
+# the sites, at least 4096: `toppled_list_bytes`); a finite
+# memory adds the lists' stamps (4 + 4).  dense: heights, counts, 8-byte stamps, moves
+# and changes.  The lattice needs no tables (neighbours by arithmetic).
+ENGINE_SITE_BYTES = {"fast": 17, "dense": 28}
+TIMED_SITE_BYTES = {"fast": 8, "dense": 0}
+# with maps: the largest avalanche's map, and (fast) exact 4-byte counts
+CAPTURE_SITE_BYTES = {"fast": 4 + 3, "dense": 4}
 RAW_RECORD_BYTES = 48        # one record in the host buffers the kernels write: 4 int32 + 4 int64
 HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # ... plus the named arrays and the runner's join
 # The record buffer holds `batch` grains of every replica.  With many replicas
@@ -40,14 +45,21 @@ def engine_batch(run: RunConfig) -> int:
     return int(min(run.batch, cap))
 
 
+def toppled_list_bytes(sites: int) -> int:
+    """The fast engine's list of toppled sites, per replica (engine.TOPPLED_SHARE, TOPPLED_MIN)."""
+    return 4 * (min(sites, max(4096, sites // 8)) + 1)
+
+
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Bytes of the engine's Taichi fields (an upper bound; the tests check it).  The
     record buffers are host arrays (schema.record_buffers), counted in `estimate_bytes`."""
-    per_site = ENGINE_SITE_BYTES[run.engine] + (CAPTURE_SITE_BYTES if run.maps else 0)
+    timed = model.memory_steps < 2**31  # base.MEMORY_INF_STEPS
+    per_site = ENGINE_SITE_BYTES[run.engine] + (TIMED_SITE_BYTES[run.engine] if timed else 0) \
+        + (CAPTURE_SITE_BYTES[run.engine] if run.maps else 0)
     # + per replica: padded scalars and totals (256 bytes), list slack, per-row and
     # per-avalanche scratch
-    return (run.replicas * model.sites * per_site + model.sites * 20
-            + run.replicas * (512 + 8 * model.L))
+    toppled = toppled_list_bytes(model.sites) if run.engine == "fast" else 0
+    return run.replicas * (model.sites * per_site + toppled + 512 + 8 * model.L)
 
 
 def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:

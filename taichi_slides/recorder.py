@@ -259,7 +259,8 @@ def _attrs(obj) -> dict[str, Any]:
 def state_digest(state: dict[str, Any]) -> str:
     """SHA-256 of everything a resume continues from (fixed dtypes and order)."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(state["heights"], "<i4").tobytes())
+    # the array's own buffer, not a bytes copy of it (4 bytes per site at L = 8192: 256 MiB)
+    h.update(np.ascontiguousarray(state["heights"], "<i4").reshape(-1).view(np.uint8).data)
     h.update(np.ascontiguousarray(state["grains"], "<i8").tobytes())
     for group in ("totals", "start_totals"):
         for name in TOTAL_FIELDS if state[group] is not None else ():

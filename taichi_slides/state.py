@@ -11,7 +11,7 @@ import numpy as np
 
 from . import rng
 from .config import ConfigError, ModelConfig
-from .lattice import sink_distance, slopes_stable
+from .lattice import SLAB_SITES, sink_distance, slopes_stable
 
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
 
@@ -31,11 +31,13 @@ def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
     critical height: its random start is i.i.d. in {0 .. sigma_1 - 1} (docs/MODEL.md).
     """
     m = config.sigma_1 if config.model == "scsm" else min(config.hc, config.sigma_c)
-    key = rng.finalize_py(seed ^ _RANDOM_INIT_TAG)
-    idx = np.arange(replicas * config.sites, dtype=np.uint64)
-    bits = rng.finalize_np(rng.finalize_np(idx + np.uint64(key)) ^ np.uint64(key))
-    draws = ((bits >> np.uint64(32)) * np.uint64(m)) >> np.uint64(32)
-    return draws.astype(np.int32).reshape(replicas, config.L, config.W)
+    key = np.uint64(rng.finalize_py(seed ^ _RANDOM_INIT_TAG))
+    out = np.empty(replicas * config.sites, np.int32)
+    for a in range(0, out.size, SLAB_SITES):  # slabs: the uint64 temporaries stay small
+        idx = np.arange(a, min(out.size, a + SLAB_SITES), dtype=np.uint64)
+        bits = rng.finalize_np(rng.finalize_np(idx + key) ^ key)
+        out[a:a + idx.size] = ((bits >> np.uint64(32)) * np.uint64(m)) >> np.uint64(32)
+    return out.reshape(replicas, config.L, config.W)
 
 
 def ramp_heights(config: ModelConfig, replicas: int) -> np.ndarray:

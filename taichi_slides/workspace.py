@@ -8,14 +8,16 @@ stamps and counts, per-replica scalars, totals, the record buffer);
 kernels.  Every ti.func takes the run's parameters as one `RunParams` struct,
 and every kernel takes the disorder kind as a compile-time switch.
 
-Field shapes: per site (L*W,), per replica and site (R, L*W), per replica (R,).
+Field shapes: per replica and site (R, L*W), per replica (R,).  The lattice has no
+tables: `neighbour` computes a site's neighbours from its index (docs/MODEL.md, "Lattice"),
+with L, W and the sides compiled in.
 """
 
 import numpy as np
 import taichi as ti
 
 from . import runtime
-from .lattice import build_neighbours
+from .lattice import BOTTOM_SINK, NO_SITE, SIDE_SINK
 from .rules import Neighbourhood, decide, is_unstable, kernel_rule, slope_possible
 from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_ROW,
                      TOTAL_FIELDS, TOTAL_INDEX, TOTAL_SOURCES)
@@ -25,7 +27,6 @@ from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_F
 # replica loop to (R, 512), with only k == 0 working, spreads replicas over the
 # threads (checked by scripts/bench.py).  GPU threads need no padding.
 CPU_REPLICA_PAD = 512
-NO_STAMP = -1
 # Each replica's scalars (clock, counters, totals) fill whole 128-byte blocks:
 # replicas on different threads then never write to one cache line (false sharing).
 REPLICA_BLOCK_BYTES = 128
@@ -36,7 +37,7 @@ assert len(TOTAL_FIELDS) <= TOTALS_STRIDE
 # A call's grain counts, one column per replica: rows CALL_ROWS (one array, not four: each
 # array argument costs a few microseconds of Taichi's Python per call).
 CallCounts = ti.types.ndarray(dtype=ti.i32, ndim=2)
-CALL_ROWS = ("need", "cap", "first", "done")
+CALL_ROWS = ("need", "cap", "first", "done", "overflow")  # overflow: see engine.HEIGHT_LIMIT
 # The state kept while replicas run ahead (host arrays, `EngineBase._saved`): heights
 # (R, N), and per replica the totals' row then the grains driven (R, TOTALS_STRIDE + 1).
 SavedHeights = ti.types.ndarray(dtype=ti.i32, ndim=2)
@@ -86,19 +87,14 @@ class Workspace:
     """Fields both engines own, with the same names and meanings."""
 
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
-                 ahead: bool = False):
+                 ahead: bool = False, periodic: bool = False, timed: bool = False):
         n = L * W
         self.R, self.L, self.W, self.N, self.G = replicas, L, W, n, batch
         self.capture, self.check, self.ahead = capture, check, ahead
+        self.periodic = periodic  # the sides, compiled into `neighbour`
+        self.timed = timed        # finite memory (t_c < inf): the fast engine keeps stamps
         self.pad = 1 if runtime.is_gpu() else CPU_REPLICA_PAD
-        self.down_left = ti.field(ti.i32, shape=n)    # site index, or a sink code (< 0)
-        self.down_right = ti.field(ti.i32, shape=n)
-        self.up_a = ti.field(ti.i32, shape=n)         # feeding site, or -1
-        self.up_b = ti.field(ti.i32, shape=n)
-        self.row = ti.field(ti.i32, shape=n)          # row index i of each site
         self.h = ti.field(ti.i32, shape=(replicas, n))          # height h(i, j)
-        self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
-        self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected
         self._replica_scalars = []              # (field, bytes), placed by place_replica_scalars
         self.clock = self.replica_scalar(ti.i64)        # internal-time stamp, grows across avalanches
         self.grain_index = self.replica_scalar(ti.i64)  # grains driven so far: the RNG counter
@@ -122,14 +118,47 @@ class Workspace:
         pads = [ti.field(ti.i32) for _ in range((-size % REPLICA_BLOCK_BYTES) // 4)]
         ti.root.dense(ti.i, self.R).place(*(f for f, _ in self._replica_scalars), *pads)
 
-    def load_neighbours(self, config) -> None:
-        nb = build_neighbours(config)
-        for name in ("down_left", "down_right", "up_a", "up_b", "row"):
-            getattr(self, name).from_numpy(getattr(nb, name))
-
     def reset(self) -> None:
         """Forget the last avalanche and the largest one (the state is set separately)."""
         self.reset_stamps()
+
+    @ti.func
+    def reset_site_fields(self):
+        """Clear the subclass's per-site bookkeeping (in `reset_stamps`)."""
+        pass
+
+    # --- the lattice, by arithmetic (docs/MODEL.md, "Lattice") ----------------
+    @ti.func
+    def row_of(self, s):
+        return s // ti.static(self.W)  # W is a constant: a multiply and a shift
+
+    @ti.func
+    def neighbour(self, s, below: ti.template(), side):
+        """Site s's downward (below) or upward neighbour on `side` (0: left / up_a, 1: right /
+        up_b): row i +- 1, column j - 1 + (i odd) + side (the same for both directions).
+        A downward one may be BOTTOM_SINK (below row L-1, first) or SIDE_SINK (open sides);
+        a missing upward one is NO_SITE."""
+        W = ti.static(self.W)
+        i = s // W
+        j = s - i * W
+        jj = j - 1 + (i & 1) + side
+        x = NO_SITE
+        edge = (i == self.L - 1) if ti.static(below) else (i == 0)
+        if edge:
+            x = BOTTOM_SINK if ti.static(below) else NO_SITE
+        else:
+            start = s - j + (W if ti.static(below) else -W)  # first site of the next (previous) row
+            if ti.static(self.periodic):
+                if jj < 0:
+                    jj += W
+                elif jj >= W:
+                    jj -= W
+                x = start + jj
+            elif 0 <= jj < W:
+                x = start + jj
+            else:
+                x = SIDE_SINK if ti.static(below) else NO_SITE
+        return x
 
     # --- per-site functions -------------------------------------------------
     @ti.func
@@ -150,8 +179,8 @@ class Workspace:
         h = self.h[r, s]
         u = ti.i32(h >= p.hc)
         if not u and slope_possible(h, p.sigma_1):  # rare: only then read the neighbours
-            u = is_unstable(h, self.height(r, self.down_left[s]),
-                            self.height(r, self.down_right[s]), p.hc, p.sigma_1)
+            u = is_unstable(h, self.height(r, self.neighbour(s, True, 0)),
+                            self.height(r, self.neighbour(s, True, 1)), p.hc, p.sigma_1)
         return u
 
     @ti.func
@@ -162,8 +191,8 @@ class Workspace:
         view = Neighbourhood(h=self.h[r, s], h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
                              same_site=0)
         if slope_possible(view.h, p.sigma_1):
-            dl = self.down_left[s]
-            dr = self.down_right[s]
+            dl = self.neighbour(s, True, 0)
+            dr = self.neighbour(s, True, 1)
             view.h_left = self.height(r, dl)
             view.h_right = self.height(r, dr)
             view.left_is_sink = ti.i32(dl < 0)
@@ -213,9 +242,7 @@ class Workspace:
 
     @ti.kernel
     def reset_stamps(self):
-        for r, s in self.h:
-            self.count[r, s] = 0
-            self.last_affected[r, s] = NO_STAMP
+        self.reset_site_fields()
         for r in self.clock:
             self.clock[r] = 0
             self.best_size[r] = 0

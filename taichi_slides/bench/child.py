@@ -69,8 +69,10 @@ def child(profile_path: str, argv: list[str]) -> int:
     # the writer process (if any) has been reaped: its CPU time is this process's children's
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     timers.cpu["writer"] = kids.ru_utime + kids.ru_stime
+    # the peak resident size of this process (KiB on Linux), as /usr/bin/time -f %M reports it
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with open(profile_path, "w") as fh:
-        json.dump({"cpu": timers.cpu, "wall": timers.wall}, fh)
+        json.dump({"cpu": timers.cpu, "wall": timers.wall, "maxrss_kib": rss}, fh)
     return code
 
 

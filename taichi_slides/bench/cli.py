@@ -27,7 +27,8 @@ def main() -> int:
     p.add_argument("--threads", choices=["target", "all", "none"], default="target",
                    help="which workloads get the 2-thread runs (default: the target's two)")
     p.add_argument("--large", action="store_true",
-                   help="only the large lattices: cost per toppling and memory per replica, L = 256 .. 2048")
+                   help="only the large lattices: cost per toppling (kernel and whole process, C beside) and memory, "
+                        "L = 256 .. 4096")
     p.add_argument("--floor", action="store_true",
                    help="only the floor table: the kernel's fixed cost per grain and cost per toppling, and C's")
     p.add_argument("--no-floor", action="store_true", help="skip the floor table")

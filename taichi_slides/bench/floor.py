@@ -89,7 +89,9 @@ def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
     return rows
 
 
-LARGE = ((256, 20_000), (512, 6_000), (1024, 2_000), (2048, 600))  # (L, grains), mu0 = 0.7, open
+# (L, G): mu0 = 0.7, open, one thread.  G grains cost the project about 1 to 3 s at each L.
+LARGE = ((256, 40_000), (1024, 40_000), (2048, 40_000), (4096, 40_000))
+SMALL_L = 32  # the small run whose peak resident size the large ones are measured above
 
 
 def field_bytes(ws) -> tuple[int, int]:
@@ -107,34 +109,83 @@ def field_bytes(ws) -> tuple[int, int]:
     return per, shared
 
 
-def bench_large(exe: str | None, quick: bool) -> list[dict]:
-    """Kernel CPU cost per toppling as the lattice outgrows the caches, and memory per replica."""
-    from taichi_slides import ModelConfig, runtime
+def kernel_large(cfg, grains: int) -> dict:
+    """The kernel alone (one replica, one thread, CPU time): random start, G/4 grains, then G."""
     from taichi_slides.engine import FastEngine
+    eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(grains, 8192))
+    per, shared = field_bytes(eng._ws)
+    eng.close()
+    eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(grains, 8192))
+    eng.initialize("random")
+    eng.run(grains // 4)
+    c0 = time.process_time()
+    mass = float(eng.run(grains)["mass"].sum())
+    cpu = time.process_time() - c0
+    eng.close()
+    return {"ns_per_toppling": 1e9 * cpu / mass, "mass_per_grain": mass / grains,
+            "bytes_per_site_replica": per / cfg.sites, "bytes_per_site_shared": shared / cfg.sites,
+            "MiB_per_replica": per / 2**20}
+
+
+def bench_large(exe: str | None, quick: bool, repeats: int = 2) -> list[dict]:
+    """The large-lattice table: cost per toppling as the lattice outgrows the caches, by two
+    methods, with C beside, and memory.
+
+    - kernel: the engine alone (`kernel_large`), CPU time per toppling;
+    - whole process, as a user meets it: the command line (one thread, random start,
+      transient 0, the inline writer, every observable recorded) for G and 2G grains, the
+      extra CPU time over the extra topplings; C the same way (its whole process);
+    - memory: the engine's Taichi fields per site and replica, and the whole process's peak
+      resident size per site above a run at L = SMALL_L;
+    - set-up: the 2G run's wall time outside its recording phase (imports, compile or cache
+      load, the random start, opening and closing the file).
+    Project and C runs alternate (the host's speed swings); each figure is a minimum."""
+    import numpy as np
+    from taichi_slides import ModelConfig, runtime
+    from taichi_slides.bench.whole import Runner, records_of_file
+    from taichi_slides.bench.workloads import Workload
     runtime.init("cpu", threads=1)
     rows = []
-    for L, grains in LARGE[:2] if quick else LARGE:
-        cfg = ModelConfig(L=L, mu0=0.7)
-        eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(grains, 8192))
-        per, shared = field_bytes(eng._ws)
-        eng.close()
-        eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(grains, 8192))
-        eng.initialize("random")
-        eng.run(grains // 4)
-        c0 = time.process_time()
-        mass = float(eng.run(grains)["mass"].sum())
-        row = {"L": L, "ns_per_toppling": 1e9 * (time.process_time() - c0) / mass,
-               "mass_per_grain": mass / grains, "bytes_per_site_replica": per / cfg.sites,
-               "bytes_per_site_shared": shared / cfg.sites, "MiB_per_replica": per / 2**20}
-        eng.close()
-        if exe:
-            from taichi_slides import c_reference as ref
-            out = os.path.join(tempfile.gettempdir(), f"bench-large-{os.getpid()}.bin")
-            proc = subprocess.run(ref.command(exe, cfg, 1, SEED, "random", grains // 4, grains, out),
-                                  capture_output=True, text=True, check=True)
-            os.remove(out)
-            secs, topplings = proc.stdout.split()
-            row["c_ns_per_toppling"] = 1e9 * float(secs) / float(topplings)
-        rows.append(row)
-        print(f"  L={L}: {row['ns_per_toppling']:.0f} ns/toppling", flush=True)
+    sizes = LARGE[:2] if quick else LARGE
+    repeats = 1 if quick else repeats
+    inline = ("--writer", "inline")
+    with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
+        run = Runner(tmp, exe)
+        small = run.project(Workload("small", dict(L=SMALL_L, mu0=0.7), 64), 64, 1, 1, "small", 0, inline)
+        small_rss = 1024 * small["parts"]["maxrss_kib"]
+        for L, G in sizes:
+            G = G // 10 if quick else G
+            cfg = ModelConfig(L=L, mu0=0.7)
+            w = Workload(f"L={L}", dict(L=L, mu0=0.7), G)
+            row = {"L": L, **kernel_large(cfg, G)}
+            p = {G: [], 2 * G: []}
+            c = {G: [], 2 * G: []}
+            for rep in range(repeats):
+                for n in (G, 2 * G):
+                    p[n].append(run.project(w, n, 1, 1, f"L{L}-{n}", 0, inline))
+                    if exe:
+                        c[n].append(run.c(w, n, f"L{L}-{n}", transient=0))
+            long_mass = records_of_file(p[2 * G][-1]["out"])["mass"].astype(np.int64)
+            extra = float(long_mass[:, G:].sum())  # the same seed: the first G grains are the G run's
+            row["whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in p[2 * G]) - min(r["cpu"] for r in p[G])) / extra
+            row["whole_mass_per_grain"] = extra / G
+            rss = max(1024 * r["parts"]["maxrss_kib"] for r in p[2 * G])
+            row["peak_rss_MiB"] = rss / 2**20
+            row["rss_bytes_per_site"] = (rss - small_rss) / cfg.sites
+            best = min(p[2 * G], key=lambda r: r["wall"])
+            row["setup_s"] = best["wall"] - best["parts"]["wall"].get("recording", 0.0)
+            if exe:
+                row["c_whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in c[2 * G])
+                                                        - min(r["cpu"] for r in c[G])) / extra
+                secs, topplings = c[2 * G][0]["stdout"].split()[:2]
+                row["c_ns_per_toppling"] = 1e9 * min(float(r["stdout"].split()[0]) for r in c[2 * G]) \
+                    / float(topplings)
+            rows.append(row)
+            print(f"  L={L}: kernel {row['ns_per_toppling']:.0f} ns/toppling, whole process "
+                  f"{row['whole_ns_per_toppling']:.0f}, C {row.get('c_whole_ns_per_toppling', float('nan')):.0f}, "
+                  f"peak {row['peak_rss_MiB']:.0f} MiB", flush=True)
+    base = rows[0]
+    for r in rows:
+        r["kernel_ratio_to_256"] = r["ns_per_toppling"] / base["ns_per_toppling"]
+        r["whole_ratio_to_256"] = r["whole_ns_per_toppling"] / base["whole_ns_per_toppling"]
     return rows

@@ -32,14 +32,17 @@ class Runner:
     exe: str | None
     log: list = field(default_factory=list)
 
-    def project(self, w: Workload, grains: int, threads: int, replicas: int, tag: str) -> dict:
+    def project(self, w: Workload, grains: int, threads: int, replicas: int, tag: str,
+                transient: int | None = None, extra: tuple = ()) -> dict:
+        """One run of the command line (transient: G/2 unless given; extra: more flags)."""
         out = os.path.join(self.tmp, f"p-{tag}.h5")
         prof = os.path.join(self.tmp, f"p-{tag}.json")
         m = w.model
         argv = ["--L", str(m["L"]), "--mu0", str(m["mu0"]), "--boundary", m.get("boundary", "open"),
-                "--hc", "2", "--sigma-c", "8", "--init", "random", "--transient", str(w.grains // 2),
+                "--hc", "2", "--sigma-c", "8", "--init", "random",
+                "--transient", str(w.grains // 2 if transient is None else transient),
                 "--grains", str(grains), "--replicas", str(replicas), "--threads", str(threads),
-                "--seed", str(SEED), "--quiet", "--force", "--out", out]
+                "--seed", str(SEED), "--quiet", "--force", "--out", out, *extra]
         r = timed_process(child_command("--child", prof, "--", *argv))
         with open(prof) as fh:
             r["parts"] = json.load(fh)
