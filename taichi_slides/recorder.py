@@ -462,8 +462,13 @@ class RunWriter:
                      chunks=(R, record_chunk(R)),
                      compression="gzip", compression_opts=RECORD_GZIP_LEVEL, shuffle=True)
         st = h5.create_group("state")
-        rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))
-        _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=(rows, model.L, model.W))
+        if 4 * model.sites <= STATE_CHUNK_BYTES:
+            rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))
+            chunks = (rows, model.L, model.W)
+        else:  # a large lattice: chunks of lattice rows, so that HDF5 stages (and checksums) a
+            # chunk at a time, not a whole replica (8 bytes per site of buffers at L = 8192)
+            chunks = (1, max(1, min(model.L, STATE_CHUNK_BYTES // (4 * model.W))), model.W)
+        _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=chunks)
         _dataset(st, "grains", shape=(R,), dtype=np.int64)
         tot = st.create_group("totals")
         for name in TOTAL_FIELDS:

@@ -29,6 +29,7 @@ def main() -> int:
     p.add_argument("--large", action="store_true",
                    help="only the large lattices: cost per toppling (kernel and whole process, C beside) and memory, "
                         "L = 256 .. 4096")
+    p.add_argument("--large-grains", type=int, help="--large: G grains at every L (default: floor.LARGE's)")
     p.add_argument("--floor", action="store_true",
                    help="only the floor table: the kernel's fixed cost per grain and cost per toppling, and C's")
     p.add_argument("--no-floor", action="store_true", help="skip the floor table")
@@ -51,7 +52,7 @@ def main() -> int:
         print(f"bench: {exc}")
         exe = None
     if a.large:
-        rows = bench_large(exe, a.quick)
+        rows = bench_large(exe, a.quick, grains=a.large_grains)
         print_large(rows)
         write_json(a.json, large=rows)
         return 0

@@ -127,7 +127,7 @@ def kernel_large(cfg, grains: int) -> dict:
             "MiB_per_replica": per / 2**20}
 
 
-def bench_large(exe: str | None, quick: bool, repeats: int = 2) -> list[dict]:
+def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | None = None) -> list[dict]:
     """The large-lattice table: cost per toppling as the lattice outgrows the caches, by two
     methods, with C beside, and memory.
 
@@ -154,7 +154,7 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2) -> list[dict]:
         small = run.project(Workload("small", dict(L=SMALL_L, mu0=0.7), 64), 64, 1, 1, "small", 0, inline)
         small_rss = 1024 * small["parts"]["maxrss_kib"]
         for L, G in sizes:
-            G = G // 10 if quick else G
+            G = grains if grains else (G // 10 if quick else G)
             cfg = ModelConfig(L=L, mu0=0.7)
             w = Workload(f"L={L}", dict(L=L, mu0=0.7), G)
             row = {"L": L, **kernel_large(cfg, G)}
