@@ -40,6 +40,21 @@ class _Timers:
         setattr(cls, name, timed)
 
 
+def peak_rss_kib() -> int:
+    """This process's peak resident size in KiB, as /usr/bin/time -f %M reports it: VmHWM of
+    /proc/self/status, which exec resets.  (ru_maxrss is not: it keeps the peak of the
+    process before exec, and a child forked from the benchmark starts with the parent's
+    resident pages, so it reported the parent's peak.)  ru_maxrss where there is no /proc."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def child(profile_path: str, argv: list[str]) -> int:
     """Run the command line as `python -m taichi_slides.simulate` would, timing its parts."""
     from taichi_slides import engine, recorder, simulate
@@ -69,8 +84,7 @@ def child(profile_path: str, argv: list[str]) -> int:
     # the writer process (if any) has been reaped: its CPU time is this process's children's
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     timers.cpu["writer"] = kids.ru_utime + kids.ru_stime
-    # the peak resident size of this process (KiB on Linux), as /usr/bin/time -f %M reports it
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss = peak_rss_kib()
     with open(profile_path, "w") as fh:
         json.dump({"cpu": timers.cpu, "wall": timers.wall, "maxrss_kib": rss}, fh)
     return code
