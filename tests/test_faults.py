@@ -270,7 +270,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_naming_the_estimate(tmp_path
             "huge", "memory: this run needs about")
     model, run = ModelConfig(L=64, mu0=0.7), RunConfig(replicas=65536)
     need = memory.estimate_bytes(model, run)
-    assert 16 * memory.GiB < need < 32 * memory.GiB  # 65536 x 64 x 64 sites: tens of GiB
+    assert 6 * memory.GiB < need < 16 * memory.GiB  # 65536 x 64 x 64 sites, about 25 bytes each: GiBs
     # the record buffer stays small: the batch is capped for many replicas
     assert memory.engine_batch(run) * run.replicas * memory.RAW_RECORD_BYTES <= memory.RECORD_BUFFER_BYTES < 8192 * run.replicas * memory.RAW_RECORD_BYTES
     monkeypatch.setattr(memory, "available_bytes", lambda: need - 1)
