@@ -2,8 +2,9 @@
 
 A workspace is one `@ti.data_oriented` object holding every field of an
 engine, created in `__init__`; its kernels compile once per object and shape.
-`Workspace` has what both engines share (lattice tables, heights, per-site
-stamps and counts, per-replica scalars, totals, the record buffer);
+`Workspace` has what both engines share (the lattice by arithmetic, heights,
+per-replica scalars, totals, the largest avalanche's map); stamps and counts are
+each engine's own;
 `engine.FastWorkspace` and `dense.DenseWorkspace` add their own fields and
 kernels.  Every ti.func takes the run's parameters as one `RunParams` struct,
 and every kernel takes the disorder kind as a compile-time switch.
