@@ -324,11 +324,13 @@ def test_a_killed_runs_partial_file_can_be_resumed(tmp_path):
         for ds in f["records"].values():
             ds.resize(n + 7, axis=1)
             ds[:, n:] = 99
-    killed = tmp_path / "cut.h5.partial-4242"
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])   # its pid names no live process once reaped
+    gone.wait()
+    killed = tmp_path / f"cut.h5.partial-{gone.pid}"
     os.rename(cut, killed)
-    assert run_cli("--resume", "--out", cut, "--grains", 10, "--quiet") == 2  # says how to recover
-    os.rename(killed, cut)
+    # --resume adopts the dead run's partial by itself (docs/reliability.md) and says so in one line
     assert run_cli("--resume", "--out", cut, "--grains", 2000 - n, "--quiet") == 0
+    assert not killed.exists()
     same_run(one, cut)
     legs = json.loads(read_run(str(cut)).attrs["legs"])
     assert [leg["resume"] for leg in legs] == [False, True] and legs[1]["grains"] == 2000 - n

@@ -14,10 +14,10 @@ package's own modules import from the module that defines a name.
 from .claim import CLAIM_SUFFIX, OutputClaim, check_output, claimed_by, new_temp
 from .errors import RunFileError, RunWriteError, reason
 from .failures import unclosed_files
-from .layout import FORMAT, MODEL_NAME, library_versions, record_chunk, state_digest
+from .layout import FORMAT, MODEL_NAME, MODEL_NAMES, library_versions, record_chunk, state_digest
 from .reader import RunData, read_run
 from .writer import RunWriter
 
-__all__ = ["CLAIM_SUFFIX", "FORMAT", "MODEL_NAME", "OutputClaim", "RunData", "RunFileError", "RunWriteError",
+__all__ = ["CLAIM_SUFFIX", "FORMAT", "MODEL_NAME", "MODEL_NAMES", "OutputClaim", "RunData", "RunFileError", "RunWriteError",
            "RunWriter", "check_output", "claimed_by", "library_versions", "new_temp", "read_run", "reason",
            "record_chunk", "state_digest", "unclosed_files"]
