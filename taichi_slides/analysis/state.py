@@ -23,6 +23,15 @@ def _downward_tables(L: int, W: int, periodic: bool) -> tuple[np.ndarray, np.nda
     return out[0], out[1]
 
 
+def downward_slopes(heights: np.ndarray, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """heights (chains, L, W) -> the slopes h - h_nb to the left and right downward neighbour
+    of every site, (chains, L * W) each (MODEL.md's lattice; a sink reads 0)."""
+    R, L, W = heights.shape
+    left, right = _downward_tables(L, W, periodic)
+    flat = np.concatenate([heights.reshape(R, -1), np.zeros((R, 1))], axis=1)   # index -1 reads the sink's 0
+    return flat[:, :-1] - flat[:, left], flat[:, :-1] - flat[:, right]
+
+
 def state_means(heights: np.ndarray, periodic: bool) -> tuple[Estimate, Estimate]:
     """Mean height and mean slope of final states (chains, L, W).
 
@@ -33,10 +42,9 @@ def state_means(heights: np.ndarray, periodic: bool) -> tuple[Estimate, Estimate
     h = np.asarray(heights, np.float64)
     if h.ndim == 2:
         h = h[None]
-    R, L, W = h.shape
-    left, right = _downward_tables(L, W, periodic)
-    flat = np.concatenate([h.reshape(R, -1), np.zeros((R, 1))], axis=1)   # index -1 reads the sink's 0
-    slope = ((flat[:, :-1] - flat[:, left]) + (flat[:, :-1] - flat[:, right])).mean(axis=1) / 2
+    R = h.shape[0]
+    s_left, s_right = downward_slopes(h, periodic)
+    slope = (s_left + s_right).mean(axis=1) / 2
     height = h.reshape(R, -1).mean(axis=1)
 
     def est(per_chain):

@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,35 +163,9 @@ def check_points(points, mode: str, cache: CheckCache, extended: dict, progress=
 
 def sweep(points, directory: Path, mode: str, progress, workers: int, scheduler: str | None):
     """The points as one sweep (one index) with the one progress display; returns them."""
-    from taichi_slides import sweep as sw
-    seen = {"n": 0}
-    stop = threading.Event()
-
-    def watch():  # the sweep rewrites index.json as points finish: follow it
-        path = os.path.join(directory, sw.INDEX_NAME)
-        while not stop.wait(0.5):
-            try:
-                with open(path) as fh:
-                    counts = json.load(fh)["sweep"]["counts"]
-            except (OSError, ValueError, KeyError):
-                continue
-            n = counts.get("done", 0) + counts.get("failed", 0)
-            if n > seen["n"]:
-                progress.step(f"runs: {n} of {len(points)}", n - seen["n"])
-                seen["n"] = n
-
-    t = threading.Thread(target=watch, daemon=True)
-    t.start()
-    try:
-        sw.run_sweep(points, str(directory), {"by": "taichi_slides.paper.asymptotics", "mode": mode},
-                     scheduler=scheduler, workers=workers, progress=False)
-    finally:
-        stop.set()
-        t.join()
-    n = sum(p.status in ("done", "failed") for p in points)
-    if n > seen["n"]:
-        progress.step(f"runs: {n} of {len(points)}", n - seen["n"])
-    return points
+    from taichi_slides.paper.campaign import sweep_with_progress
+    return sweep_with_progress(points, str(directory), {"by": "taichi_slides.paper.asymptotics", "mode": mode},
+                               progress, workers, scheduler)
 
 
 def run(mode: str, runs_dir: Path, progress, workers: int = 0, scheduler: str | None = None) -> Campaign:

@@ -210,18 +210,12 @@ class Progress:
         self.bar.close()
 
 
-def run_sweep(plan: Plan, progress: Progress, workers: int, scheduler: str | None) -> None:
-    """All simulate runs of the plan as one sweep (one index), with the one progress display."""
+def sweep_with_progress(points: list, directory: str, header: dict, progress, workers: int,
+                        scheduler: str | None) -> list:
+    """Run sweep points as one sweep (one index), stepping the one progress display as they
+    finish; returns the points with their final status."""
     from taichi_slides import sweep as sw
-    if not plan.runs:
-        return
-    directory = str(plan.runs_dir)
-    points = []
-    for r in plan.runs:
-        label = r.group + "_" + "_".join(f"{k}{v}" for k, v in r.key.items())
-        argv = ["--scene", r.scene, *r.flags]
-        points.append(sw.Point(label.replace("=", "-"), dict(r.key), argv, []))
-    done_before = {"n": 0}
+    seen = {"n": 0}
     stop = threading.Event()
 
     def watch():  # the sweep rewrites index.json as points finish: follow it
@@ -233,21 +227,36 @@ def run_sweep(plan: Plan, progress: Progress, workers: int, scheduler: str | Non
             except (OSError, ValueError, KeyError):
                 continue
             n = counts.get("done", 0) + counts.get("failed", 0)
-            if n > done_before["n"]:
-                progress.step(f"runs: {n} of {len(points)}", n - done_before["n"])
-                done_before["n"] = n
+            if n > seen["n"]:
+                progress.step(f"runs: {n} of {len(points)}", n - seen["n"])
+                seen["n"] = n
 
     t = threading.Thread(target=watch, daemon=True)
     t.start()
     try:
-        sw.run_sweep(points, directory, {"by": "scripts/reproduce.py", "mode": plan.mode},
-                     scheduler=scheduler, workers=workers, progress=False)
+        sw.run_sweep(points, directory, header, scheduler=scheduler, workers=workers, progress=False)
     finally:
         stop.set()
         t.join()
     n = sum(p.status in ("done", "failed") for p in points)
-    if n > done_before["n"]:
-        progress.step(f"runs: {n} of {len(points)}", n - done_before["n"])
+    if n > seen["n"]:
+        progress.step(f"runs: {n} of {len(points)}", n - seen["n"])
+    return points
+
+
+def run_sweep(plan: Plan, progress: Progress, workers: int, scheduler: str | None) -> None:
+    """All simulate runs of the plan as one sweep (one index), with the one progress display."""
+    from taichi_slides import sweep as sw
+    if not plan.runs:
+        return
+    directory = str(plan.runs_dir)
+    points = []
+    for r in plan.runs:
+        label = r.group + "_" + "_".join(f"{k}{v}" for k, v in r.key.items())
+        argv = ["--scene", r.scene, *r.flags]
+        points.append(sw.Point(label.replace("=", "-"), dict(r.key), argv, []))
+    sweep_with_progress(points, directory, {"by": "scripts/reproduce.py", "mode": plan.mode}, progress,
+                        workers, scheduler)
     failed = [p for p in points if p.status != "done"]
     if failed:
         raise SystemExit(sw.summary_line(points, directory))

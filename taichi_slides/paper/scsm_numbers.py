@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from taichi_slides.analysis import AnalysisError, Estimate, mean_per_grain
-from taichi_slides.analysis.state import _downward_tables
+from taichi_slides.analysis.state import downward_slopes
 
 OBSERVABLES = ("duration", "size", "mass")
 # The share of each chain's record analysed as further transient.  The ramp fills its top
@@ -77,10 +77,7 @@ def row_slopes(heights: np.ndarray, periodic: bool) -> tuple[np.ndarray, np.ndar
     if h.ndim == 2:
         h = h[None]
     R, L, W = h.shape
-    left, right = _downward_tables(L, W, periodic)
-    flat = np.concatenate([h.reshape(R, -1), np.zeros((R, 1))], axis=1)   # index -1 reads the sink's 0
-    s_left = flat[:, :-1] - flat[:, left]
-    s_right = flat[:, :-1] - flat[:, right]
+    s_left, s_right = downward_slopes(h, periodic)
     mean = ((s_left + s_right) / 2).reshape(R, L, W).mean(axis=2)
     larger = np.maximum(s_left, s_right).reshape(R, L, W).mean(axis=2)
     return mean, larger
