@@ -11,6 +11,7 @@ from taichi_slides.lattice import build_neighbours
 from taichi_slides.workspace import POOL
 
 
+@pytest.mark.slow   # a whole engine compile per shape; the golden, oracle and dense tests run these neighbours too
 @pytest.mark.parametrize("boundary", ["open", "periodic"])
 def test_arithmetic_neighbours_equal_the_tables(boundary):
     runtime.ensure_initialized()
