@@ -45,6 +45,7 @@ import time
 from typing import Any
 
 from .config import ConfigError
+from .recorder.live import pid_alive
 from .recorder.reader import read_run
 from .scenes import SCENES
 
@@ -290,23 +291,13 @@ def adopt_partial(point: Point) -> str | None:
     found = []
     for name in os.listdir(folder or "."):
         m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)", name)
-        if m and not _alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             found.append(os.path.join(folder, name))
     if not found or os.path.lexists(point.file):
         return None
     newest = max(found, key=os.path.getmtime)
     os.rename(newest, point.file)
     return newest
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return True
 
 
 def probe(point: Point) -> None:

@@ -35,7 +35,7 @@ def live_partial(path: str) -> str | None:
     mine = []
     for name in os.listdir(folder):
         m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)(\.\d+)?", name)
-        if m and _alive(int(m.group(1))):
+        if m and pid_alive(int(m.group(1))):
             mine.append(os.path.join(os.path.dirname(path), name))
     try:
         return max(mine, key=os.path.getmtime) if mine else None
@@ -43,7 +43,8 @@ def live_partial(path: str) -> str | None:
         return None
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Is a process with this pid running on this host (a FILE.partial-PID's writer)?"""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -15,7 +15,7 @@ import re
 import h5py
 
 from .errors import RunFileError, reason
-from .live import _alive
+from .live import pid_alive
 from .reader import read_run
 
 
@@ -58,7 +58,7 @@ def recover_partial(path: str) -> str | None:
     found = []
     for name in os.listdir(folder):
         m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)(\.\d+)?", name)
-        if m and not _alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             found.append(os.path.join(os.path.dirname(path), name))
     if not found:
         return None
