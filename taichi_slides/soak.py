@@ -22,6 +22,7 @@ import numpy as np
 from .recorder.reader import read_run
 
 SIGNALS = (signal.SIGKILL, signal.SIGTERM, signal.SIGINT)
+GRACE_S = 30.0   # a run told to stop (SIGINT, SIGTERM) saves and exits within a batch or two
 COUNTS = ("grains_recorded", "grains_per_replica", "target_per_replica", "replicas", "avalanches",
           "mean_outflow", "mean_mass", "mean_height", "transient_grains", "transient_settled")
 
@@ -34,6 +35,16 @@ def _simulate(args: Sequence[str], env: dict | None) -> subprocess.Popen:
 def _partials(path: str) -> list[str]:
     folder, base = os.path.split(os.path.abspath(path))
     return [os.path.join(folder, n) for n in os.listdir(folder) if n.startswith(base + ".partial-")]
+
+
+def _signal_masks(pid: int) -> dict[str, str]:
+    """The kernel's view of `pid`'s signal dispositions (SigBlk, SigIgn, SigCgt), for the report
+    of a signal that did not stop the run: which of them hid it."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return {k: v.strip() for k, v in (ln.split(":", 1) for ln in f) if k in ("SigBlk", "SigIgn", "SigCgt")}
+    except OSError:
+        return {}
 
 
 def _done(path: str) -> bool:
@@ -85,6 +96,14 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
                     if sig == signal.SIGKILL and parts else 0.0
                 p.send_signal(sig)
                 leg["signal"] = signal.Signals(sig).name
+                if sig != signal.SIGKILL:
+                    try:
+                        p.wait(timeout=GRACE_S)
+                    except subprocess.TimeoutExpired:  # the run did not take it: say so, then kill
+                        leg["lost"] = _signal_masks(p.pid) or {"masks": "unreadable"}
+                        parts = _partials(path)
+                        leg["lost_s"] = (time.time() - max(os.path.getmtime(q) for q in parts)) if parts else 0.0
+                        p.kill()
         _, err = p.communicate()
         leg.update(rc=p.returncode, seconds=time.perf_counter() - start,
                    notes=[ln for ln in err.splitlines() if "adopted" in ln or "set aside" in ln])
@@ -93,6 +112,9 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
             if "does not exist" in err and not os.path.exists(path):
                 continue   # killed before its first checkpoint: nothing to resume, start afresh
             raise RuntimeError(f"leg {len(legs)} failed (exit {p.returncode}): {err.strip()[-500:]}")
+        if "lost" in leg:
+            log(f"leg {len(legs)}: the {leg['signal']} was not taken within {GRACE_S:g} s; killed instead "
+                f"(signal masks {leg['lost']})")
         log(f"leg {len(legs)}: {leg['signal'] or 'finished'} after {leg['seconds']:.1f} s "
             f"(file {size / 1e6:.1f} MB{', resumed' if resume else ''})" + "".join(f"; {n}" for n in leg["notes"]))
     faulted = time.perf_counter() - t0
@@ -111,6 +133,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
             "equal": compare(path, ref), "wall_faulted_s": faulted, "wall_once_s": once,
             "fault_cost_s": faulted - once,
             "driven_twice_estimate": int(sum(g.get("lost_s", 0.0) for g in killed) * rate),
+            "lost_signals": [g["lost"] for g in killed if "lost" in g],
             "adopted": sum(any("adopted" in n for n in g["notes"]) for g in legs),
             "set_aside": sum(any("set aside" in n for n in g["notes"]) for g in legs),
             "resume_legs": [(g["file_bytes"], g["seconds"]) for g in legs if g["resume"]]}
