@@ -18,7 +18,10 @@ Method (docs/analysis.md, "Finite-size scaling"):
   scan's edge); otherwise it is bracketed over OMEGA_BRACKET: X_inf is the midpoint
   of the values over the bracket and half their spread goes into sys.  The other
   sys sources: the same extrapolation of the local values of the other q ranges,
-  of the triples (>= 2 triples) and without the smallest pair (>= 3 pairs).
+  of the triples (>= 2 triples) and without the smallest pair (>= 3 pairs).  tau is
+  extrapolated from the local values read at the extrapolated D (`_tau_at_fixed_D`:
+  a pair's own tau hides a correction to the amplitude), with each pair's own tau(L)
+  as one more sys source.
 * Cross-check of D from the cutoff: the quantile x_p with P(X >= x_p) = 10^-3
   grows as L^D (local pairs, the same extrapolation; sys: p = 10^-2.5, 10^-3.5).
   At fixed p the quantile's share of the cutoff shifts with L (x_p / L^D solves
@@ -59,10 +62,14 @@ class Local:
     D: Estimate
     tau: Estimate
     curvature: Estimate
+    tau_at_D: Estimate | None = None    # tau read at the extrapolated D (`_tau_at_fixed_D`): what tau_inf extrapolates
 
     def to_dict(self) -> dict[str, Any]:
-        return {"L": list(self.L), "D": self.D.to_dict(), "tau": self.tau.to_dict(),
-                "curvature": self.curvature.to_dict()}
+        out = {"L": list(self.L), "D": self.D.to_dict(), "tau": self.tau.to_dict(),
+               "curvature": self.curvature.to_dict()}
+        if self.tau_at_D is not None:
+            out["tau_at_D"] = self.tau_at_D.to_dict()
+        return out
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,7 @@ class Extrapolation:
     value: Estimate
     omega: Estimate | None            # None: bracketed over OMEGA_BRACKET
     how: str
+    rows: np.ndarray | None = field(default=None, repr=False, compare=False)   # X_inf: central, replicates
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.value.to_dict(), "omega": None if self.omega is None else self.omega.to_dict(),
@@ -192,7 +200,8 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
     sys = float(np.hypot(width, other if np.isfinite(other) else 0.0))
     how = (f"omega fitted: {omega.value:.2f} +- {omega.stat:.2f}" if omega is not None else
            f"omega bracketed over [{bracket[0]}, {bracket[1]}]: half the spread of X_inf in sys")
-    return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how)
+    return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how,
+                         np.asarray(central, float))
 
 
 def _log_quantiles(chains_by_L: Mapping[int, Sequence[np.ndarray]], ps: np.ndarray, blocks: int,
@@ -314,6 +323,22 @@ def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
                             f"fall over the last three pairs")
 
 
+def _tau_at_fixed_D(q: np.ndarray, fam: Mapping[tuple, np.ndarray], subsets: Sequence[tuple],
+                    D_inf: np.ndarray, k: int = 0) -> np.ndarray:
+    """Local tau read at the extrapolated D, (R + 1, n_subsets): tau(L) = 1 + q* - sigma_L(q*) / D_inf,
+    with sigma_L(q*) the subset's line of q range k at the middle q* of that range.
+
+    A pair's own tau = 1 + q* - sigma(q*) / D(L) couples the pair's noise (and correction) in
+    D into tau.  A correction that shifts sigma(q) by the same amount at every q (one to the
+    amplitude: at mu0 = 1 sigma(1) = 1 exactly, and sigma(q) lies 0.03 above the exact line at
+    L = 32 .. 64 and 0.013 above it at 512 .. 1024) then hides in a flat tau(L) that
+    extrapolates 0.009 low; read at a fixed D the same moments show it as the trend it is.
+    Row r uses replicate r's D_inf, so D's error reaches tau."""
+    lo, hi = Q_RANGES[k]
+    qs = q[(q >= lo - 1e-9) & (q <= hi + 1e-9)].mean()
+    return np.stack([1.0 + qs - fam[t][k, :, 0] * (qs + 1.0 - fam[t][k, :, 1]) / D_inf for t in subsets], axis=1)
+
+
 def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
                    cutoff: bool = True) -> ObservableFSS:
@@ -346,18 +371,37 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
     def eff(subsets):
         return np.exp([lL[list(s)].mean() for s in subsets])
 
+    def spread(rows):
+        return [float(_std(rows[1:, i])) for i in range(rows.shape[1])]
+
     ext = []
     for j, attr in enumerate(("D", "tau", "curvature")):
-        err = [getattr(x, attr).error for x in loc_pairs]
-        rows = np.stack([fam[p][0, :, j] for p in pairs], axis=1)        # (R+1, n_pairs)
-        alts = [(eff(pairs), np.stack([fam[p][k, :, j] for p in pairs], axis=1), err)
-                for k in range(1, len(Q_RANGES))]
+        if attr == "tau":   # read at the extrapolated D (`_tau_at_fixed_D`); each pair's own tau is a sys source
+            def local_rows(subsets, k=0):
+                return _tau_at_fixed_D(q, fam, subsets, ext[0].rows, k)
+        else:
+            def local_rows(subsets, k=0):
+                return np.stack([fam[t][k, :, j] for t in subsets], axis=1)   # (R+1, n_subsets)
+        rows = local_rows(pairs)
+        err = spread(rows) if attr == "tau" else [getattr(x, attr).error for x in loc_pairs]
+        alts = [(eff(pairs), local_rows(pairs, k), err) for k in range(1, len(Q_RANGES))]
         if len(triples) >= 2:
-            alts.append((eff(triples), np.stack([fam[t][0, :, j] for t in triples], axis=1),
-                         [getattr(x, attr).error for x in loc_triples]))
+            tri = local_rows(triples)
+            alts.append((eff(triples), tri, spread(tri) if attr == "tau"
+                         else [getattr(x, attr).error for x in loc_triples]))
         if len(pairs) >= 3:
             alts.append((eff(pairs)[1:], rows[:, 1:], err[1:]))
+        if attr == "tau":
+            alts.append((eff(pairs), np.stack([fam[p][0, :, 1] for p in pairs], axis=1),
+                         [x.tau.error for x in loc_pairs]))
         ext.append(extrapolate(eff(pairs), rows, err, alts))
+    def at_D(subsets, locs):   # each subset's tau at D_inf, its sys from the other q ranges
+        fams = [_tau_at_fixed_D(q, fam, subsets, ext[0].rows, k) for k in range(len(Q_RANGES))]
+        return [Local(x.L, x.D, x.tau, x.curvature, Estimate(
+            float(fams[0][0, i]), float(_std(fams[0][1:, i])),
+            float(systematic(np.array([f[0, i] for f in fams]), np.stack([f[1:, i] for f in fams], axis=1)))))
+            for i, x in enumerate(locs)]
+    loc_pairs, loc_triples = at_D(pairs, loc_pairs), at_D(triples, loc_triples)
     verdict, reason = _verdict(ext[2].value, loc_pairs)
     cut = quantile_growth({L: chains_by_L[L] for L in Ls}, blocks, replicates, seed) if cutoff else None
     return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut)

@@ -56,8 +56,9 @@ def local_exponents(data, path, partial=""):
                 om = _omega(r, name)
                 loc = _pairs(r)
                 x = np.array([np.sqrt(p["L"][0] * p["L"][1]) ** -om for p in loc])
-                y = np.array([p[name]["value"] for p in loc])
-                e = np.array([p[name]["error"] for p in loc])
+                key = "tau_at_D" if name == "tau" and "tau_at_D" in loc[0] else name   # what tau_inf extrapolates
+                y = np.array([p[key]["value"] for p in loc])
+                e = np.array([p[key]["error"] for p in loc])
                 c = _color(mu, k)
                 ax.errorbar(x, y, e, fmt="o", color=c, ms=4, capsize=2, label=f"mu0 = {mu}: local (L, 2L)")
                 X = r[name]

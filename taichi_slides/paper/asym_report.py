@@ -121,14 +121,17 @@ def markdown(data, made: str, machine: str, partial: str) -> str:
           "slopes extrapolate to D. The fixed-p quantile (P = 10^-3 at every L) slides along the cutoff as L grows "
           "and reads low (in the limit it stops growing); it is listed, never counted as a confirmation.", ""]
     L += ["### Local values (pairs, then triples)", "",
-          "| mu0 | observable | L | D | tau | c |", "|---|---|---|---|---|---|"]
+          "tau: each subset's own fit; tau at D_inf: its line read at the extrapolated D, the values that "
+          "tau_inf extrapolates (docs/analysis.md).", "",
+          "| mu0 | observable | L | D | tau | tau at D_inf | c |", "|---|---|---|---|---|---|---|"]
     for mu, per in exps.items():
         for o in OBS:
             if o not in per:
                 continue
             for x in per[o]["local"]:
+                at_D = _e(x["tau_at_D"]) if "tau_at_D" in x else "-"
                 L.append(f"| {mu} | {o} | {', '.join(map(str, x['L']))} | {_e(x['D'])} | {_e(x['tau'])} | "
-                         f"{_e(x['curvature'], 4)} |")
+                         f"{at_D} | {_e(x['curvature'], 4)} |")
     L += ["", "### Statistics", "",
           "Target: relative stat error of the q = 4 moment of size at the largest L <= 1 %.", "",
           "| mu0 | L used | largest L | rel. stat error of <s^4> | analysis s |", "|---|---|---|---|---|"]

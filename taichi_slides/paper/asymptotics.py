@@ -33,10 +33,12 @@ class Size:
 
 
 # (mode -> group -> {(mu0, L): Size}); the keys list every point of the group
-def _fss_grid(Ls, grains, replicas, transient_l2, extra=()):
+def _fss_grid(Ls, grains, replicas, transient_l2, extra=(), grains_at=None):
     grid = {(mu0, L): Size(grains(L), replicas, transient_l2) for mu0 in FSS_MU0 for L in Ls}
     for mu0, L in extra:
         grid[(mu0, L)] = Size(grains(L), replicas, transient_l2)
+    for key, n in (grains_at or {}).items():   # points that need more grains than the rule gives
+        grid[key] = Size(n, replicas, transient_l2)
     return grid
 
 
@@ -49,10 +51,12 @@ PLANS = {
     # error of 1 % (measured: 1.1 % with 10^6 grains at L = 256, and the error grows about
     # like L^(D (tau - 1) / 2) ~ L^0.25); the transient of one L^2 is checked afterwards
     # (first half of the record against its second half), and extended where it fails.
+    # At mu0 = 1 (the heaviest tail, tau_s = 4/3 and D_s = 3/2) 2 x 2 x 10^6 grains gave
+    # 1.36 % at L = 1024, so that point takes 2 x 4 x 10^6 (1.36 % / sqrt(2) = 0.96 %).
     "full": {
         "fss": _fss_grid((32, 64, 128, 256, 512, 1024),
                          lambda L: 2_000_000 if L <= 1024 else 3_000_000, 2, 1.0,
-                         extra=[(0.7, 2048)]),
+                         extra=[(0.7, 2048)], grains_at={(1.0, 1024): 4_000_000}),
         "star": _star_grid((32, 64, 128, 256, 512), 500_000, 2, 4.0),
     },
     "smoke": {
