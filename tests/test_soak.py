@@ -18,3 +18,55 @@ def test_a_run_cut_many_times_equals_the_run_done_in_one_go(tmp_path):
     # kills come at random moments: on a quick machine the run can finish before all 8 land
     assert 3 <= r["faults"] <= 8 and r["grains_per_replica"] == 1_000_000
     assert r["equal"] == {"records": True, "state": True, "summary": True}
+
+
+@pytest.mark.slow
+def test_a_sigkilled_inline_writer_leaves_a_partial_that_the_resume_adopts(tmp_path):
+    # A SIGKILL of a run that writes its own file (--writer inline: the default when every core
+    # runs kernels) leaves HDF5's "open for write" flag in the partial's superblock, and HDF5
+    # refuses such a file.  The resume clears the flag of a dead run's partial (as h5clear -s
+    # would), adopts its last checkpoint instead of setting it aside, and ends equal to the run
+    # done in one go.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from taichi_slides.recorder.errors import RunFileError
+    from taichi_slides.recorder.recovery import clear_open_for_write
+    from taichi_slides.recorder.reader import read_run
+    from taichi_slides.soak import compare
+
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    run = ["--L", "32", "--mu0", "0.7", "--replicas", "1", "--threads", "1", "--grains", "6000000",
+           "--transient", "1000", "--init", "random", "--seed", "5", "--writer", "inline", "--quiet"]
+    once, cut = tmp_path / "once.h5", tmp_path / "cut.h5"
+    p = subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", *run, "--out", str(cut)], env=env)
+    copy, recorded = tmp_path / "copy.h5", 0
+    deadline = time.time() + 120
+    while not recorded and p.poll() is None and time.time() < deadline:   # until a checkpoint holds records
+        time.sleep(0.2)
+        found = [n for n in os.listdir(tmp_path) if n.startswith("cut.h5.partial-")]
+        if not found:
+            continue
+        partial = tmp_path / found[0]
+        copy.write_bytes(partial.read_bytes())   # a copy taken mid-write may be torn: try again
+        with open(copy, "rb") as f:
+            assert f.read(12)[11] & 1       # the flag of a file open for write
+        assert clear_open_for_write(str(copy)) and not clear_open_for_write(str(copy))
+        try:
+            recorded = int(read_run(str(copy), records=False).state["recorded"])
+        except RunFileError:
+            continue
+    assert p.poll() is None, "the run ended before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    with open(partial, "rb") as f:
+        assert f.read(12)[11] & 1       # ... which a killed writer leaves behind
+    res = subprocess.run([sys.executable, "-m", "taichi_slides.simulate", "--resume", "--out", str(cut), "--quiet"],
+                         env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "adopted" in res.stderr and "damaged" not in res.stderr, res.stderr
+    assert subprocess.run([sys.executable, "-m", "taichi_slides.simulate", *run, "--out", str(once)],
+                          env=env).returncode == 0
+    assert compare(str(cut), str(once)) == {"records": True, "state": True, "summary": True}

@@ -19,6 +19,70 @@ from .live import pid_alive
 from .reader import read_run
 
 
+_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_OPEN_FOR_WRITE = 0x01   # superblock v2/v3 "file consistency flags": set while a writer has the file open
+
+
+def lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 hashlittle, the checksum of HDF5's metadata (H5_checksum_lookup3)."""
+    M = 0xFFFFFFFF
+
+    def rot(x, k):
+        return ((x << k) | (x >> (32 - k))) & M
+
+    a = b = c = (0xDEADBEEF + len(data) + initval) & M
+    n, off = len(data), 0
+    while n > 12:
+        a = (a + int.from_bytes(data[off:off + 4], "little")) & M
+        b = (b + int.from_bytes(data[off + 4:off + 8], "little")) & M
+        c = (c + int.from_bytes(data[off + 8:off + 12], "little")) & M
+        a = (a - c) & M; a ^= rot(c, 4); c = (c + b) & M      # noqa: E702 (mix, as in lookup3.c)
+        b = (b - a) & M; b ^= rot(a, 6); a = (a + c) & M      # noqa: E702
+        c = (c - b) & M; c ^= rot(b, 8); b = (b + a) & M      # noqa: E702
+        a = (a - c) & M; a ^= rot(c, 16); c = (c + b) & M     # noqa: E702
+        b = (b - a) & M; b ^= rot(a, 19); a = (a + c) & M     # noqa: E702
+        c = (c - b) & M; c ^= rot(b, 4); b = (b + a) & M      # noqa: E702
+        n, off = n - 12, off + 12
+    if n == 0:
+        return c
+    tail = data[off:] + bytes(12 - n)
+    a = (a + int.from_bytes(tail[0:4], "little")) & M
+    b = (b + int.from_bytes(tail[4:8], "little")) & M
+    c = (c + int.from_bytes(tail[8:12], "little")) & M
+    c ^= b; c = (c - rot(b, 14)) & M      # noqa: E702 (final)
+    a ^= c; a = (a - rot(c, 11)) & M      # noqa: E702
+    b ^= a; b = (b - rot(a, 25)) & M      # noqa: E702
+    c ^= b; c = (c - rot(b, 16)) & M      # noqa: E702
+    a ^= c; a = (a - rot(c, 4)) & M       # noqa: E702
+    b ^= a; b = (b - rot(a, 14)) & M      # noqa: E702
+    c ^= b; c = (c - rot(b, 24)) & M      # noqa: E702
+    return c
+
+
+def clear_open_for_write(path: str) -> bool:
+    """Clear the "open for write" flag that a writer killed outright (SIGKILL, power loss) leaves
+    in the superblock, as `h5clear -s` does, so that HDF5 opens the file again; True if it was set.
+
+    Only for a dead process's partial: its data up to the last checkpoint were flushed, and
+    what came after is checked (metadata checksums, Fletcher-32 on records) and trimmed by the
+    resume.  The superblock is left alone unless its own checksum verifies (version 2 or 3)."""
+    with open(path, "r+b") as f:
+        head = f.read(12)
+        if len(head) < 12 or head[:8] != _SIGNATURE or head[8] not in (2, 3) or not head[11] & _OPEN_FOR_WRITE:
+            return False
+        size = 12 + 4 * head[9]                         # four addresses of `size of offsets` bytes
+        body = head + f.read(size - 12)
+        stored = f.read(4)
+        if len(body) != size or len(stored) != 4 or lookup3(body) != int.from_bytes(stored, "little"):
+            return False
+        body = body[:11] + bytes([head[11] & ~_OPEN_FOR_WRITE & 0xFF]) + body[12:]
+        f.seek(0)
+        f.write(body + lookup3(body).to_bytes(4, "little"))
+        f.flush()
+        os.fsync(f.fileno())
+    return True
+
+
 def _progress(d) -> tuple:
     st = d.state
     return (bool(st["transient_done"]), int(st["recorded"]), int(st["grains"].sum()))
@@ -70,6 +134,7 @@ def recover_partial(path: str) -> str | None:
     best = None
     for p in sorted(found, key=os.path.getmtime, reverse=True):
         try:
+            clear_open_for_write(p)   # its writer died with it open (an inline writer's SIGKILL)
             d = read_run(p, records=False)
             if current is not None and not _same_run(d, current):
                 said.append(f"left {os.path.basename(p)} alone (a different run than {base})")
