@@ -176,12 +176,14 @@ def _fss_table(result: dict[str, Any]) -> str:
     for mu, obs in result["exponents"].items():
         for k, r in obs.items():
             lines.append(f"mu0 = {mu}, {k}, L = {r['L']}: {r['verdict']} ({r['reason']})")
-            lines.append(f"  {'L':<16} {'D':>24} {'tau':>24} {'curvature':>24}")
+            cols = ("D", "tau", "tau_at_D", "curvature")   # tau_at_D: what tau_inf extrapolates
+            lines.append(f"  {'L':<16} " + " ".join(f"{'tau at D_inf' if x == 'tau_at_D' else x:>24}" for x in cols))
             for loc in r["local"]:
-                lines.append(f"  {str(loc['L']):<16} " + " ".join(f"{_fmt(loc[x]):>24}"
-                                                                  for x in ("D", "tau", "curvature")))
-            lines.append(f"  {'L -> inf':<16} " + " ".join(f"{_fmt(r[x]):>24}" for x in ("D", "tau", "curvature"))
-                         + f"   [{r['extrapolation']['D']['how']}]")
+                lines.append(f"  {str(loc['L']):<16} " + " ".join(
+                    f"{_fmt(loc[x]) if x in loc else '-':>24}" for x in cols))
+            lines.append(f"  {'L -> inf':<16} " + " ".join(
+                f"{_fmt(r['tau' if x == 'tau_at_D' else x]) if x != 'tau' else '':>24}" for x in cols)
+                + f"   [{r['extrapolation']['D']['how']}]")
             scaled = r.get("cutoff_scaled")
             if scaled is not None:
                 lines.append(f"  cross-check: D from the scaled quantile P(X >= x_p) = {scaled['p0']:g} "
@@ -193,6 +195,8 @@ def _fss_table(result: dict[str, Any]) -> str:
             if c is not None:
                 lines.append(f"  collapse: multifractal {_n(c['multifractal']['measure'], '.3g')}, FSS "
                              f"{_n(c['fss']['measure'], '.3g')} (D = {_n(c['fss']['D'], '.3f')})")
+    lines.append("tau: each subset's own fit; tau at D_inf: its line read at the extrapolated D, which tau_inf "
+                 "extrapolates (each subset's own tau is a sys source)")
     lines.append("errors: value +- stat (block bootstrap) +- sys (q range, pairs against triples; for L -> inf also "
                  "the omega bracket; docs/analysis.md, Finite-size scaling)")
     return "\n".join(lines)
