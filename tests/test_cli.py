@@ -336,6 +336,24 @@ def test_a_killed_runs_partial_file_can_be_resumed(tmp_path):
     assert [leg["resume"] for leg in legs] == [False, True] and legs[1]["grains"] == 2000 - n
 
 
+def test_a_killed_runs_copy_no_further_than_the_file_is_removed_a_damaged_one_set_aside(tmp_path):
+    # A fault in a resume's first seconds leaves its copy of FILE, no further on: recovery
+    # removes it (it holds nothing FILE lacks); a damaged partial is only renamed.
+    from taichi_slides.recorder.recovery import recover_partial
+    out = tmp_path / "r.h5"
+    assert run_cli(*SMALL, "--grains", 500, "--out", out) == 0
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    copy, broken = tmp_path / f"r.h5.partial-{gone.pid}", tmp_path / f"r.h5.partial-{gone.pid}.1"
+    copy.write_bytes(out.read_bytes())
+    broken.write_bytes(b"not hdf5")
+    before = out.read_bytes()
+    note = recover_partial(str(out))
+    assert f"removed {copy.name}" in note and "set aside the damaged" in note, note
+    assert not copy.exists() and not broken.exists() and (tmp_path / f"r.h5.damaged-{gone.pid}.1").exists()
+    assert out.read_bytes() == before
+
+
 def test_no_arguments_runs_the_default_scene(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert run_cli("--grains", 3000) == 0  # the default scene, shortened

@@ -131,19 +131,24 @@ def lookup3(data: bytes, initval: int = 0) -> int:
     return c
 
 
+def closed_superblock(head: bytes) -> bytes:
+    """The superblock at the start of `head` (a file's first 64 bytes) as a closed file has it:
+    the consistency flags zeroed, the checksum recomputed; b"" unless it is version 2 or 3."""
+    if head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3):
+        return b""
+    end = 12 + 4 * head[9]                      # base, extension, EOF, root addresses
+    sb = bytearray(head[:end])
+    sb[SUPERBLOCK_FLAGS] = 0
+    return bytes(sb) + lookup3(bytes(sb)).to_bytes(4, "little")
+
+
 class ClosedView(io.FileIO):
     """A read-only file whose HDF5 superblock reads as closed (see above); h5py opens it as a
     file object (`h5py.File(ClosedView(path), "r")`)."""
 
     def __init__(self, path: str):
         super().__init__(path, "rb")
-        head = os.pread(self.fileno(), 64, 0)
-        self.patch = b""
-        if head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] in (2, 3):
-            end = 12 + 4 * head[9]                      # base, extension, EOF, root addresses
-            sb = bytearray(head[:end])
-            sb[SUPERBLOCK_FLAGS] = 0
-            self.patch = bytes(sb) + lookup3(bytes(sb)).to_bytes(4, "little")
+        self.patch = closed_superblock(os.pread(self.fileno(), 64, 0))
 
     def readinto(self, buf) -> int:
         at = self.tell()

@@ -2,8 +2,9 @@
 `NAME.partial-PID` holds the newest consistent data, up to its last checkpoint.
 
 `recover_partial` (what `simulate --resume` calls first) adopts the newest such file
-of a dead process when it reads back whole and is further on than NAME, and sets
-aside (renames, never deletes) one that is damaged or behind.  Only for runs on this
+of a dead process when it reads back whole and is further on than NAME, removes one of
+the same run that is no further on (it holds nothing NAME lacks), and sets aside
+(renames, never deletes) one that is damaged.  Only for runs on this
 host: a PID says nothing about another machine's processes.
 """
 from __future__ import annotations
@@ -15,48 +16,8 @@ import re
 import h5py
 
 from .errors import RunFileError, reason
-from .live import pid_alive
+from .live import SUPERBLOCK_FLAGS, closed_superblock, lookup3, pid_alive
 from .reader import read_run
-
-
-_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_OPEN_FOR_WRITE = 0x01   # superblock v2/v3 "file consistency flags": set while a writer has the file open
-
-
-def lookup3(data: bytes, initval: int = 0) -> int:
-    """Bob Jenkins' lookup3 hashlittle, the checksum of HDF5's metadata (H5_checksum_lookup3)."""
-    M = 0xFFFFFFFF
-
-    def rot(x, k):
-        return ((x << k) | (x >> (32 - k))) & M
-
-    a = b = c = (0xDEADBEEF + len(data) + initval) & M
-    n, off = len(data), 0
-    while n > 12:
-        a = (a + int.from_bytes(data[off:off + 4], "little")) & M
-        b = (b + int.from_bytes(data[off + 4:off + 8], "little")) & M
-        c = (c + int.from_bytes(data[off + 8:off + 12], "little")) & M
-        a = (a - c) & M; a ^= rot(c, 4); c = (c + b) & M      # noqa: E702 (mix, as in lookup3.c)
-        b = (b - a) & M; b ^= rot(a, 6); a = (a + c) & M      # noqa: E702
-        c = (c - b) & M; c ^= rot(b, 8); b = (b + a) & M      # noqa: E702
-        a = (a - c) & M; a ^= rot(c, 16); c = (c + b) & M     # noqa: E702
-        b = (b - a) & M; b ^= rot(a, 19); a = (a + c) & M     # noqa: E702
-        c = (c - b) & M; c ^= rot(b, 4); b = (b + a) & M      # noqa: E702
-        n, off = n - 12, off + 12
-    if n == 0:
-        return c
-    tail = data[off:] + bytes(12 - n)
-    a = (a + int.from_bytes(tail[0:4], "little")) & M
-    b = (b + int.from_bytes(tail[4:8], "little")) & M
-    c = (c + int.from_bytes(tail[8:12], "little")) & M
-    c ^= b; c = (c - rot(b, 14)) & M      # noqa: E702 (final)
-    a ^= c; a = (a - rot(c, 11)) & M      # noqa: E702
-    b ^= a; b = (b - rot(a, 25)) & M      # noqa: E702
-    c ^= b; c = (c - rot(b, 16)) & M      # noqa: E702
-    a ^= c; a = (a - rot(c, 4)) & M       # noqa: E702
-    b ^= a; b = (b - rot(a, 14)) & M      # noqa: E702
-    c ^= b; c = (c - rot(b, 24)) & M      # noqa: E702
-    return c
 
 
 def clear_open_for_write(path: str) -> bool:
@@ -65,19 +26,16 @@ def clear_open_for_write(path: str) -> bool:
 
     Only for a dead process's partial: its data up to the last checkpoint were flushed, and
     what came after is checked (metadata checksums, Fletcher-32 on records) and trimmed by the
-    resume.  The superblock is left alone unless its own checksum verifies (version 2 or 3)."""
+    resume.  The superblock (`live.closed_superblock`, what a live reader sees in memory) is
+    written only where its own checksum verifies."""
     with open(path, "r+b") as f:
-        head = f.read(12)
-        if len(head) < 12 or head[:8] != _SIGNATURE or head[8] not in (2, 3) or not head[11] & _OPEN_FOR_WRITE:
+        head = f.read(64)
+        closed = closed_superblock(head)
+        if not closed or not head[SUPERBLOCK_FLAGS] or \
+                lookup3(head[:len(closed) - 4]) != int.from_bytes(head[len(closed) - 4:len(closed)], "little"):
             return False
-        size = 12 + 4 * head[9]                         # four addresses of `size of offsets` bytes
-        body = head + f.read(size - 12)
-        stored = f.read(4)
-        if len(body) != size or len(stored) != 4 or lookup3(body) != int.from_bytes(stored, "little"):
-            return False
-        body = body[:11] + bytes([head[11] & ~_OPEN_FOR_WRITE & 0xFF]) + body[12:]
         f.seek(0)
-        f.write(body + lookup3(body).to_bytes(4, "little"))
+        f.write(closed)
         f.flush()
         os.fsync(f.fileno())
     return True
@@ -140,8 +98,12 @@ def recover_partial(path: str) -> str | None:
                 said.append(f"left {os.path.basename(p)} alone (a different run than {base})")
                 continue
             if best is not None or (current is not None and _progress(d) <= _progress(current)):
-                said.append(f"set aside {os.path.basename(p)} as {os.path.basename(_aside(p, 'stale'))} "
-                            f"(no further than {base})")
+                # the same run, no further on: it holds nothing that the newer file lacks (records
+                # and state are a function of the configuration and seed), so it goes; kept, each
+                # fault in a resume's first seconds would leave a whole copy of a growing file
+                os.remove(p)
+                said.append(f"removed {os.path.basename(p)} (a killed run's copy, no further than "
+                            f"{base if best is None else os.path.basename(best[0])})")
                 continue
             verify_records(p, int(d.state["recorded"]))
         except RunFileError as exc:
