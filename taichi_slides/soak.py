@@ -101,12 +101,15 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
                         p.wait(timeout=GRACE_S)
                     except subprocess.TimeoutExpired:  # the run did not take it: say so, then kill
                         leg["lost"] = _signal_masks(p.pid) or {"masks": "unreadable"}
-                        parts = _partials(path)
-                        leg["lost_s"] = (time.time() - max(os.path.getmtime(q) for q in parts)) if parts else 0.0
+                        try:
+                            parts = _partials(path)
+                            leg["lost_s"] = (time.time() - max(os.path.getmtime(q) for q in parts)) if parts else 0.0
+                        except OSError:   # renamed meanwhile: the run was saving after all
+                            leg["lost_s"] = 0.0
                         p.kill()
         _, err = p.communicate()
         leg.update(rc=p.returncode, seconds=time.perf_counter() - start,
-                   notes=[ln for ln in err.splitlines() if "adopted" in ln or "set aside" in ln])
+                   notes=[ln for ln in err.splitlines() if any(w in ln for w in ("adopted", "set aside", "removed"))])
         legs.append(leg)
         if leg["signal"] is None and p.returncode not in (0,):
             if "does not exist" in err and not os.path.exists(path):
@@ -128,6 +131,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     rate = float(d.summary.get("grains_per_second") or 0.0)   # all replicas, per second of the last leg
     killed = [g for g in legs if g["signal"]]
     return {"faults": len(killed), "by_signal": {s.name: sum(g["signal"] == s.name for g in legs) for s in SIGNALS},
+            "lost_then_killed": sum("lost" in g for g in killed),
             "legs": len(legs), "grains_per_replica": int(d.state["recorded"]),
             "replicas": int(d.state["grains"].shape[0]),
             "equal": compare(path, ref), "wall_faulted_s": faulted, "wall_once_s": once,

@@ -47,6 +47,7 @@ from typing import Any
 from .config import ConfigError
 from .recorder.live import pid_alive
 from .recorder.reader import read_run
+from .recorder.recovery import clear_open_for_write
 from .scenes import SCENES
 
 try:
@@ -296,6 +297,7 @@ def adopt_partial(point: Point) -> str | None:
     if not found or os.path.lexists(point.file):
         return None
     newest = max(found, key=os.path.getmtime)
+    clear_open_for_write(newest)   # a writer killed outright leaves it marked open (recorder.recovery)
     os.rename(newest, point.file)
     return newest
 

@@ -1,6 +1,8 @@
 """Sweeps: specs and --set grids, the index, failures, re-runs, resume, stale and damaged files."""
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -234,6 +236,11 @@ def test_a_partial_file_left_by_a_killed_point_is_adopted_and_continued(tmp_path
         runtime.init("cpu", threads=THREADS)
     with h5py.File(cut, "r+") as f:
         f.attrs["status"] = "running"  # as a killed run leaves it
+    # ... and marked open for write in its superblock, as a writer killed outright leaves it
+    subprocess.run([sys.executable, "-c", f"import h5py, os; f = h5py.File({str(cut)!r}, 'r+'); f.flush(); os._exit(0)"],
+                   check=True)
+    with open(cut, "rb") as fh:
+        assert fh.read(12)[11] & 1
     dead = 2**22 + 12345  # above Linux's largest PID
     os.rename(cut, p.file + f".partial-{dead}")
     assert sw.main(["--scene", "fig6", "--set", "mu0=0.6", "--dir", str(d), "--workers", "0",

@@ -394,7 +394,13 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
         if attr == "tau":
             alts.append((eff(pairs), np.stack([fam[p][0, :, 1] for p in pairs], axis=1),
                          [x.tau.error for x in loc_pairs]))
-        ext.append(extrapolate(eff(pairs), rows, err, alts))
+        e = extrapolate(eff(pairs), rows, err, alts)
+        if attr == "tau":   # D's stat reaches tau through the replicates; its sys is carried here
+            D = ext[0].value
+            moved = extrapolate(eff(pairs), _tau_at_fixed_D(q, fam, pairs, ext[0].rows + D.sys), err).value.value
+            e = Extrapolation(Estimate(e.value.value, e.value.stat, float(np.hypot(e.value.sys, moved - e.value.value))),
+                              e.omega, e.how + "; D's sys carried into tau", e.rows)
+        ext.append(e)
     def at_D(subsets, locs):   # each subset's tau at D_inf, its sys from the other q ranges
         fams = [_tau_at_fixed_D(q, fam, subsets, ext[0].rows, k) for k in range(len(Q_RANGES))]
         return [Local(x.L, x.D, x.tau, x.curvature, Estimate(

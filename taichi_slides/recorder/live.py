@@ -134,9 +134,11 @@ def lookup3(data: bytes, initval: int = 0) -> int:
 def closed_superblock(head: bytes) -> bytes:
     """The superblock at the start of `head` (a file's first 64 bytes) as a closed file has it:
     the consistency flags zeroed, the checksum recomputed; b"" unless it is version 2 or 3."""
-    if head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3):
+    if len(head) < 12 or head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3) or head[9] not in (4, 8):
         return b""
     end = 12 + 4 * head[9]                      # base, extension, EOF, root addresses
+    if len(head) < end + 4:
+        return b""
     sb = bytearray(head[:end])
     sb[SUPERBLOCK_FLAGS] = 0
     return bytes(sb) + lookup3(bytes(sb)).to_bytes(4, "little")

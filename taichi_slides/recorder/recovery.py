@@ -16,28 +16,33 @@ import re
 import h5py
 
 from .errors import RunFileError, reason
-from .live import SUPERBLOCK_FLAGS, closed_superblock, lookup3, pid_alive
+from .live import SUPERBLOCK_FLAGS, ClosedView, closed_superblock, lookup3, pid_alive
 from .reader import read_run
 
 
 def clear_open_for_write(path: str) -> bool:
     """Clear the "open for write" flag that a writer killed outright (SIGKILL, power loss) leaves
-    in the superblock, as `h5clear -s` does, so that HDF5 opens the file again; True if it was set.
+    in the superblock, as `h5clear -s` does, so that HDF5 opens the file again; True if it was
+    set and is now cleared.
 
-    Only for a dead process's partial: its data up to the last checkpoint were flushed, and
-    what came after is checked (metadata checksums, Fletcher-32 on records) and trimmed by the
-    resume.  The superblock (`live.closed_superblock`, what a live reader sees in memory) is
-    written only where its own checksum verifies."""
-    with open(path, "r+b") as f:
-        head = f.read(64)
-        closed = closed_superblock(head)
-        if not closed or not head[SUPERBLOCK_FLAGS] or \
-                lookup3(head[:len(closed) - 4]) != int.from_bytes(head[len(closed) - 4:len(closed)], "little"):
-            return False
-        f.seek(0)
-        f.write(closed)
-        f.flush()
-        os.fsync(f.fileno())
+    Only for a dead process's partial that is being adopted: its data up to the last
+    checkpoint were flushed, and what came after is checked (metadata checksums, Fletcher-32
+    on records) and trimmed by the resume.  The superblock (`live.closed_superblock`, what a
+    live reader sees in memory) is written only where its own checksum verifies."""
+    try:
+        with open(path, "r+b") as f:
+            head = f.read(64)
+            closed = closed_superblock(head)
+            n = len(closed) - 4
+            if not closed or not head[SUPERBLOCK_FLAGS] or \
+                    lookup3(head[:n]) != int.from_bytes(head[n:n + 4], "little"):
+                return False
+            f.seek(0)
+            f.write(closed)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError:
+        return False
     return True
 
 
@@ -51,10 +56,11 @@ def _same_run(a, b) -> bool:
         json.dumps(b.run, sort_keys=True, default=str)
 
 
-def verify_records(path: str, recorded: int) -> None:
-    """Read every record chunk up to `recorded` (HDF5 checks each Fletcher-32); RunFileError if any fails."""
+def verify_records(path: str, recorded: int, live: bool = False) -> None:
+    """Read every record chunk up to `recorded` (HDF5 checks each Fletcher-32); RunFileError if
+    any fails.  live: through `live.ClosedView` (a file a killed writer left marked open)."""
     try:
-        with h5py.File(path, "r") as f:
+        with h5py.File(ClosedView(path), "r") if live else h5py.File(path, "r") as f:
             for ds in f["records"].values():
                 for start in range(0, recorded, 1 << 20):
                     ds[:, start:start + (1 << 20)]
@@ -74,8 +80,11 @@ def _aside(path: str, why: str) -> str:
 
 
 def recover_partial(path: str) -> str | None:
-    """Adopt or set aside the partials that dead runs left beside `path`; one line saying
-    what was done, or None when there were none."""
+    """Adopt, remove or set aside the partials that dead runs left beside `path`; one line
+    saying what was done, or None when there were none.
+
+    They are read through `live.ClosedView` (a writer killed outright leaves its file marked
+    open, and HDF5 refuses it), and only the one adopted is written: its flag cleared."""
     folder, base = os.path.split(os.path.abspath(path))
     found = []
     for name in os.listdir(folder):
@@ -91,28 +100,32 @@ def recover_partial(path: str) -> str | None:
     said = []
     best = None
     for p in sorted(found, key=os.path.getmtime, reverse=True):
+        name = os.path.basename(p)
         try:
-            clear_open_for_write(p)   # its writer died with it open (an inline writer's SIGKILL)
-            d = read_run(p, records=False)
-            if current is not None and not _same_run(d, current):
-                said.append(f"left {os.path.basename(p)} alone (a different run than {base})")
+            d = read_run(p, records=False, live=True)
+            ref, ref_name = (best[1], os.path.basename(best[0])) if best is not None else (current, base)
+            if ref is not None and not _same_run(d, ref):
+                said.append(f"left {name} alone (a different run than {ref_name})")
                 continue
-            if best is not None or (current is not None and _progress(d) <= _progress(current)):
-                # the same run, no further on: it holds nothing that the newer file lacks (records
-                # and state are a function of the configuration and seed), so it goes; kept, each
+            if ref is not None and _progress(d) <= _progress(ref):
+                # the same run, no further on: it holds nothing the newer file lacks (records and
+                # state are a function of the configuration and seed), so it goes; kept, every
                 # fault in a resume's first seconds would leave a whole copy of a growing file
                 os.remove(p)
-                said.append(f"removed {os.path.basename(p)} (a killed run's copy, no further than "
-                            f"{base if best is None else os.path.basename(best[0])})")
+                said.append(f"removed {name} (a killed run's copy, no further than {ref_name})")
                 continue
-            verify_records(p, int(d.state["recorded"]))
+            if best is not None:   # further on than the newer one adopted: keep it, renamed
+                said.append(f"set aside {name} as {os.path.basename(_aside(p, 'stale'))} (older than "
+                            f"{ref_name}, yet further on)")
+                continue
+            verify_records(p, int(d.state["recorded"]), live=True)
         except RunFileError as exc:
-            said.append(f"set aside the damaged {os.path.basename(p)} as "
-                        f"{os.path.basename(_aside(p, 'damaged'))} ({exc})")
+            said.append(f"set aside the damaged {name} as {os.path.basename(_aside(p, 'damaged'))} ({exc})")
             continue
         best = (p, d)
     if best is not None:
         p, d = best
+        clear_open_for_write(p)   # its writer died with it open (an inline writer's SIGKILL)
         os.replace(p, path)
         said.insert(0, f"adopted {os.path.basename(p)}, left by a killed run at its last checkpoint "
                        f"({int(d.state['recorded']):,} grains recorded per replica"
