@@ -194,18 +194,22 @@ def run(mode: str, runs_dir: Path, progress, workers: int = 0, scheduler: str | 
     return camp
 
 
-def from_index(mode: str, runs_dir: Path, progress=None, profile_dir: Path | None = None) -> Campaign:
-    """The campaign from the done points of RUNS/index.json, read only (no run started):
-    for outputs from a folder a sweep is still filling.  Drifting points whose extension
-    has not run stay refused ("extension pending")."""
-    from taichi_slides.sweep import INDEX_NAME, Point
-    entries = json.loads((runs_dir / INDEX_NAME).read_text())["points"]
+def from_files(mode: str, runs_dir: Path, progress=None, profile_dir: Path | None = None) -> Campaign:
+    """The campaign from the points whose files are done in RUNS, read only (no run started):
+    for outputs from a folder a sweep is still filling.  Every point of the plan is found by
+    its configuration's hash and probed (RUNS/index.json says only what the last sweep run);
+    an extension counts where its file exists.  Drifting points whose extension has not run
+    stay refused ("extension pending")."""
+    from taichi_slides import sweep as sw
+    base = plan.asymptotics_points(mode)
+    every = {(p.grid["group"], p.grid["mu0"], p.grid["L"]): EXTEND_SCALE for p in base}
+    labels = {p.label for p in base}
     pts = []
-    for e in entries:
-        p = Point(e["label"], e["grid"], [], [])
-        p.status, p.file, p.wall_seconds = e["status"], str(runs_dir / e["file"]) if e["file"] else None, \
-            e["wall_seconds"]
-        pts.append(p)
+    for p in base + [p for p in plan.asymptotics_points(mode, extended=every) if p.label not in labels]:
+        sw.resolve(p, str(runs_dir))
+        sw.probe(p)
+        if p.label in labels or os.path.lexists(p.file):
+            pts.append(p)
     cache = _ReadOnlyCache(runs_dir)
     extended = {(p.grid["group"], p.grid["mu0"], p.grid["L"]): EXTEND_SCALE for p in pts if "transient-x" in p.label}
     checked = check_points(pts, mode, cache, extended, progress)
@@ -289,7 +293,7 @@ def main(a, Progress, load) -> int:
     a.media_dir.mkdir(parents=True, exist_ok=True)
     try:
         if a.no_run:
-            camp = from_index(a.mode, a.runs_dir, progress)
+            camp = from_files(a.mode, a.runs_dir, progress)
         else:
             camp = run(a.mode, a.runs_dir, progress, a.workers, a.scheduler)
         data = asym_numbers.analyse(camp, progress)
@@ -314,6 +318,7 @@ def partial_note(camp: Campaign, data: dict) -> str:
         return ""
     Ls = {mu: s["L"] for mu, s in data["stats"].items()}
     star = data["mu0_star"]["L"] if data["mu0_star"] else []
-    return (f"made from the finished points only ({len(have)} of {len(want)}; not yet run: "
+    return (f"made from the finished points only ({len(want) - len(missing)} of {len(want)}, and "
+            f"{len(have - {p.label for p in want})} extensions; not yet run: "
             f"{', '.join(missing)}). L used per mu0: " + "; ".join(f"mu0 = {m}: {l}" for m, l in Ls.items())
             + f"; mu0* grid at L = {star}.")
