@@ -131,7 +131,8 @@ def collapse(data, path, partial=""):
             ax.set_title(f"mu0 = {mu}, {o}: D = {D:.3f}, tau = {tau:.3f}", fontsize=9)
             ax.set_xlabel(f"{o} / L^D")
             ax.set_ylabel(f"{o}^tau P({o}, L)")
-            ax.legend(fontsize=7, loc="lower left")
+        # one legend per row, beside its last panel: inside, it covered the small-x curves
+        axes[i, -1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.suptitle(f"Simple finite-size collapse at the extrapolated exponents{partial}", fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
