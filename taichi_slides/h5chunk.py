@@ -124,3 +124,24 @@ def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[b
         pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="h5chunk")
     futures = [pool.submit(_pack, c, level) for c in chunks]
     return [_sealed(f.result()) for f in futures]
+
+
+def verify_stored(ds, end: int) -> None:
+    """Check every chunk of a /records dataset that holds grains [0, end) against its stored
+    Fletcher-32, on the stored bytes (`read_direct_chunk`): no inflating, so a resume of a
+    4 GB file checks it in seconds rather than minutes.  Chunks of another pipeline, or
+    stored with a filter skipped, are read through HDF5's filters instead.  OSError (or
+    ValueError) on the first chunk that fails, as HDF5's own read would raise."""
+    if end <= 0:
+        return
+    width = ds.chunks[1] if ds.chunks is not None else 0
+    if pipeline_of(ds) != PIPELINE or ds.chunks is None or ds.chunks[0] != ds.shape[0]:
+        for start in range(0, end, 1 << 20):
+            ds[:, start:start + (1 << 20)]
+        return
+    for start in range(0, end, width):
+        mask, data = ds.id.read_direct_chunk((0, start))
+        if mask:
+            ds[:, start:start + width]   # a filter was skipped for this chunk: let HDF5 decode it
+        elif len(data) < 4 or fletcher32(data[:-4]) != int.from_bytes(data[-4:], "little"):
+            raise OSError(f"record chunk at grain {start} of {ds.name} fails its Fletcher-32 checksum")

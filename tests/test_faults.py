@@ -135,6 +135,26 @@ def test_flipped_bytes_in_the_state_are_refused_on_resume_and_init(tmp_path, cap
     resume_and_init_refused(tmp_path, capsys, good, "damaged")
 
 
+def test_a_flipped_byte_in_a_record_chunk_is_refused_on_resume(tmp_path, capsys):
+    # the resume checks each record chunk's stored Fletcher-32 without inflating it
+    # (h5chunk.verify_stored): one flipped byte in the middle chunk is found before any work
+    from taichi_slides.h5chunk import verify_stored
+    path = tmp_path / "rec.h5"
+    assert run_cli(*TINY, "--grains", 3 * layout.record_chunk(2), "--replicas", 2, "--out", path) == 0
+    with h5py.File(path, "r") as f:
+        ds = f["records/size"]
+        info = ds.id.get_chunk_info(1)
+        verify_stored(ds, ds.shape[1])          # intact: passes
+    raw = bytearray(path.read_bytes())
+    raw[info.byte_offset + info.size // 2] ^= 0x10
+    path.write_bytes(bytes(raw))
+    with h5py.File(path, "r") as f, pytest.raises(OSError, match="Fletcher-32"):
+        verify_stored(f["records/size"], f["records/size"].shape[1])
+    before = digests(tmp_path)
+    refused(capsys, run_cli("--resume", "--out", path, "--grains", 10, "--quiet"), "resume", "damaged")
+    assert digests(tmp_path) == before
+
+
 def resume_and_init_refused(tmp_path, capsys, path, word):
     """--resume of `path` and --init from it are both refused naming `word`; no file changes."""
     before = digests(tmp_path)

@@ -15,6 +15,7 @@ import re
 
 import h5py
 
+from ..h5chunk import verify_stored
 from .errors import RunFileError, reason
 from .live import SUPERBLOCK_FLAGS, ClosedView, closed_superblock, lookup3, pid_alive
 from .reader import read_run
@@ -57,13 +58,13 @@ def _same_run(a, b) -> bool:
 
 
 def verify_records(path: str, recorded: int, live: bool = False) -> None:
-    """Read every record chunk up to `recorded` (HDF5 checks each Fletcher-32); RunFileError if
-    any fails.  live: through `live.ClosedView` (a file a killed writer left marked open)."""
+    """Check every record chunk up to `recorded` against its Fletcher-32 (`h5chunk.verify_stored`);
+    RunFileError if any fails.  live: through `live.ClosedView` (a file a killed writer left
+    marked open)."""
     try:
         with h5py.File(ClosedView(path), "r") if live else h5py.File(path, "r") as f:
             for ds in f["records"].values():
-                for start in range(0, recorded, 1 << 20):
-                    ds[:, start:start + (1 << 20)]
+                verify_stored(ds, recorded)
     except Exception as exc:  # noqa: BLE001 (damage shows as OSError and others)
         raise RunFileError(f"{path} is damaged ({reason(exc)})") from None
 

@@ -185,9 +185,8 @@ class RunWriter:
 
     def _verify_records(self, recorded: int) -> str | None:
         try:
-            for ds in self.h5["records"].values():
-                for start in range(0, recorded, 1 << 20):  # every chunk must decompress and check out
-                    ds[:, start:start + (1 << 20)]
+            for ds in self.h5["records"].values():   # every chunk must check out (h5chunk.verify_stored)
+                h5chunk.verify_stored(ds, recorded)
         except Exception as exc:  # noqa: BLE001
             return reason(exc)
         return None
