@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .recorder.reader import read_run
+from .recorder.reader import iter_records, read_run
 
 SIGNALS = (signal.SIGKILL, signal.SIGTERM, signal.SIGINT)
 GRACE_S = 30.0   # a run told to stop (SIGINT, SIGTERM) saves and exits within a batch or two
@@ -55,10 +55,20 @@ def _done(path: str) -> bool:
 
 
 def compare(a: str, b: str) -> dict[str, bool]:
-    """Records, final state and summary counts of two run files: equal byte for byte?"""
-    x, y = read_run(a), read_run(b)
-    out = {"records": sorted(x.records) == sorted(y.records) and all(
-        x.records[k].tobytes() == y.records[k].tobytes() for k in y.records)}
+    """Records, final state and summary counts of two run files: equal byte for byte?
+
+    The records are compared in stretches (`iter_records`), so files of any length fit:
+    loaded whole, the two files of the full soak (2 x 2 x 10^8 records) took 22 GB and
+    the soak was killed for memory after both runs had finished."""
+    x, y = read_run(a, records=False), read_run(b, records=False)
+    names_x, names_y = sorted(x.fields), sorted(y.fields)
+    same = names_x == names_y and int(x.state["recorded"]) == int(y.state["recorded"])
+    if same:
+        for (rx, px), (ry, py) in zip(iter_records(a, names_x), iter_records(b, names_y)):
+            if rx != ry or any(px[k].tobytes() != py[k].tobytes() for k in names_x):
+                same = False
+                break
+    out = {"records": same}
     out["state"] = (x.state["heights"].tobytes() == y.state["heights"].tobytes()
                     and x.state["grains"].tobytes() == y.state["grains"].tobytes()
                     and all(x.state["totals"][k].tobytes() == y.state["totals"][k].tobytes()
