@@ -426,3 +426,23 @@ def test_a_damaged_file_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and ("damaged" in err[0] or "readable" in err[0]), err
     assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]
+
+
+def test_a_partial_that_reads_only_through_the_live_view_never_replaces_the_file(tmp_path):
+    # a dead run's partial, further on than FILE, marked open for write with a superblock
+    # checksum that no longer matches: the live view (which recomputes the checksum) reads it,
+    # but its flag cannot be cleared safely, so it is set aside and FILE stays as it was
+    from taichi_slides.recorder.recovery import recover_partial
+    out, more = tmp_path / "r.h5", tmp_path / "more.h5"
+    assert run_cli(*SMALL, "--grains", 2000, "--out", out, "--stop-after-batches", 1) == 130
+    assert run_cli(*SMALL, "--grains", 2000, "--out", more) == 0
+    raw = bytearray(more.read_bytes())
+    raw[11] |= 1                     # "open for write"; the stored checksum no longer matches
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    partial = tmp_path / f"r.h5.partial-{gone.pid}"
+    partial.write_bytes(bytes(raw))
+    before = out.read_bytes()
+    note = recover_partial(str(out)) or ""
+    assert "set aside the damaged" in note and "adopted" not in note, note
+    assert out.read_bytes() == before and (tmp_path / f"r.h5.damaged-{gone.pid}").exists()

@@ -127,6 +127,14 @@ def recover_partial(path: str) -> str | None:
     if best is not None:
         p, d = best
         clear_open_for_write(p)   # its writer died with it open (an inline writer's SIGKILL)
+        try:
+            read_run(p, records=False)   # it must open as it is now, before it replaces `path`
+        except RunFileError as exc:
+            said.append(f"set aside the damaged {os.path.basename(p)} as "
+                        f"{os.path.basename(_aside(p, 'damaged'))} ({exc})")
+            best = None
+    if best is not None:
+        p, d = best
         os.replace(p, path)
         said.insert(0, f"adopted {os.path.basename(p)}, left by a killed run at its last checkpoint "
                        f"({int(d.state['recorded']):,} grains recorded per replica"
