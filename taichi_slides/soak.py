@@ -27,9 +27,18 @@ COUNTS = ("grains_recorded", "grains_per_replica", "target_per_replica", "replic
           "mean_outflow", "mean_mass", "mean_height", "transient_grains", "transient_settled")
 
 
+def _default_signals() -> None:
+    """In the child before it execs: SIGINT and SIGTERM at their defaults, as a terminal's
+    Ctrl-C and a scheduler meet a run, whatever the soak itself was started with (a job
+    started with SIGINT ignored, e.g. from a script without job control, passes that on)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_DFL)
+
+
 def _simulate(args: Sequence[str], env: dict | None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", *args, "--quiet"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
 
 
 def _partials(path: str) -> list[str]:
