@@ -134,11 +134,11 @@ def verify_stored(ds, end: int) -> None:
     ValueError) on the first chunk that fails, as HDF5's own read would raise."""
     if end <= 0:
         return
-    width = ds.chunks[1] if ds.chunks is not None else 0
     if pipeline_of(ds) != PIPELINE or ds.chunks is None or ds.chunks[0] != ds.shape[0]:
         for start in range(0, end, 1 << 20):
             ds[:, start:start + (1 << 20)]
         return
+    width = ds.chunks[1]
     for start in range(0, end, width):
         mask, data = ds.id.read_direct_chunk((0, start))
         if mask:

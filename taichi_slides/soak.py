@@ -56,6 +56,16 @@ def _signal_masks(pid: int) -> dict[str, str]:
         return {}
 
 
+def _since_last_write(path: str) -> float:
+    """Seconds since the run's partial was last written: what a kill now loses (0 without one,
+    or when it was renamed meanwhile: the run was saving after all)."""
+    try:
+        parts = _partials(path)
+        return time.time() - max(os.path.getmtime(q) for q in parts) if parts else 0.0
+    except OSError:
+        return 0.0
+
+
 def _done(path: str) -> bool:
     try:
         return os.path.exists(path) and read_run(path, records=False).status == "complete"
@@ -110,9 +120,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
                 p.wait(timeout=rng.uniform(min_s, max_s))
             except subprocess.TimeoutExpired:
                 sig = rng.choice(SIGNALS)
-                parts = _partials(path)
-                leg["lost_s"] = (time.time() - max(os.path.getmtime(q) for q in parts)) \
-                    if sig == signal.SIGKILL and parts else 0.0
+                leg["lost_s"] = _since_last_write(path) if sig == signal.SIGKILL else 0.0
                 p.send_signal(sig)
                 leg["signal"] = signal.Signals(sig).name
                 if sig != signal.SIGKILL:
@@ -120,11 +128,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
                         p.wait(timeout=GRACE_S)
                     except subprocess.TimeoutExpired:  # the run did not take it: say so, then kill
                         leg["lost"] = _signal_masks(p.pid) or {"masks": "unreadable"}
-                        try:
-                            parts = _partials(path)
-                            leg["lost_s"] = (time.time() - max(os.path.getmtime(q) for q in parts)) if parts else 0.0
-                        except OSError:   # renamed meanwhile: the run was saving after all
-                            leg["lost_s"] = 0.0
+                        leg["lost_s"] = _since_last_write(path)
                         p.kill()
         _, err = p.communicate()
         leg.update(rc=p.returncode, seconds=time.perf_counter() - start,

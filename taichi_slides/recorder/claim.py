@@ -43,12 +43,21 @@ def check_output(path: str, force: bool = False, resume: bool = False) -> str:
                                "continue it")
     elif resume:
         raise RunFileError(f"--resume: run file {path} does not exist")
-    parent = os.path.dirname(os.path.abspath(target))
-    if not os.path.isdir(parent):
-        raise RunFileError(f"--out: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise RunFileError(f"--out: directory {parent} is not writable")
+    problem = folder_problem(target)
+    if problem:
+        raise RunFileError(f"--out: {problem}")
     return target
+
+
+def folder_problem(path: str) -> str | None:
+    """Why the folder of an output `path` cannot take it ("directory D does not exist" or "...
+    is not writable"), or None: one check for run files and pictures."""
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        return f"directory {parent} does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"directory {parent} is not writable"
+    return None
 
 
 class OutputClaim:

@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 
+from ..recorder.claim import folder_problem
 from .maps import save_figure, toppling_map_figure, write_exact_png
 from .movies import (HOLD_SECONDS, avalanche_gif, avalanche_movie, frame_ms, local_slope, pile_movie,
                      pile_palette, pile_scale, write_gif)
@@ -28,11 +29,9 @@ def check_out(path: str, ext: str, force: bool, flag: str) -> str:
         raise RenderError(f"{flag}: {path} must end in {ext}")
     if os.path.isdir(path):
         raise RenderError(f"{flag}: {path} is a directory; name a file")
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise RenderError(f"{flag}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise RenderError(f"{flag}: directory {parent} is not writable")
+    problem = folder_problem(path)
+    if problem:
+        raise RenderError(f"{flag}: {problem}")
     if os.path.lexists(path):
         if not os.path.isfile(path) or os.path.islink(path):
             raise RenderError(f"{flag}: {path} exists and is not a regular file; it is never replaced")
