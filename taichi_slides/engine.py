@@ -10,10 +10,12 @@ Why the active list is exact: a candidate that cannot topple (h < hc and both
 slopes < sigma_c) keeps that property until its own height or a downward
 neighbour's height changes, and such a change makes it affected, which puts
 it back on the list.  So active(t+1) = {s in active(t) or affected at t+1 :
-still a candidate and could topple}.
+still a candidate and could topple}.  The list is one array: every site on it
+carries the LISTED flag, so it holds each site once and never more than L*W.
 
 One avalanche, in phases (each a `ti.func` below):
-  drop_grain -> repeat { decide, apply_moves, mark_affected, carry_active } -> close_record
+  drop_grain -> repeat { decide, apply_moves, mark_affected, clear_changes,
+  keep_candidates } -> unlist, close_record
 
 Running ahead (`EngineBase.run_ahead`): a replica that has driven its share of a
 call while another still works goes on driving grains, so that no thread idles
@@ -40,45 +42,62 @@ NEED, CAP, FIRST, DONE, OVERFLOW = (CALL_ROWS.index(k) for k in ("need", "cap", 
 
 
 # `delta` holds a site's net change while a step's moves are scattered; once they are
-# applied, a changed site holds CHANGED, then LISTED once the sites it affects are listed.
+# applied, a changed site holds CHANGED, then VISITED once the sites it affects are listed.
 # A real net change is never one of them (heights are < 2**30).
 CHANGED = -(2**31)
-LISTED = -(2**31) + 1
-COUNT_SATURATED = 255  # the u8 toppling counts (no maps kept) stop here
-TOPPLED_SHARE = 8      # the toppled list holds 1/8 of the sites (and at least TOPPLED_MIN)
-TOPPLED_MIN = 4096
+VISITED = -(2**31) + 1
+# Heights are < HEIGHT_LIMIT = 2**30, so the two high bits of `h` are free for the avalanche's
+# per-site flags: LISTED (the sign bit: the site is on the candidate list) and, without maps,
+# TOPPLED (it toppled in this avalanche, for `size`).  Both are clear between avalanches, so
+# the state read by the host is the plain heights.
+LEVEL_MASK = HEIGHT_LIMIT - 1
+TOPPLED_BIT = 2**30
+LISTED_BIT = -(2**31)
+UNLISTED_MASK = 2**31 - 1          # h & UNLISTED_MASK clears LISTED
+UNTOPPLED_MASK = ~TOPPLED_BIT      # h & UNTOPPLED_MASK clears TOPPLED
+FLAG_BITS = ~LEVEL_MASK            # both flags
+# The toppled sites of an avalanche are listed to clear their flags (or counts) at its end,
+# in a list of 1/64 of the sites (at least 64, at most 2**16 entries); a larger avalanche
+# is cleared by its rows instead (0 .. length-1 hold every toppled site), which costs less
+# than the topplings that filled the list.
+TOPPLED_SHARE, TOPPLED_MIN, TOPPLED_MAX = 64, 64, 2**16
+
+
+def toppled_capacity(sites: int) -> int:
+    """Entries of the toppled list (memory.toppled_list_bytes counts them, plus the slack slot)."""
+    return min(sites, max(TOPPLED_MIN, min(TOPPLED_MAX, sites // TOPPLED_SHARE)))
 
 
 @ti.data_oriented
 class FastWorkspace(Workspace):
     """Fields and kernels of the candidate-list engine (one compile per shape).
 
-    Per site and replica: the height (4 bytes), the net change of the step (4), the
-    toppling count of the avalanche (1 byte, saturating; 4 bytes with maps), the two
-    candidate lists (4 + 4), a list of toppled sites for 1/8 of them (0.5) and, for a
-    finite memory only, each listed candidate's stamp (4 + 4): 17.5 bytes by default."""
+    Per site and replica: the height with the avalanche's two flags (4 bytes), the net
+    change of the step (4) and one candidate list (4): 12 bytes.  A finite memory adds each
+    site's last-affected step (4); maps add the exact toppling counts (4, and the largest
+    avalanche's map in `Workspace`, 4).  Per replica: the toppled list (`toppled_capacity`,
+    at most 1/64 of the sites) and the toppled sites per row."""
 
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
                  ahead: bool = False, periodic: bool = False, timed: bool = False):
         super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed)
         n = self.N
-        # Lists get one slack slot: branch-free appends write one past the last entry.
-        # active[r, cur]: this step's candidates that could topple; in a step the topplers are
-        # moved to its front.  active[r, 1 - cur]: the next step's.
-        self.active = ti.field(ti.i32, shape=(replicas, 2, n + 1))
-        # The step (relative to the avalanche's start) at which each listed candidate was last
-        # affected, beside it in the list: only a finite memory needs it.
-        self.stamp = ti.field(ti.i32, shape=(replicas, 2, n + 1 if timed else 1))
-        # The distinct sites toppled in this avalanche, to clear their counts: a list of
-        # TOPPLED_SHARE of the sites (the last slot is the branch-free appends' slack).  A larger
-        # avalanche is cleared by its rows instead (0 .. length-1 hold every toppled site).
-        self.toppled_cap = min(n, max(TOPPLED_MIN, n // TOPPLED_SHARE)) + 1
+        # The candidates that could topple, each once (its LISTED flag), in one list: a step
+        # moves its topplers to the front, appends the newly affected sites behind the rest,
+        # then drops those that can no longer topple.  One slack slot: branch-free appends
+        # write one past the last entry.
+        self.active = ti.field(ti.i32, shape=(replicas, n + 1))
+        # The step (relative to the avalanche's start) at which each site was last affected:
+        # only a finite memory needs it.
+        self.stamp = ti.field(ti.i32, shape=(replicas, n if timed else 1))
+        # The distinct sites toppled in this avalanche (the last slot is the appends' slack).
+        self.toppled_cap = toppled_capacity(n) + 1
         self.toppled = ti.field(ti.i32, shape=(replicas, self.toppled_cap))
         self.n_rows = self.replica_scalar(ti.i32)  # `length` of the last avalanche
         self.delta = ti.field(ti.i32, shape=(replicas, n))  # net change in this step, see CHANGED (0 between steps)
-        # topplings of each site in this avalanche: exact with maps (best_map copies them),
-        # else a byte that saturates (enough for `size`; toppling_map refuses a saturated one)
-        self.count = ti.field(ti.i32 if capture else ti.u8, shape=(replicas, n))
+        # with maps, the exact topplings of each site in the last avalanche (best_map copies
+        # them); without, the TOPPLED flag of `h` is all that `size` needs
+        self.count = ti.field(ti.i32, shape=(replicas, n if capture else 1))
         self.n_toppled = self.replica_scalar(ti.i32)  # distinct sites toppled in the last avalanche
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # toppled sites per row, for `width`
         # Running ahead: replicas that have driven their share, counted atomically.
@@ -94,27 +113,25 @@ class FastWorkspace(Workspace):
     @ti.func
     def reset_site_fields(self):
         for r, s in self.count:
-            self.count[r, s] = ti.cast(0, self.count.dtype)
+            self.count[r, s] = 0
+
+    @ti.func
+    def level(self, r, s):
+        return self.h[r, s] & LEVEL_MASK
 
     # --- list helpers ---------------------------------------------------------
     @ti.func
-    def push(self, r, y, nxt, n, t1, p: ti.template()):
-        """y is affected at step t1: list it if it could topple (branch-free append)."""
-        self.active[r, nxt, n] = y
+    def push(self, r, y, n, t1, p: ti.template()):
+        """y is affected at step t1: list it if it is not listed and could topple
+        (branch-free append); returns the list's new length."""
         if ti.static(self.timed):
-            self.stamp[r, nxt, n] = t1
-        return n + self.site_unstable(r, y, p)
-
-    @ti.func
-    def changed(self, r, x):
-        """Did site x's height change in this step (after `apply_moves`; a sink: no)."""
-        return ti.i32(self.at_site(self.delta, r, x) != 0)
-
-    @ti.func
-    def affected(self, r, s):
-        """Is site s affected in this step: its height or a downward neighbour's changed."""
-        return self.changed(r, s) | self.changed(r, self.neighbour(s, True, 0)) | \
-            self.changed(r, self.neighbour(s, True, 1))
+            self.stamp[r, y] = t1
+        hv = self.h[r, y]
+        add = ti.i32(hv >= 0) & self.site_unstable(r, y, p)  # hv >= 0: the LISTED bit is clear
+        self.active[r, n] = y
+        if add:
+            self.h[r, y] = hv | LISTED_BIT
+        return n + add
 
     @ti.func
     def step_site(self, s, side):
@@ -127,18 +144,20 @@ class FastWorkspace(Workspace):
     # --- the phases of one avalanche -------------------------------------------
     @ti.func
     def drop_grain(self, r, grain_k, p: ti.template()):
-        """Clear the previous avalanche's counts, drop the grain; returns the first active count."""
-        if self.n_toppled[r] < self.toppled_cap:
-            for k in range(self.n_toppled[r]):
-                self.count[r, self.toppled[r, k]] = ti.cast(0, self.count.dtype)
-        else:  # the list ran full: clear the avalanche's rows
-            for s in range(self.n_rows[r] * self.W):
-                self.count[r, s] = ti.cast(0, self.count.dtype)
+        """Drop the grain (with maps, first clear the previous avalanche's counts); returns the
+        first list's length."""
+        if ti.static(self.capture):
+            if self.n_toppled[r] < self.toppled_cap:
+                for k in range(self.n_toppled[r]):
+                    self.count[r, self.toppled[r, k]] = 0
+            else:  # the list ran full: clear the avalanche's rows
+                for s in range(self.n_rows[r] * self.W):
+                    self.count[r, s] = 0
         landing = p.column
         if landing < 0:
             landing = rng.drive_column(grain_k, self.W)
         self.h[r, landing] = self.h[r, landing] + 1  # not `+=`: that is atomic (see finish_record)
-        return self.push(r, landing, 0, 0, 0, p)  # affected at step 0
+        return self.push(r, landing, 0, 0, p)  # affected at step 0
 
     @ti.func
     def topple(self, r, s, to_left, to_right, av: ti.template()):
@@ -155,12 +174,15 @@ class FastWorkspace(Workspace):
                 av.outflow_bottom += got
             else:
                 av.outflow_side += got
-        old = self.count[r, s]
-        first = ti.i32(old == 0)  # first toppling of s in this avalanche
+        first = 0  # first toppling of s in this avalanche
         if ti.static(self.capture):
+            old = self.count[r, s]
+            first = ti.i32(old == 0)
             self.count[r, s] = old + 1
         else:
-            self.count[r, s] = ti.cast(ti.min(ti.i32(old) + 1, COUNT_SATURATED), ti.u8)
+            hv = self.h[r, s]
+            first = ti.i32((hv & TOPPLED_BIT) == 0)
+            self.h[r, s] = hv | TOPPLED_BIT
         self.toppled[r, ti.min(av.size, self.toppled_cap - 1)] = s  # valid while size < toppled_cap
         av.size += first
         i = self.row_of(s)
@@ -172,118 +194,126 @@ class FastWorkspace(Workspace):
         av.mass += 1
 
     @ti.func
-    def decide(self, r, cur, nxt, n_act, step_k, p: ti.template(), disorder: ti.template(),
-               rule_i: ti.template(), av: ti.template()):
-        """Every active candidate decides from the heights at time t; returns (topplers,
-        others).  In place: the topplers move to the front of this list (slot n_top <= k was
-        read already), the others go to the next list, provisionally carried (`carry`)."""
+    def decide(self, r, n_act, step_k, p: ti.template(), disorder: ti.template(), rule_i: ti.template(),
+               av: ti.template()):
+        """Every listed candidate decides from the heights at time t; the topplers are moved
+        to the front of the list (swapped with the first non-toppler).  Returns their number."""
         n_top = 0
-        n_kept = 0
         for k in range(n_act):
-            s = self.active[r, cur, k]
+            s = self.active[r, k]
             to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, rule_i)
             top = ti.i32(to_left + to_right > 0)
-            self.active[r, cur, n_top] = s  # branch-free: the outcome of a draw is unpredictable
-            self.active[r, nxt, n_kept] = s
-            if ti.static(self.timed):
-                a = self.stamp[r, cur, k]
-                self.stamp[r, cur, n_top] = a
-                self.stamp[r, nxt, n_kept] = a
+            # branch-free swap of slots k and n_top <= k: the outcome of a draw is unpredictable
+            a = self.active[r, n_top]
+            self.active[r, k] = ti.select(top, a, s)
+            self.active[r, n_top] = ti.select(top, s, a)
             n_top += top
-            n_kept += 1 - top
             if top:
                 self.topple(r, s, to_left, to_right, av)
             av.diffusion_topplings += d  # the slope grains follow in close_record
-        return n_top, n_kept
+        return n_top
 
     @ti.func
-    def apply_moves(self, r, cur, n_top):
+    def apply_moves(self, r, n_top):
         """All moves at once: every changed site (a toppler or a downward neighbour of one)
         gets its net change, and is marked CHANGED.  Returns 1 if a height reached HEIGHT_LIMIT."""
         over = 0
         for k in range(n_top):
-            s = self.active[r, cur, k]
+            s = self.active[r, k]
             for side in range(3):  # a runtime loop: unrolling it triples the compile time
                 x = self.step_site(s, side)
                 if x >= 0:
                     dv = self.delta[r, x]
                     if dv != 0 and dv != CHANGED:
-                        nh = ti.i64(self.h[r, x]) + ti.i64(dv)  # < 3 * HEIGHT_LIMIT: no wrap in i64
+                        hv = self.h[r, x]
+                        nh = ti.i64(hv & LEVEL_MASK) + ti.i64(dv)  # < 3 * HEIGHT_LIMIT: no wrap in i64
                         over |= ti.i32(nh >= HEIGHT_LIMIT)
-                        self.h[r, x] = ti.i32(nh)
+                        self.h[r, x] = (ti.i32(nh) & LEVEL_MASK) | (hv & FLAG_BITS)
                         self.delta[r, x] = CHANGED
         return over
 
     @ti.func
-    def carry(self, r, cur, nxt, n_top, n_kept, t1, p: ti.template()):
-        """Unaffected candidates stay while their memory lasts: their heights and downward
-        neighbours did not change, so they still could topple.  Filters the provisional
-        carries in place, then adds the unaffected topplers; returns the next list's length."""
-        w = 0
-        for k in range(n_kept + n_top):
-            s = 0
-            a = 0
-            if k < n_kept:
-                s = self.active[r, nxt, k]
-                if ti.static(self.timed):
-                    a = self.stamp[r, nxt, k]
-            else:
-                s = self.active[r, cur, k - n_kept]
-                if ti.static(self.timed):
-                    a = self.stamp[r, cur, k - n_kept]
-            keep = 1 - self.affected(r, s)
-            if ti.static(self.timed):
-                keep &= ti.i32(t1 - a < p.memory)
-                self.stamp[r, nxt, w] = a
-            self.active[r, nxt, w] = s  # w <= k: that slot was read already
-            w += keep
-        return w
-
-    @ti.func
-    def mark_affected(self, r, cur, nxt, n_top, n_next, t1, p: ti.template()):
-        """Sites whose height changed, and the sites they feed from, are affected at t1;
-        those that could topple go on the next list, each once: a changed site lists itself
-        (CHANGED -> LISTED on its first visit), and an unchanged site above is listed by its
-        first changed downward neighbour (left before right).  Returns the list's length."""
+    def mark_affected(self, r, n_top, n_list, t1, p: ti.template()):
+        """Sites whose height changed, and the sites they feed from, are affected at t1: those
+        not listed that could topple are appended (each changed site is visited once:
+        CHANGED -> VISITED).  Returns the list's length."""
         for k in range(n_top):
-            s = self.active[r, cur, k]
+            s = self.active[r, k]
             for side in range(3):
                 x = self.step_site(s, side)
                 if x >= 0:
                     if self.delta[r, x] == CHANGED:
-                        self.delta[r, x] = LISTED
-                        n_next = self.push(r, x, nxt, n_next, t1, p)
+                        self.delta[r, x] = VISITED
+                        n_list = self.push(r, x, n_list, t1, p)
                         up_a = self.neighbour(x, False, 0)
                         for up in ti.static(range(2)):
                             u = self.neighbour(x, False, up)
                             fresh = u >= 0
                             if ti.static(up == 1):
                                 fresh = fresh and u != up_a  # periodic W = 1: one site above
+                            # a changed u is visited itself; an unchanged one by its first
+                            # changed downward neighbour (left before right)
                             if fresh:
-                                if self.delta[r, u] == 0:  # a changed u lists itself
+                                if self.delta[r, u] == 0:
                                     first_down = self.neighbour(u, True, 0)
-                                    if first_down == x or self.changed(r, first_down) == 0:
-                                        n_next = self.push(r, u, nxt, n_next, t1, p)
-        return n_next
+                                    if first_down == x or self.at_site(self.delta, r, first_down) == 0:
+                                        n_list = self.push(r, u, n_list, t1, p)
+        return n_list
 
     @ti.func
-    def clear_changes(self, r, cur, n_top):
+    def clear_changes(self, r, n_top):
         """`delta` back to all zero: only topplers and their downward neighbours were written."""
         for k in range(n_top):
-            s = self.active[r, cur, k]
+            s = self.active[r, k]
             for side in range(3):
                 x = self.step_site(s, side)
                 if x >= 0:
                     self.delta[r, x] = 0
 
     @ti.func
+    def keep_candidates(self, r, n_act, n_list, t1, p: ti.template()):
+        """The next step's list: of this step's n_act candidates, those that still could
+        topple (an unaffected one still can: its height and downward neighbours did not
+        change) and, with a finite memory, were affected within it; then the appended ones
+        (affected at t1, so they could topple).  Compacts in place, unlisting the dropped."""
+        w = 0
+        for k in range(n_act):
+            s = self.active[r, k]
+            keep = self.site_unstable(r, s, p)
+            if ti.static(self.timed):
+                keep &= ti.i32(t1 - self.stamp[r, s] < p.memory)
+            self.active[r, w] = s  # w <= k: that slot was read already
+            w += keep
+            if not keep:
+                self.h[r, s] = self.h[r, s] & UNLISTED_MASK
+        for k in range(n_act, n_list):
+            self.active[r, w] = self.active[r, k]
+            w += 1
+        return w
+
+    @ti.func
+    def unlist(self, r, n_act):
+        """The avalanche stopped: its last list's sites are unlisted."""
+        for k in range(n_act):
+            s = self.active[r, k]
+            self.h[r, s] = self.h[r, s] & UNLISTED_MASK
+
+    @ti.func
     def close_record(self, r, g, slot, av: ti.template(), out32: ti.template(), out64: ti.template()):
-        """Clear the avalanche's scratch, store its record."""
+        """Clear the avalanche's scratch (without maps, the TOPPLED flags), store its record."""
         av.slope_grains = av.grains_moved - 2 * av.diffusion_topplings  # moved by rule (ii)
         self.n_toppled[r] = av.size
         self.n_rows[r] = av.length
         for i in range(av.length):  # every toppled row is < length
             self.row_count[r, i] = 0
+        if ti.static(not self.capture):
+            if av.size < self.toppled_cap:
+                for k in range(av.size):
+                    x = self.toppled[r, k]
+                    self.h[r, x] = self.h[r, x] & UNTOPPLED_MASK
+            else:  # the list ran full: clear the avalanche's rows
+                for x in range(av.length * self.W):
+                    self.h[r, x] = self.h[r, x] & UNTOPPLED_MASK
         self.capture_if_largest(r, av.size)
         self.finish_record(r, g, slot, av, out32, out64)
 
@@ -296,21 +326,18 @@ class FastWorkspace(Workspace):
         grain_k = rng.grain_key(p.seed, r, self.grain_index[r])
         n_act = self.drop_grain(r, grain_k, p)
         av = Avalanche(0)
-        cur = 0
         over = 0
         while n_act > 0:
-            nxt = 1 - cur
             t1 = av.duration + 1
-            n_top, n_kept = self.decide(r, cur, nxt, n_act, rng.step_key(grain_k, av.duration), p, disorder,
-                                        rule_i, av)
+            n_top = self.decide(r, n_act, rng.step_key(grain_k, av.duration), p, disorder, rule_i, av)
             if n_top == 0:
                 break
-            over |= self.apply_moves(r, cur, n_top)
-            n_next = self.carry(r, cur, nxt, n_top, n_kept, t1, p)
-            n_act = self.mark_affected(r, cur, nxt, n_top, n_next, t1, p)
-            self.clear_changes(r, cur, n_top)
-            cur = nxt
+            over |= self.apply_moves(r, n_top)
+            n_list = self.mark_affected(r, n_top, n_act, t1, p)
+            self.clear_changes(r, n_top)
+            n_act = self.keep_candidates(r, n_act, n_list, t1, p)
             av.duration += 1
+        self.unlist(r, n_act)
         self.close_record(r, g, slot, av, out32, out64)
         return over
 
@@ -373,11 +400,11 @@ class FastEngine(EngineBase):
     can_run_ahead = True
 
     def toppling_map(self) -> np.ndarray:
-        maps = super().toppling_map()
-        if not self._ws.capture and maps.max(initial=0) >= COUNT_SATURATED:
-            raise RuntimeError(f"toppling_map: a site toppled {COUNT_SATURATED} times or more; its count is "
-                               "exact only in an engine built with capture_largest=True")
-        return maps.astype(np.int32)
+        self._refuse_lead("toppling_map")
+        if not self._ws.capture:
+            raise RuntimeError("toppling_map: the fast engine keeps toppling counts only when built with "
+                               "capture_largest=True (maps)")
+        return super().toppling_map()
 
     def _compile(self) -> None:
         self._call(0, 0, -1, record_buffers(self.replicas, 1), 0)  # zero grains: compiles only

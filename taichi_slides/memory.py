@@ -21,15 +21,15 @@ HOST_SITE_BYTES = 8          # per site and replica: the start state, and the st
 #                              (random draws and slope checks work in slabs of lattice.SLAB_SITES)
 MAPS_SITE_BYTES = 12         # ... and with --maps, the map read back each batch
 AHEAD_SITE_BYTES = 4         # ... and running ahead, the heights at the records returned
-# Taichi fields per site and replica.  fast: heights 4, net changes 4, the toppling
-# count 1 (a saturating byte), two candidate lists 4 + 4, and the toppled list (1/8 of
-# the sites, at least 4096: `toppled_list_bytes`); a finite
-# memory adds the lists' stamps (4 + 4).  dense: heights, counts, 8-byte stamps, moves
-# and changes.  The lattice needs no tables (neighbours by arithmetic).
-ENGINE_SITE_BYTES = {"fast": 17, "dense": 28}
-TIMED_SITE_BYTES = {"fast": 8, "dense": 0}
+# Taichi fields per site and replica.  fast: heights 4 (with the avalanche's flags in
+# their high bits), net changes 4 and one candidate list 4; a finite memory adds each site's
+# last-affected step (4); per replica, at most 1/64 of the sites, the toppled list
+# (`toppled_list_bytes`).  dense: heights, counts, 8-byte stamps, moves and changes.  The
+# lattice needs no tables (neighbours by arithmetic).
+ENGINE_SITE_BYTES = {"fast": 12, "dense": 28}
+TIMED_SITE_BYTES = {"fast": 4, "dense": 0}
 # with maps: the largest avalanche's map, and (fast) exact 4-byte counts
-CAPTURE_SITE_BYTES = {"fast": 4 + 3, "dense": 4}
+CAPTURE_SITE_BYTES = {"fast": 4 + 4, "dense": 4}
 RAW_RECORD_BYTES = 48        # one record in the host buffers the kernels write: 4 int32 + 4 int64
 HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # ... plus the named arrays and the runner's join
 # The record buffer holds `batch` grains of every replica.  With many replicas
@@ -46,8 +46,8 @@ def engine_batch(run: RunConfig) -> int:
 
 
 def toppled_list_bytes(sites: int) -> int:
-    """The fast engine's list of toppled sites, per replica (engine.TOPPLED_SHARE, TOPPLED_MIN)."""
-    return 4 * (min(sites, max(4096, sites // 8)) + 1)
+    """The fast engine's list of toppled sites, per replica (engine.toppled_capacity)."""
+    return 4 * (min(sites, max(64, min(2**16, sites // 64))) + 1)
 
 
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:

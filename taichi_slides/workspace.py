@@ -171,13 +171,21 @@ class Workspace:
         return v
 
     @ti.func
+    def level(self, r, s):
+        """The height of site s >= 0 (the fast engine keeps flags in the high bits of h)."""
+        return self.h[r, s]
+
+    @ti.func
     def height(self, r, x):
         """Height of site x; a sink reads 0."""
-        return self.at_site(self.h, r, x)
+        v = 0
+        if x >= 0:
+            v = self.level(r, x)
+        return v
 
     @ti.func
     def site_unstable(self, r, s, p: ti.template()):
-        h = self.h[r, s]
+        h = self.level(r, s)
         u = ti.i32(h >= p.hc)
         if not u and slope_possible(h, p.sigma_1):  # rare: only then read the neighbours
             u = is_unstable(h, self.height(r, self.neighbour(s, True, 0)),
@@ -189,7 +197,7 @@ class Workspace:
         """`rules.decide` for site s of replica r, with its neighbourhood read from the lattice."""
         # The neighbours matter only if rule (ii) can fire; otherwise any heights
         # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
-        view = Neighbourhood(h=self.h[r, s], h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
+        view = Neighbourhood(h=self.level(r, s), h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
                              same_site=0)
         if slope_possible(view.h, p.sigma_1):
             dl = self.neighbour(s, True, 0)

@@ -35,7 +35,7 @@ def test_single_diffusion_toppling(engine):
     cfg = ModelConfig(L=3, W=3, mu0=1.0)
     h = np.zeros((3, 3), int)
     h[0, 1] = 1
-    with engine(cfg, seed=1) as eng:
+    with engine(cfg, seed=1, capture_largest=True) as eng:
         eng.set_state(h)
         rec = as_lists(eng.run(1, column=1))[0]
         assert rec == dict(duration=1, size=1, mass=1, grains_moved=2, outflow_bottom=0,

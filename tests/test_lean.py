@@ -1,4 +1,5 @@
-"""The lean fast engine: neighbours by arithmetic, the bounded toppled list, the height guard."""
+"""The lean fast engine: neighbours by arithmetic, flags in the heights, the bounded toppled list,
+the height guard."""
 import numpy as np
 import pytest
 import taichi as ti
@@ -43,14 +44,16 @@ def _fresh(cls, cfg, **kw):
     return eng
 
 
-def test_a_full_toppled_list_clears_the_counts_by_rows(monkeypatch):
-    # a list of 2 entries: every avalanche of 2 or more sites is cleared by its rows, and
-    # the records, heights and maps equal the dense reference's
+@pytest.mark.parametrize("maps", [False, True])
+def test_a_full_toppled_list_clears_the_flags_or_counts_by_rows(monkeypatch, maps):
+    # a list of 2 entries: every avalanche of 2 or more sites is cleared by its rows (the
+    # TOPPLED flags of the heights, or with maps the counts), and the records, heights and
+    # maps equal the dense reference's
     runtime.ensure_initialized()
     monkeypatch.setattr(engine_module, "TOPPLED_MIN", 1)
     monkeypatch.setattr(engine_module, "TOPPLED_SHARE", 10**6)
     cfg = ModelConfig(L=9, W=6, mu0=1.0, boundary="periodic")
-    fast = _fresh(FastEngine, cfg, replicas=2, seed=4, batch=64)
+    fast = _fresh(FastEngine, cfg, replicas=2, seed=4, batch=64, capture_largest=maps)
     assert fast._ws.toppled_cap == 2
     try:
         with DenseEngine(cfg, replicas=2, seed=4, batch=64) as dense:
@@ -60,12 +63,21 @@ def test_a_full_toppled_list_clears_the_counts_by_rows(monkeypatch):
             for _ in range(40):
                 a, b = fast.run(5), dense.run(5)
                 assert all(np.array_equal(a[k], b[k]) for k in a)
-                assert np.array_equal(fast.toppling_map(), dense.toppling_map())
+                if maps:
+                    assert np.array_equal(fast.toppling_map(), dense.toppling_map())
+                assert np.array_equal(fast.heights(), dense.heights())  # no flag left behind
                 sizes.append(a["size"])
-            assert np.array_equal(fast.heights(), dense.heights())
             assert np.concatenate(sizes, axis=1).max() >= 10  # the rows path ran
     finally:
         fast._ws = None  # drop the small-list workspace
+
+
+def test_the_fast_engine_without_maps_refuses_a_toppling_map():
+    runtime.ensure_initialized()
+    with FastEngine(ModelConfig(L=4, mu0=1.0), seed=1) as eng:
+        eng.run(3)
+        with pytest.raises(RuntimeError, match="capture_largest=True"):
+            eng.toppling_map()
 
 
 def test_a_height_that_reaches_the_limit_is_refused_not_wrapped(monkeypatch):
@@ -81,3 +93,31 @@ def test_a_height_that_reaches_the_limit_is_refused_not_wrapped(monkeypatch):
             eng.run(1, column=0)
     finally:
         eng._ws = None
+
+
+def _bytes_per_site(ws):
+    """(bytes of the per-site fields, bytes of the rest per replica), per site and replica."""
+    per_site = rest = 0
+    for v in vars(ws).values():
+        if isinstance(v, ti.Field):
+            shape = v.shape
+            nbytes = int(np.prod(shape)) * np.dtype(ti.lang.util.to_numpy_type(v.dtype)).itemsize
+            if len(shape) == 2 and shape[0] == ws.R and shape[1] >= ws.N:
+                per_site += nbytes
+            elif shape and shape[0] == ws.R:
+                rest += nbytes
+    return per_site / (ws.R * ws.N), rest / (ws.R * ws.N)
+
+
+@pytest.mark.parametrize("memory, maps, expected", [("inf", False, 12), (50, False, 16), ("inf", True, 20)])
+def test_the_fast_engine_keeps_12_bytes_per_site(memory, maps, expected):
+    # heights (with the flags), net changes, one list: 12; a finite memory adds the
+    # last-affected steps, maps the exact counts and the largest avalanche's map; the rest
+    # (the toppled list, per-row counts, scalars) is at most 1/64 of the sites' 4 bytes
+    # plus a per-row and per-replica part
+    runtime.ensure_initialized()
+    cfg = ModelConfig(L=128, W=128, mu0=0.7, memory=memory)
+    with FastEngine(cfg, replicas=2, seed=0, batch=16, capture_largest=maps) as eng:
+        per_site, rest = _bytes_per_site(eng._ws)
+    assert expected <= per_site <= expected + 12 / cfg.sites  # the lists' slack slot
+    assert rest <= 4 / 64 + 4 / cfg.W + 1024 / cfg.sites

@@ -37,7 +37,7 @@ def print_large(rows: list[dict]) -> None:
         print(f"{r['L']:5d} {r['whole_mass_per_grain']:10.0f} {r['ns_per_toppling']:7.0f} "
               f"{r['kernel_ratio_to_256']:5.2f} {r.get('c_ns_per_toppling', nan):7.0f} "
               f"{r['whole_ns_per_toppling']:7.0f} {r['whole_ratio_to_256']:5.2f} "
-              f"{r.get('c_whole_ns_per_toppling', nan):7.0f} {r['bytes_per_site_replica']:11.1f} "
+              f"{r.get('c_whole_ns_per_toppling', nan):7.0f} {r['bytes_per_site_replica']:11.2f} "
               f"{r['bytes_per_site_shared']:13.1f} {r['peak_rss_MiB']:8.0f} {r['rss_bytes_per_site']:10.1f} "
               f"{r['setup_s']:8.2f}")
 
