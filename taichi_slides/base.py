@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from . import runtime
+from . import hugepages, runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
 from .schema import record_buffers, records_from_buffers, totals_from_rows, totals_to_rows
 from .state import check_grains, check_heights, ramp_heights, random_heights
@@ -63,6 +63,7 @@ class EngineBase:
         self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
                      bool(capture_largest), bool(check_conservation), self.ahead, periodic, timed)
         start = time.perf_counter()
+        before = hugepages.mappings() if self._wants_huge_pages() else None
         self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
             replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead,
             periodic, timed))
@@ -79,6 +80,8 @@ class EngineBase:
         self._saved = (np.zeros((replicas, config.sites if self.ahead else 1), np.int32),
                        np.zeros((replicas, TOTALS_STRIDE + 1), np.int64))
         self.compile_seconds = self.compile()
+        # the fields exist and are written (compile loads a state): back them with huge pages
+        self.huge_page_bytes = hugepages.collapse_new(before) if before is not None else 0
 
     def compile(self) -> float:
         """Compile every kernel for this config now; returns the seconds it took.
@@ -110,6 +113,11 @@ class EngineBase:
         need; save each state after its need (for `state`).  Replica r's records go to
         columns first[r], first[r] + 1, ... of `out`.  Returns the grains driven."""
         raise NotImplementedError
+
+    def _wants_huge_pages(self) -> bool:
+        """Should the fields get 2 MiB pages (`hugepages`)?  The fast engine's, on the CPU,
+        for lattices that outgrow the caches."""
+        return False
 
     def _params(self, column: int) -> tuple:
         """The kernels' run parameters, `workspace.RunParams` in order (column -1: random)."""

@@ -25,7 +25,7 @@ at the end of a call; its state at its share's end is kept (`save_state`).
 import numpy as np
 import taichi as ti
 
-from . import rng
+from . import rng, runtime
 from .base import EngineBase
 from .config import HEIGHT_LIMIT
 from .lattice import BOTTOM_SINK
@@ -61,6 +61,9 @@ FLAG_BITS = ~LEVEL_MASK            # both flags
 # is cleared by its rows instead (0 .. length-1 hold every toppled site), which costs less
 # than the topplings that filled the list.
 TOPPLED_SHARE, TOPPLED_MIN, TOPPLED_MAX = 64, 64, 2**16
+# From this many sites (L = 1024) the fields get 2 MiB pages (`hugepages`): 8 % less per
+# toppling at L = 4096, measured (docs/performance.md).
+HUGE_PAGE_SITES = 2**20
 
 
 def toppled_capacity(sites: int) -> int:
@@ -106,6 +109,7 @@ class FastWorkspace(Workspace):
 
     def reset(self) -> None:
         super().reset()
+        self.active.fill(0)  # written once, so that its pages are resident for `hugepages`
         self.n_toppled.fill(0)
         self.delta.fill(0)
         self.row_count.fill(0)
@@ -408,6 +412,9 @@ class FastEngine(EngineBase):
 
     def _compile(self) -> None:
         self._call(0, 0, -1, record_buffers(self.replicas, 1), 0)  # zero grains: compiles only
+
+    def _wants_huge_pages(self) -> bool:
+        return not runtime.is_gpu() and self.config.sites >= HUGE_PAGE_SITES
 
     def _run_batch(self, n: int, column: int, out: tuple[np.ndarray, np.ndarray], at: int) -> None:
         self._call(n, n, column, out, at)
