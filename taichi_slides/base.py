@@ -38,6 +38,7 @@ class EngineBase:
     name: str                 # "fast" | "dense" (config.ENGINE_CHOICES)
     workspace_class: type     # a workspace.Workspace subclass
     can_run_ahead = False     # does `_run_ahead_batch` exist (see `run_ahead`)
+    compile_keeps_state = False  # does `_compile` leave any state as it found it (no grain driven)
 
     def __init__(self, config: ModelConfig, replicas: int = 1, seed: int = 0, batch: int = DEFAULT_BATCH,
                  capture_largest: bool = False, check_conservation: bool = False, ahead: bool = False):
@@ -81,7 +82,7 @@ class EngineBase:
                        np.zeros((replicas, TOTALS_STRIDE + 1), np.int64))
         self.compile_seconds = self.compile()
         # the fields exist and are written (compile loads a state): back them with huge pages
-        self.huge_page_bytes = hugepages.collapse_new(before) if before is not None else 0
+        self._huge_pages = hugepages.collapse_new_in_background(before) if before is not None else None
 
     def compile(self) -> float:
         """Compile every kernel for this config now; returns the seconds it took.
@@ -90,7 +91,8 @@ class EngineBase:
         empty again: __init__ calls it, before any state is loaded.  The kernels
         of a pooled workspace are compiled already; then it costs next to nothing.
         """
-        self.set_state()
+        if not self.compile_keeps_state:
+            self.set_state()
         start = time.perf_counter()
         self._compile()
         seconds = time.perf_counter() - start
@@ -113,6 +115,11 @@ class EngineBase:
         need; save each state after its need (for `state`).  Replica r's records go to
         columns first[r], first[r] + 1, ... of `out`.  Returns the grains driven."""
         raise NotImplementedError
+
+    @property
+    def huge_page_bytes(self) -> int:
+        """Bytes of this engine's fields in 2 MiB pages (`hugepages`; waits for the collapse)."""
+        return self._huge_pages.bytes() if self._huge_pages is not None else 0
 
     def _wants_huge_pages(self) -> bool:
         """Should the fields get 2 MiB pages (`hugepages`)?  The fast engine's, on the CPU,

@@ -402,6 +402,7 @@ class FastEngine(EngineBase):
     name = "fast"
     workspace_class = FastWorkspace
     can_run_ahead = True
+    compile_keeps_state = True  # `_compile` drives zero grains
 
     def toppling_map(self) -> np.ndarray:
         self._refuse_lead("toppling_map")

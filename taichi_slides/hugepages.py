@@ -6,7 +6,10 @@ MiB; with 4 KiB pages nearly every new row costs a TLB miss as well as a cache m
 kernel afterwards: every private anonymous mapping that appeared while the fields were made
 (`mappings` before, `collapse_new` after) is advised MADV_HUGEPAGE, and each of its 2 MiB
 chunks that is resident in full is collapsed into one huge page (MADV_COLLAPSE, Linux >= 6.1).
-Only chunks already resident are collapsed, so the resident size does not grow.
+Only chunks already resident are collapsed, so the resident size does not grow.  A collapse
+copies the memory (about 0.5 s for the 200 MiB of an L = 4096 replica), so it runs on a thread
+of its own (`collapse_new_in_background`; ctypes lets go of the GIL) while the run starts:
+the kernel keeps the contents of a chunk being collapsed, and an access waits for it.
 
 Only the speed changes: the contents of memory are the same, so the records are too.  Where
 the system refuses (another OS, an older kernel, THP set to `never`) nothing happens, and
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import sys
+import threading
 
 MADV_HUGEPAGE, MADV_COLLAPSE = 14, 25
 HUGE = 2 << 20
@@ -71,3 +75,27 @@ def collapse_new(before: set[tuple[int, int]]) -> int:
                 done += HUGE
             chunk += HUGE
     return done
+
+
+class Collapse(threading.Thread):
+    """`collapse_new(before)` on a daemon thread; `bytes()` waits for it and returns its result."""
+
+    def __init__(self, before: set[tuple[int, int]]):
+        super().__init__(name="hugepages", daemon=True)
+        self._before, self._done = before, 0
+
+    def run(self) -> None:
+        try:
+            self._done = collapse_new(self._before)
+        except OSError:
+            self._done = 0
+
+    def bytes(self) -> int:
+        self.join()
+        return self._done
+
+
+def collapse_new_in_background(before: set[tuple[int, int]]) -> Collapse:
+    job = Collapse(before)
+    job.start()
+    return job

@@ -121,3 +121,33 @@ def test_the_fast_engine_keeps_12_bytes_per_site(memory, maps, expected):
         per_site, rest = _bytes_per_site(eng._ws)
     assert expected <= per_site <= expected + 12 / cfg.sites  # the lists' slack slot
     assert rest <= 4 / 64 + 4 / cfg.W + 1024 / cfg.sites
+
+
+def test_huge_pages_keep_the_memory_as_it_was():
+    # a 32 MiB array made after the snapshot of mappings is collapsed (where the system lets
+    # it) chunk by chunk; its contents do not change, and only whole resident chunks count
+    from taichi_slides import hugepages
+    before = hugepages.mappings()
+    a = np.arange(8 << 20, dtype=np.int32)  # 32 MiB: its own mapping
+    got = hugepages.collapse_new(before)
+    assert got % hugepages.HUGE == 0 and 0 <= got <= a.nbytes
+    assert np.array_equal(a, np.arange(8 << 20, dtype=np.int32))
+
+
+@pytest.mark.slow   # an L = 1024 compile
+def test_an_engine_on_huge_pages_gives_the_same_records(monkeypatch):
+    runtime.ensure_initialized()
+    cfg = ModelConfig(L=1024, W=1024, mu0=0.7)
+    out = []
+    for huge in (True, False):
+        monkeypatch.setattr(FastEngine, "_wants_huge_pages", lambda self, h=huge: h)
+        eng = _fresh(FastEngine, cfg, seed=3, batch=256)
+        try:
+            assert (eng.huge_page_bytes > 0) <= huge
+            eng.initialize("random")
+            out.append((eng.run(300), eng.heights()))
+        finally:
+            eng.close()
+            POOL._free.clear()
+    assert all(np.array_equal(out[0][0][k], out[1][0][k]) for k in out[0][0])
+    assert np.array_equal(out[0][1], out[1][1])

@@ -3,6 +3,7 @@ parts, and the fast engine alone."""
 from __future__ import annotations
 
 import json
+import os
 import resource
 import time
 
@@ -18,6 +19,7 @@ class _Timers:
         self.cpu = {}
         self.wall = {}
         self.active = set()
+        self.first_kernel = None  # time.monotonic() when the first grain's kernel call began
 
     def wrap(self, cls, name: str, part: str) -> None:
         inner = getattr(cls, name)
@@ -29,6 +31,8 @@ class _Timers:
             if key in timers.active or "compile" in timers.active:
                 return inner(*args, **kwargs)
             timers.active.add(key)
+            if key == "kernel" and timers.first_kernel is None:
+                timers.first_kernel = time.monotonic()
             c0, w0 = time.process_time(), time.perf_counter()
             try:
                 return inner(*args, **kwargs)
@@ -38,6 +42,18 @@ class _Timers:
                 timers.wall[key] = timers.wall.get(key, 0.0) + time.perf_counter() - w0
 
         setattr(cls, name, timed)
+
+
+def seconds_since_process_start(at: float) -> float:
+    """Wall seconds from this process's start (/proc/self/stat, in clock ticks since boot)
+    to the time.monotonic() value `at` (Linux; NaN elsewhere)."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
+        return at - start_ticks / os.sysconf("SC_CLK_TCK") - (time.monotonic() - time.clock_gettime(
+            time.CLOCK_BOOTTIME))
+    except (OSError, ValueError, IndexError, AttributeError):
+        return float("nan")
 
 
 def peak_rss_kib() -> int:
@@ -85,8 +101,9 @@ def child(profile_path: str, argv: list[str]) -> int:
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     timers.cpu["writer"] = kids.ru_utime + kids.ru_stime
     rss = peak_rss_kib()
+    to_first = seconds_since_process_start(timers.first_kernel) if timers.first_kernel else float("nan")
     with open(profile_path, "w") as fh:
-        json.dump({"cpu": timers.cpu, "wall": timers.wall, "maxrss_kib": rss}, fh)
+        json.dump({"cpu": timers.cpu, "wall": timers.wall, "maxrss_kib": rss, "to_first_grain_s": to_first}, fh)
     return code
 
 

@@ -90,7 +90,9 @@ def bench_floor(exe: str | None, chosen, quick: bool) -> list[dict]:
 
 
 # (L, G): mu0 = 0.7, open, one thread.  G grains cost the project about 1 to 3 s at each L.
-LARGE = ((256, 40_000), (1024, 40_000), (2048, 40_000), (4096, 40_000))
+# L = 256 needs more grains: its topplings are few, and the marginal cost of the whole process
+# must stand well above the start-up's swings.
+LARGE = ((256, 400_000), (1024, 40_000), (2048, 40_000), (4096, 40_000))
 SMALL_L = 32  # the small run whose peak resident size the large ones are measured above
 
 
@@ -137,8 +139,8 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
       extra CPU time over the extra topplings; C the same way (its whole process);
     - memory: the engine's Taichi fields per site and replica, and the whole process's peak
       resident size per site above a run at L = SMALL_L;
-    - set-up: the 2G run's wall time outside its recording phase (imports, compile or cache
-      load, the random start, opening and closing the file).
+    - set-up: wall seconds from the 2G run's process start to its first grain (imports, the
+      kernel cache's load, the random start and its check, the engine, the file opened).
     Project and C runs alternate (the host's speed swings); each figure is a minimum."""
     import numpy as np
     from taichi_slides import ModelConfig, runtime
@@ -151,8 +153,9 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
     inline = ("--writer", "inline")
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         run = Runner(tmp, exe)
-        small = run.project(Workload("small", dict(L=SMALL_L, mu0=0.7), 64), 64, 1, 1, "small", 0, inline)
-        small_rss = 1024 * small["parts"]["maxrss_kib"]
+        small_w = Workload("small", dict(L=SMALL_L, mu0=0.7), 64)
+        run.project(small_w, 64, 1, 1, "small", 0, inline)  # warms the kernel cache: no compile in the next
+        small_rss = 1024 * run.project(small_w, 64, 1, 1, "small", 0, inline)["parts"]["maxrss_kib"]
         for L, G in sizes:
             G = grains if grains else (G // 10 if quick else G)
             cfg = ModelConfig(L=L, mu0=0.7)
@@ -172,8 +175,9 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
             rss = max(1024 * r["parts"]["maxrss_kib"] for r in p[2 * G])
             row["peak_rss_MiB"] = rss / 2**20
             row["rss_bytes_per_site"] = (rss - small_rss) / cfg.sites
-            best = min(p[2 * G], key=lambda r: r["wall"])
-            row["setup_s"] = best["wall"] - best["parts"]["wall"].get("recording", 0.0)
+            # from process start (imports included) to the first grain's kernel call; the cache
+            # is warm in every run but the first at each L
+            row["setup_s"] = min(r["parts"].get("to_first_grain_s", float("nan")) for r in p[2 * G])
             if exe:
                 row["c_whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in c[2 * G])
                                                         - min(r["cpu"] for r in c[G])) / extra
