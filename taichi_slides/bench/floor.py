@@ -111,29 +111,44 @@ def field_bytes(ws) -> tuple[int, int]:
     return per, shared
 
 
-def kernel_large(cfg, grains: int) -> dict:
-    """The kernel alone (one replica, one thread, CPU time): random start, G/4 grains, then G."""
+def kernel_large(sizes, rounds: int = 3) -> dict[int, dict]:
+    """The kernel alone (one replica, one thread, CPU time), for every (L, G) of `sizes`: a
+    random start and G/4 grains, then `rounds` runs of G grains, the lattices taking turns
+    (the host's speed swings by tens of per cent within minutes, so a ratio of two L's is
+    read on runs minutes apart at most); the minimum per L.  Returns {L: row}."""
+    from taichi_slides import ModelConfig
     from taichi_slides.engine import FastEngine
-    eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(grains, 8192))
-    per, shared = field_bytes(eng._ws)
-    eng.close()
-    eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(grains, 8192))
-    eng.initialize("random")
-    eng.run(grains // 4)
-    c0 = time.process_time()
-    mass = float(eng.run(grains)["mass"].sum())
-    cpu = time.process_time() - c0
-    eng.close()
-    return {"ns_per_toppling": 1e9 * cpu / mass, "mass_per_grain": mass / grains,
-            "bytes_per_site_replica": per / cfg.sites, "bytes_per_site_shared": shared / cfg.sites,
-            "MiB_per_replica": per / 2**20}
+    engines, rows = {}, {}
+    for L, G in sizes:
+        cfg = ModelConfig(L=L, mu0=0.7)
+        eng = FastEngine(cfg, replicas=2, seed=SEED, batch=min(G, 8192))
+        per, shared = field_bytes(eng._ws)
+        eng.close()
+        eng = FastEngine(cfg, replicas=1, seed=SEED, batch=min(G, 8192))
+        eng.initialize("random")
+        eng.run(G // 4)
+        engines[L] = (eng, G)
+        rows[L] = {"ns_runs": [], "mass_per_grain": 0.0, "bytes_per_site_replica": per / cfg.sites,
+                   "bytes_per_site_shared": shared / cfg.sites, "MiB_per_replica": per / 2**20,
+                   "huge_page_MiB": eng.huge_page_bytes / 2**20}
+    for _ in range(rounds):
+        for L, (eng, G) in engines.items():
+            c0 = time.process_time()
+            mass = float(eng.run(G)["mass"].sum())
+            rows[L]["ns_runs"].append(1e9 * (time.process_time() - c0) / mass)
+            rows[L]["mass_per_grain"] = mass / G
+    for L, (eng, _) in engines.items():
+        eng.close()
+        rows[L]["ns_per_toppling"] = min(rows[L]["ns_runs"])
+    return rows
 
 
 def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | None = None) -> list[dict]:
     """The large-lattice table: cost per toppling as the lattice outgrows the caches, by two
     methods, with C beside, and memory.
 
-    - kernel: the engine alone (`kernel_large`), CPU time per toppling;
+    - kernel: the engine alone (`kernel_large`: three rounds, the lattices taking turns),
+      CPU time per toppling;
     - whole process, as a user meets it: the command line (one thread, random start,
       transient 0, the inline writer, every observable recorded) for G and 2G grains, the
       extra CPU time over the extra topplings; C the same way (its whole process);
@@ -151,6 +166,8 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
     sizes = LARGE[:2] if quick else LARGE
     repeats = 1 if quick else repeats
     inline = ("--writer", "inline")
+    kernels = kernel_large([(L, grains if grains else (G // 10 if quick else G)) for L, G in sizes],
+                           rounds=1 if quick else 3)
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         run = Runner(tmp, exe)
         small_w = Workload("small", dict(L=SMALL_L, mu0=0.7), 64)
@@ -160,7 +177,7 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
             G = grains if grains else (G // 10 if quick else G)
             cfg = ModelConfig(L=L, mu0=0.7)
             w = Workload(f"L={L}", dict(L=L, mu0=0.7), G)
-            row = {"L": L, **kernel_large(cfg, G)}
+            row = {"L": L, **kernels[L]}
             p = {G: [], 2 * G: []}
             c = {G: [], 2 * G: []}
             for rep in range(repeats):
