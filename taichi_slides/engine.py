@@ -14,8 +14,8 @@ still a candidate and could topple}.  The list is one array: every site on it
 carries the LISTED flag, so it holds each site once and never more than L*W.
 
 One avalanche, in phases (each a `ti.func` below):
-  drop_grain -> repeat { decide, apply_moves, mark_affected, clear_changes,
-  keep_candidates } -> unlist, close_record
+  drop_grain -> repeat { decide, apply_moves, mark_affected, keep_candidates }
+  -> unlist, close_record
 
 Running ahead (`EngineBase.run_ahead`): a replica that has driven its share of a
 call while another still works goes on driving grains, so that no thread idles
@@ -42,10 +42,9 @@ NEED, CAP, FIRST, DONE, OVERFLOW = (CALL_ROWS.index(k) for k in ("need", "cap", 
 
 
 # `delta` holds a site's net change while a step's moves are scattered; once they are
-# applied, a changed site holds CHANGED, then VISITED once the sites it affects are listed.
-# A real net change is never one of them (heights are < 2**30).
+# applied, a changed site holds CHANGED until `mark_affected` has listed the sites it
+# affects and cleared it.  A real net change is never CHANGED (heights are < 2**30).
 CHANGED = -(2**31)
-VISITED = -(2**31) + 1
 # Heights are < HEIGHT_LIMIT = 2**30, so the two high bits of `h` are free for the avalanche's
 # per-site flags: LISTED (the sign bit: the site is on the candidate list) and, without maps,
 # TOPPLED (it toppled in this avalanche, for `size`).  Both are clear between avalanches, so
@@ -239,40 +238,36 @@ class FastWorkspace(Workspace):
     @ti.func
     def mark_affected(self, r, n_top, n_list, t1, p: ti.template()):
         """Sites whose height changed, and the sites they feed from, are affected at t1: those
-        not listed that could topple are appended (each changed site is visited once:
-        CHANGED -> VISITED).  Returns the list's length."""
+        not listed that could topple are appended.  Clears `delta` on the way (only topplers
+        and their downward neighbours were written; a changed site is seen once: the first
+        visit clears its CHANGED).  Returns the list's length.
+
+        The sites that feed a toppler s's downward neighbours are s and its row neighbours:
+        (i+1, j-1+o) is fed by (i, j-1) and (i, j), (i+1, j+o) by (i, j) and (i, j+1)."""
         for k in range(n_top):
             s = self.active[r, k]
-            for side in range(3):
-                x = self.step_site(s, side)
+            for side in ti.static(range(3)):
+                x = s
+                if ti.static(side > 0):
+                    x = self.neighbour(s, True, side - 1)
                 if x >= 0:
                     if self.delta[r, x] == CHANGED:
-                        self.delta[r, x] = VISITED
-                        n_list = self.push(r, x, n_list, t1, p)
-                        up_a = self.neighbour(x, False, 0)
-                        for up in ti.static(range(2)):
-                            u = self.neighbour(x, False, up)
-                            fresh = u >= 0
-                            if ti.static(up == 1):
-                                fresh = fresh and u != up_a  # periodic W = 1: one site above
-                            # a changed u is visited itself; an unchanged one by its first
-                            # changed downward neighbour (left before right)
-                            if fresh:
-                                if self.delta[r, u] == 0:
-                                    first_down = self.neighbour(u, True, 0)
-                                    if first_down == x or self.at_site(self.delta, r, first_down) == 0:
-                                        n_list = self.push(r, u, n_list, t1, p)
-        return n_list
-
-    @ti.func
-    def clear_changes(self, r, n_top):
-        """`delta` back to all zero: only topplers and their downward neighbours were written."""
-        for k in range(n_top):
-            s = self.active[r, k]
-            for side in range(3):
-                x = self.step_site(s, side)
-                if x >= 0:
+                        # s is affected (it, or a site it feeds, changed); as a toppler it is
+                        # listed already, so only its stamp moves
+                        if ti.static(self.timed):
+                            self.stamp[r, s] = t1
+                        if ti.static(side == 0):
+                            for up in ti.static(range(2)):
+                                u = self.neighbour(s, False, up)
+                                if u >= 0:  # listed once: its LISTED flag (W = 1: one site above)
+                                    n_list = self.push(r, u, n_list, t1, p)
+                        else:
+                            n_list = self.push(r, x, n_list, t1, p)
+                            u = self.in_row(s, -1 if ti.static(side == 1) else 1)
+                            if u >= 0:
+                                n_list = self.push(r, u, n_list, t1, p)
                     self.delta[r, x] = 0
+        return n_list
 
     @ti.func
     def keep_candidates(self, r, n_act, n_list, t1, p: ti.template()):
@@ -338,7 +333,6 @@ class FastWorkspace(Workspace):
                 break
             over |= self.apply_moves(r, n_top)
             n_list = self.mark_affected(r, n_top, n_act, t1, p)
-            self.clear_changes(r, n_top)
             n_act = self.keep_candidates(r, n_act, n_list, t1, p)
             av.duration += 1
         self.unlist(r, n_act)

@@ -161,6 +161,23 @@ class Workspace:
                 x = SIDE_SINK if ti.static(below) else NO_SITE
         return x
 
+    @ti.func
+    def in_row(self, s, step):
+        """The site `step` (-1 or +1) columns from s in its row: NO_SITE past an open side."""
+        W = ti.static(self.W)
+        j = s - (s // W) * W
+        jj = j + step
+        x = NO_SITE
+        if ti.static(self.periodic):
+            if jj < 0:
+                jj += W
+            elif jj >= W:
+                jj -= W
+            x = s - j + jj
+        elif 0 <= jj < W:
+            x = s + step
+        return x
+
     # --- per-site functions -------------------------------------------------
     @ti.func
     def at_site(self, f: ti.template(), r, x):
