@@ -136,14 +136,6 @@ class FastWorkspace(Workspace):
             self.h[r, y] = hv | LISTED_BIT
         return n + add
 
-    @ti.func
-    def step_site(self, s, side):
-        """The sites a toppler s can change: itself (side 0) and its downward neighbours."""
-        x = s
-        if side > 0:
-            x = self.neighbour(s, True, side - 1)
-        return x
-
     # --- the phases of one avalanche -------------------------------------------
     @ti.func
     def drop_grain(self, r, grain_k, p: ti.template()):
@@ -168,8 +160,9 @@ class FastWorkspace(Workspace):
         sent = to_left + to_right
         # plain read-modify-write, not `+=` (that is atomic, see finish_record)
         self.delta[r, s] = self.delta[r, s] - sent
+        below = self.neighbour_pair(s, True)
         for side in ti.static(range(2)):
-            x = self.neighbour(s, True, side)
+            x = below[side]
             got = to_left if side == 0 else to_right
             if x >= 0:
                 self.delta[r, x] = self.delta[r, x] + got
@@ -223,8 +216,11 @@ class FastWorkspace(Workspace):
         over = 0
         for k in range(n_top):
             s = self.active[r, k]
-            for side in range(3):  # a runtime loop: unrolling it triples the compile time
-                x = self.step_site(s, side)
+            below = self.neighbour_pair(s, True)
+            for side in ti.static(range(3)):
+                x = s
+                if ti.static(side > 0):
+                    x = below[side - 1]
                 if x >= 0:
                     dv = self.delta[r, x]
                     if dv != 0 and dv != CHANGED:
@@ -246,10 +242,11 @@ class FastWorkspace(Workspace):
         (i+1, j-1+o) is fed by (i, j-1) and (i, j), (i+1, j+o) by (i, j) and (i, j+1)."""
         for k in range(n_top):
             s = self.active[r, k]
+            below = self.neighbour_pair(s, True)
             for side in ti.static(range(3)):
                 x = s
                 if ti.static(side > 0):
-                    x = self.neighbour(s, True, side - 1)
+                    x = below[side - 1]
                 if x >= 0:
                     if self.delta[r, x] == CHANGED:
                         # s is affected (it, or a site it feeds, changed); as a toppler it is
@@ -257,8 +254,9 @@ class FastWorkspace(Workspace):
                         if ti.static(self.timed):
                             self.stamp[r, s] = t1
                         if ti.static(side == 0):
+                            above = self.neighbour_pair(s, False)
                             for up in ti.static(range(2)):
-                                u = self.neighbour(s, False, up)
+                                u = above[up]
                                 if u >= 0:  # listed once: its LISTED flag (W = 1: one site above)
                                     n_list = self.push(r, u, n_list, t1, p)
                         else:

@@ -162,6 +162,35 @@ class Workspace:
         return x
 
     @ti.func
+    def neighbour_pair(self, s, below: ti.template()):
+        """(neighbour(s, below, 0), neighbour(s, below, 1)), sharing the row arithmetic:
+        the two columns are jl and jl + 1 with jl = j - 1 + (i odd)."""
+        W = ti.static(self.W)
+        i = s // W
+        j = s - i * W
+        start = s - j + (W if ti.static(below) else -W)
+        jl = j - 1 + (i & 1)  # in -1 .. W - 1
+        jr = jl + 1           # in 0 .. W
+        a = NO_SITE
+        b = NO_SITE
+        if ti.static(self.periodic):
+            if jl < 0:
+                jl += W
+            if jr >= W:
+                jr -= W
+            a = start + jl
+            b = start + jr
+        else:
+            miss = SIDE_SINK if ti.static(below) else NO_SITE
+            a = start + jl if jl >= 0 else miss
+            b = start + jr if jr < W else miss
+        edge = (i == self.L - 1) if ti.static(below) else (i == 0)
+        if edge:
+            a = BOTTOM_SINK if ti.static(below) else NO_SITE
+            b = a
+        return a, b
+
+    @ti.func
     def in_row(self, s, step):
         """The site `step` (-1 or +1) columns from s in its row: NO_SITE past an open side."""
         W = ti.static(self.W)
@@ -205,8 +234,8 @@ class Workspace:
         h = self.level(r, s)
         u = ti.i32(h >= p.hc)
         if not u and slope_possible(h, p.sigma_1):  # rare: only then read the neighbours
-            u = is_unstable(h, self.height(r, self.neighbour(s, True, 0)),
-                            self.height(r, self.neighbour(s, True, 1)), p.hc, p.sigma_1)
+            dl, dr = self.neighbour_pair(s, True)
+            u = is_unstable(h, self.height(r, dl), self.height(r, dr), p.hc, p.sigma_1)
         return u
 
     @ti.func
@@ -217,8 +246,7 @@ class Workspace:
         view = Neighbourhood(h=self.level(r, s), h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
                              same_site=0)
         if slope_possible(view.h, p.sigma_1):
-            dl = self.neighbour(s, True, 0)
-            dr = self.neighbour(s, True, 1)
+            dl, dr = self.neighbour_pair(s, True)
             view.h_left = self.height(r, dl)
             view.h_right = self.height(r, dr)
             view.left_is_sink = ti.i32(dl < 0)

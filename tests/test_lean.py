@@ -20,7 +20,7 @@ def test_arithmetic_neighbours_equal_the_tables(boundary):
         cfg = ModelConfig(L=L, W=W, mu0=0.5, boundary=boundary)
         with FastEngine(cfg, seed=0, batch=1) as eng:
             ws = eng._ws
-            got = np.zeros((5, cfg.sites), np.int32)
+            got = np.zeros((9, cfg.sites), np.int32)
 
             @ti.kernel
             def tables(out: ti.types.ndarray()):
@@ -30,11 +30,15 @@ def test_arithmetic_neighbours_equal_the_tables(boundary):
                     out[2, s] = ws.neighbour(s, False, 0)
                     out[3, s] = ws.neighbour(s, False, 1)
                     out[4, s] = ws.row_of(s)
+                    out[5, s], out[6, s] = ws.neighbour_pair(s, True)
+                    out[7, s], out[8, s] = ws.neighbour_pair(s, False)
 
             tables(got)
         nb = build_neighbours(cfg)
         for k, name in enumerate(("down_left", "down_right", "up_a", "up_b", "row")):
             assert got[k].tolist() == getattr(nb, name).tolist(), (L, W, boundary, name)
+        for k, name in zip((5, 6, 7, 8), ("down_left", "down_right", "up_a", "up_b")):  # the pairs
+            assert got[k].tolist() == getattr(nb, name).tolist(), (L, W, boundary, name, "pair")
 
 
 def _fresh(cls, cfg, **kw):
