@@ -29,6 +29,7 @@ from . import rng, runtime
 from .base import EngineBase
 from .config import HEIGHT_LIMIT
 from .lattice import BOTTOM_SINK
+from .memory import toppled_capacity
 from .rules import kernel_rule
 from .schema import record_buffers
 from .workspace import (CALL_ROWS, TOTALS_STRIDE, Avalanche, CallCounts, RecordBuffer32, RecordBuffer64,
@@ -55,19 +56,9 @@ LISTED_BIT = -(2**31)
 UNLISTED_MASK = 2**31 - 1          # h & UNLISTED_MASK clears LISTED
 UNTOPPLED_MASK = ~TOPPLED_BIT      # h & UNTOPPLED_MASK clears TOPPLED
 FLAG_BITS = ~LEVEL_MASK            # both flags
-# The toppled sites of an avalanche are listed to clear their flags (or counts) at its end,
-# in a list of 1/64 of the sites (at least 64, at most 2**16 entries); a larger avalanche
-# is cleared by its rows instead (0 .. length-1 hold every toppled site), which costs less
-# than the topplings that filled the list.
-TOPPLED_SHARE, TOPPLED_MIN, TOPPLED_MAX = 64, 64, 2**16
 # From this many sites (L = 1024) the fields get 2 MiB pages (`hugepages`): 8 % less per
 # toppling at L = 4096, measured (docs/performance.md).
 HUGE_PAGE_SITES = 2**20
-
-
-def toppled_capacity(sites: int) -> int:
-    """Entries of the toppled list (memory.toppled_list_bytes counts them, plus the slack slot)."""
-    return min(sites, max(TOPPLED_MIN, min(TOPPLED_MAX, sites // TOPPLED_SHARE)))
 
 
 @ti.data_oriented
@@ -135,6 +126,12 @@ class FastWorkspace(Workspace):
         if add:
             self.h[r, y] = hv | LISTED_BIT
         return n + add
+
+    @ti.func
+    def toppler_sites(self, s):
+        """The sites a toppler s can change: itself and its two downward neighbours."""
+        left, right = self.neighbour_pair(s, True)
+        return s, left, right
 
     # --- the phases of one avalanche -------------------------------------------
     @ti.func
@@ -216,11 +213,9 @@ class FastWorkspace(Workspace):
         over = 0
         for k in range(n_top):
             s = self.active[r, k]
-            below = self.neighbour_pair(s, True)
+            sites = self.toppler_sites(s)
             for side in ti.static(range(3)):
-                x = s
-                if ti.static(side > 0):
-                    x = below[side - 1]
+                x = sites[side]
                 if x >= 0:
                     dv = self.delta[r, x]
                     if dv != 0 and dv != CHANGED:
@@ -242,11 +237,9 @@ class FastWorkspace(Workspace):
         (i+1, j-1+o) is fed by (i, j-1) and (i, j), (i+1, j+o) by (i, j) and (i, j+1)."""
         for k in range(n_top):
             s = self.active[r, k]
-            below = self.neighbour_pair(s, True)
+            sites = self.toppler_sites(s)
             for side in ti.static(range(3)):
-                x = s
-                if ti.static(side > 0):
-                    x = below[side - 1]
+                x = sites[side]
                 if x >= 0:
                     if self.delta[r, x] == CHANGED:
                         # s is affected (it, or a site it feeds, changed); as a toppler it is

@@ -45,9 +45,21 @@ def engine_batch(run: RunConfig) -> int:
     return int(min(run.batch, cap))
 
 
+# The fast engine lists the toppled sites of an avalanche to clear their flags (or counts) at
+# its end, in a list of 1/64 of the sites (at least 64, at most 2**16 entries); a larger
+# avalanche is cleared by its rows instead (0 .. length-1 hold every toppled site), which
+# costs less than the topplings that filled the list.
+TOPPLED_SHARE, TOPPLED_MIN, TOPPLED_MAX = 64, 64, 2**16
+
+
+def toppled_capacity(sites: int) -> int:
+    """Entries of the fast engine's toppled list (it adds one slack slot)."""
+    return min(sites, max(TOPPLED_MIN, min(TOPPLED_MAX, sites // TOPPLED_SHARE)))
+
+
 def toppled_list_bytes(sites: int) -> int:
-    """The fast engine's list of toppled sites, per replica (engine.toppled_capacity)."""
-    return 4 * (min(sites, max(64, min(2**16, sites // 64))) + 1)
+    """The fast engine's list of toppled sites, per replica, with its slack slot."""
+    return 4 * (toppled_capacity(sites) + 1)
 
 
 def engine_bytes(model: ModelConfig, run: RunConfig) -> int:

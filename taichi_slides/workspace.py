@@ -134,56 +134,36 @@ class Workspace:
         return s // ti.static(self.W)  # W is a constant: a multiply and a shift
 
     @ti.func
-    def neighbour(self, s, below: ti.template(), side):
-        """Site s's downward (below) or upward neighbour on `side` (0: left / up_a, 1: right /
-        up_b): row i +- 1, column j - 1 + (i odd) + side (the same for both directions).
-        A downward one may be BOTTOM_SINK (below row L-1, first) or SIDE_SINK (open sides);
-        a missing upward one is NO_SITE."""
+    def column_site(self, row_start, jj, miss):
+        """The site in column jj of the row that starts at row_start: jj wraps with periodic
+        sides; past an open side it is `miss`."""
         W = ti.static(self.W)
-        i = s // W
-        j = s - i * W
-        jj = j - 1 + (i & 1) + side
-        x = NO_SITE
-        edge = (i == self.L - 1) if ti.static(below) else (i == 0)
-        if edge:
-            x = BOTTOM_SINK if ti.static(below) else NO_SITE
-        else:
-            start = s - j + (W if ti.static(below) else -W)  # first site of the next (previous) row
-            if ti.static(self.periodic):
-                if jj < 0:
-                    jj += W
-                elif jj >= W:
-                    jj -= W
-                x = start + jj
-            elif 0 <= jj < W:
-                x = start + jj
-            else:
-                x = SIDE_SINK if ti.static(below) else NO_SITE
+        c = jj
+        x = miss
+        if ti.static(self.periodic):
+            if c < 0:
+                c += W
+            elif c >= W:
+                c -= W
+            x = row_start + c
+        elif 0 <= c < W:
+            x = row_start + c
         return x
 
     @ti.func
     def neighbour_pair(self, s, below: ti.template()):
-        """(neighbour(s, below, 0), neighbour(s, below, 1)), sharing the row arithmetic:
-        the two columns are jl and jl + 1 with jl = j - 1 + (i odd)."""
+        """Site s's two downward (below) or upward neighbours, (left, right) / (up_a, up_b):
+        row i +- 1, columns jl and jl + 1 with jl = j - 1 + (i odd) (the same for both
+        directions).  A downward one may be BOTTOM_SINK (below row L-1, first) or SIDE_SINK
+        (open sides); a missing upward one is NO_SITE."""
         W = ti.static(self.W)
         i = s // W
         j = s - i * W
-        start = s - j + (W if ti.static(below) else -W)
-        jl = j - 1 + (i & 1)  # in -1 .. W - 1
-        jr = jl + 1           # in 0 .. W
-        a = NO_SITE
-        b = NO_SITE
-        if ti.static(self.periodic):
-            if jl < 0:
-                jl += W
-            if jr >= W:
-                jr -= W
-            a = start + jl
-            b = start + jr
-        else:
-            miss = SIDE_SINK if ti.static(below) else NO_SITE
-            a = start + jl if jl >= 0 else miss
-            b = start + jr if jr < W else miss
+        start = s - j + (W if ti.static(below) else -W)  # first site of the next (previous) row
+        jl = j - 1 + (i & 1)
+        miss = SIDE_SINK if ti.static(below) else NO_SITE
+        a = self.column_site(start, jl, miss)
+        b = self.column_site(start, jl + 1, miss)
         edge = (i == self.L - 1) if ti.static(below) else (i == 0)
         if edge:
             a = BOTTOM_SINK if ti.static(below) else NO_SITE
@@ -191,21 +171,16 @@ class Workspace:
         return a, b
 
     @ti.func
+    def neighbour(self, s, below: ti.template(), side):
+        """One of `neighbour_pair`: side 0 (left / up_a) or 1 (right / up_b)."""
+        a, b = self.neighbour_pair(s, below)
+        return a if side == 0 else b
+
+    @ti.func
     def in_row(self, s, step):
         """The site `step` (-1 or +1) columns from s in its row: NO_SITE past an open side."""
-        W = ti.static(self.W)
-        j = s - (s // W) * W
-        jj = j + step
-        x = NO_SITE
-        if ti.static(self.periodic):
-            if jj < 0:
-                jj += W
-            elif jj >= W:
-                jj -= W
-            x = s - j + jj
-        elif 0 <= jj < W:
-            x = s + step
-        return x
+        j = s - (s // ti.static(self.W)) * ti.static(self.W)
+        return self.column_site(s - j, j + step, NO_SITE)
 
     # --- per-site functions -------------------------------------------------
     @ti.func

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_slides import ModelConfig, runtime
+from taichi_slides import ModelConfig, memory, runtime
 from taichi_slides import engine as engine_module
 from taichi_slides.dense import DenseEngine
 from taichi_slides.engine import FastEngine
@@ -54,8 +54,8 @@ def test_a_full_toppled_list_clears_the_flags_or_counts_by_rows(monkeypatch, map
     # TOPPLED flags of the heights, or with maps the counts), and the records, heights and
     # maps equal the dense reference's
     runtime.ensure_initialized()
-    monkeypatch.setattr(engine_module, "TOPPLED_MIN", 1)
-    monkeypatch.setattr(engine_module, "TOPPLED_SHARE", 10**6)
+    monkeypatch.setattr(memory, "TOPPLED_MIN", 1)
+    monkeypatch.setattr(memory, "TOPPLED_SHARE", 10**6)
     cfg = ModelConfig(L=9, W=6, mu0=1.0, boundary="periodic")
     fast = _fresh(FastEngine, cfg, replicas=2, seed=4, batch=64, capture_largest=maps)
     assert fast._ws.toppled_cap == 2
