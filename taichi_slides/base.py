@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from taichi._kernels import tensor_to_ext_arr  # Field.to_numpy's copy, into an array given
 
 from . import hugepages, runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
@@ -162,9 +163,22 @@ class EngineBase:
         else:
             self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 
-    def heights(self) -> np.ndarray:
-        h = self._saved[0].copy() if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead
-        return h.reshape(self.replicas, self.config.L, self.config.W)
+    def heights(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The heights, (replicas, L, W): a new array, or written into `out` (int32, that shape,
+        C-contiguous) and returned.  A checkpoint reuses one `out`: a fresh array of 64 MB
+        (L = 4096) costs 0.12 s of first-touch page faults, the copy into a touched one 0.01 s."""
+        shape = (self.replicas, self.config.L, self.config.W)
+        if out is None:
+            h = self._saved[0].copy() if self._lead.any() else self._ws.h.to_numpy()  # see run_ahead
+            return h.reshape(shape)
+        if out.shape != shape or out.dtype != np.int32 or not out.flags.c_contiguous:
+            raise ValueError(f"heights: out must be a C-contiguous int32 array of shape {shape}")
+        flat = out.reshape(self.replicas, self.config.sites)
+        if self._lead.any():
+            np.copyto(flat, self._saved[0])
+        else:
+            tensor_to_ext_arr(self._ws.h, flat)  # to_numpy's own kernel: no compile of its own
+        return out
 
     def grains(self) -> np.ndarray:
         if self._lead.any():
@@ -179,8 +193,9 @@ class EngineBase:
         """Grains each replica has driven beyond the records returned (see `run_ahead`)."""
         return self._lead.copy()
 
-    def state(self) -> dict:
-        return {"heights": self.heights(), "grains": self.grains(), "totals": self.totals()}
+    def state(self, heights_out: np.ndarray | None = None) -> dict:
+        """Heights (see `heights`: into `heights_out` when given), grains and totals."""
+        return {"heights": self.heights(heights_out), "grains": self.grains(), "totals": self.totals()}
 
     def toppling_map(self) -> np.ndarray:
         """Per-site topplings of each replica's most recent grain, (replicas, L, W)."""

@@ -52,6 +52,15 @@ TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 # reporting it.
 FLUSH_SECONDS = 2.0
 FLUSH_BYTES = 1 << 20
+# A large state's checkpoint is slow (L = 4096, 2 replicas: 0.2 to 0.7 s to copy, hash and write
+# 128 MB), so the interval grows with the last checkpoint's cost: checkpoints take at most this
+# share of a run's time, and a kill loses at most max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE).
+CHECKPOINT_SHARE = 0.02
+
+
+def checkpoint_interval(cost: float) -> float:
+    """Seconds from the end of a checkpoint that took `cost` seconds to the next one."""
+    return max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE)
 # Record chunks are encoded on the run's threads, up to this many (h5chunk.encode_all).
 ENCODE_THREADS = 8
 
@@ -286,6 +295,8 @@ class _Run:
         self.plan, self.eng, self.writer, self.progress, self.stop = plan, eng, writer, progress, stop
         self.batch = memory.engine_batch(plan.run)
         self.wall0 = time.perf_counter()
+        self.next_checkpoint = self.wall0 + checkpoint_interval(0.0)  # see `checkpoint_due`
+        self.heights_buffer: np.ndarray | None = None  # see `checkpoint`
         self.record_started: float | None = None
 
     def go(self) -> dict[str, Any]:
@@ -319,16 +330,26 @@ class _Run:
         """Save state, progress, summary (and the transient trace): the one write of a step."""
         if self.writer is None:  # a transient driven for render: nothing is written
             return {}
-        state = {**self.eng.state(), **self.progress.saved()}
+        t0 = time.perf_counter()
+        if self.heights_buffer is None:  # one array for every checkpoint (EngineBase.heights); the
+            # writers are done with it when `checkpoint` returns (the background one has sent it)
+            self.heights_buffer = np.empty((self.eng.replicas, self.plan.model.L, self.plan.model.W), np.int32)
+        state = {**self.eng.state(self.heights_buffer), **self.progress.saved()}
         summary = self.summary(state)
         self.writer.checkpoint(state, summary, self.progress.transient if transient else None)
+        done = time.perf_counter()
+        self.next_checkpoint = done + checkpoint_interval(done - t0)
         return summary
+
+    def checkpoint_due(self) -> bool:
+        """Is the interval since the last checkpoint over (`checkpoint_interval`)?"""
+        return time.perf_counter() >= self.next_checkpoint
 
     def record(self) -> None:
         """Record grains in batches until the target (or a stop).
 
         Batches are kept in memory, appended every FLUSH_BYTES, and saved with a
-        checkpoint every FLUSH_SECONDS and at the end or a stop: a file cut off
+        checkpoint every `checkpoint_interval` and at the end or a stop: a file cut off
         without a chance to clean up is consistent up to its last checkpoint and
         loses at most that interval; few large writes compress each chunk once,
         and `--batch 1` does not write the file per grain.
@@ -336,18 +357,18 @@ class _Run:
         p, plan, eng = self.progress, self.plan, self.eng
         chunk = min(self.batch, 1024)
         pending: list[dict[str, np.ndarray]] = []
-        pending_bytes, last_flush, saved = 0, time.perf_counter(), p.recorded
+        pending_bytes, saved = 0, p.recorded
         step = record_chunk(eng.replicas)  # appends end on a chunk boundary: compressed once
 
-        def flush() -> None:
-            nonlocal pending, pending_bytes, last_flush, saved
+        def flush(checkpoint: bool = True) -> None:
+            nonlocal pending, pending_bytes, saved
             self.writer.append_records(pending)
             pending, pending_bytes, saved = [], 0, p.recorded
             if plan.run.maps:
                 self.writer.update_maps(*eng.largest_map())
                 eng.reset_largest()
-            self.checkpoint()
-            last_flush = time.perf_counter()
+            if checkpoint:
+                self.checkpoint()
 
         with _bar(plan, p.target, "recording", p.recorded) as bar:
             while p.recorded < p.target and not self.stop():
@@ -368,7 +389,7 @@ class _Run:
                 p.recorded += n  # saved by the next checkpoint, with these records
                 self.stop.batches += 1
                 bar.update(n)
-                if time.perf_counter() - last_flush >= FLUSH_SECONDS:
+                if self.checkpoint_due():
                     flush()
                 elif pending_bytes >= FLUSH_BYTES:  # whole chunks only; the checkpoint follows
                     waiting = sum(part["size"].shape[1] for part in pending)
@@ -378,7 +399,7 @@ class _Run:
                         self.writer.append_records(head)
                         pending_bytes = sum(v.nbytes for part in pending for v in part.values())
             if p.recorded > saved:
-                flush()
+                flush(checkpoint=False)  # `go` checkpoints next: one state write, not two
 
     def movie(self) -> None:
         p = self.progress
@@ -390,7 +411,7 @@ class _Run:
 
     def transient(self) -> None:
         """Drive the transient (continuing the saved trace), checkpointing after the block
-        that completes each FLUSH_SECONDS, and at the end."""
+        that completes each `checkpoint_interval`, and at the end."""
         plan, eng, p = self.plan, self.eng, self.progress
         tr = p.transient
         policy = plan.run.transient
@@ -411,7 +432,6 @@ class _Run:
                        "test to see (MODEL.md: at mu0=1, L=128 the mean height is still 0.44 after 10^6 "
                        "grains); prefer --init random or the state of an earlier run", file=sys.stderr)
         over = False
-        last_flush = time.perf_counter()
         with _bar(plan, total, "transient", done) as bar:
             while not over:
                 if policy == "auto" and transient_settled(heights, outflow):
@@ -432,9 +452,8 @@ class _Run:
                     heights.append(float(eng.heights().mean()))
                     outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
                     tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
-                    if time.perf_counter() - last_flush >= FLUSH_SECONDS:
+                    if self.checkpoint_due():
                         self.checkpoint(transient=True)
-                        last_flush = time.perf_counter()
                     bar.update(n)
         tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
         if over:

@@ -114,6 +114,36 @@ def test_a_call_returns_what_the_leading_replicas_hold_and_levels_with_no_lead()
         np.testing.assert_array_equal(np.concatenate([first[k], level[k], after[k]], axis=1), ref[k])
 
 
+def test_heights_into_a_given_array_are_the_state_while_leading_and_level():
+    """`heights(out)` (the checkpoint's reused array) holds what `heights()` returns: the
+    saved state while a replica leads, the fields once level; for both engines."""
+    try:
+        runtime.init("cpu", threads=1)
+        with FastEngine(CFG, replicas=2, seed=9, batch=64, ahead=True) as eng:
+            eng.initialize("random")
+            out = np.full((2, CFG.L, CFG.W), -1, np.int32)
+            eng.run_ahead(10, 30)
+            assert eng.leads().tolist() == [30, 0]
+            assert eng.heights(out) is out
+            np.testing.assert_array_equal(out, eng.heights())
+            leading = out.copy()
+            eng.run_ahead(0, 0)  # level: the fields themselves
+            assert eng.leads().tolist() == [0, 0]
+            np.testing.assert_array_equal(eng.state(out)["heights"], eng.heights())
+            assert not np.array_equal(out, leading)  # replica 0's grains 10 .. 39 are in it now
+            for bad in (np.empty((2, CFG.L, CFG.W), np.int64), np.empty((2, CFG.L * CFG.W), np.int32),
+                        np.empty((2, CFG.W, CFG.L), np.int32).transpose(0, 2, 1)):
+                with pytest.raises(ValueError, match="heights: out must be"):
+                    eng.heights(bad)
+        with DenseEngine(CFG, replicas=2, seed=9) as eng:
+            eng.initialize("random")
+            eng.run(20)
+            out = np.zeros((2, CFG.L, CFG.W), np.int32)
+            np.testing.assert_array_equal(eng.heights(out), eng.heights())
+    finally:
+        runtime.init("cpu", threads=THREADS)
+
+
 def test_a_lead_is_held_within_two_batches():
     try:
         runtime.init("cpu", threads=1)
@@ -216,6 +246,7 @@ def test_a_run_that_leads_writes_the_file_of_one_that_does_not(tmp_path, monkeyp
 
 def test_a_run_cut_while_a_replica_leads_resumes_exactly(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "FLUSH_SECONDS", 0.0)  # a checkpoint after every call, each while leading
+    monkeypatch.setattr(runner, "CHECKPOINT_SHARE", float("inf"))
     status, cut = cli_run(tmp_path, monkeypatch, "cut.h5", True, "--grains", "500", "--stop-after-batches", "3")
     assert status == 130
     part = read_run(str(cut))

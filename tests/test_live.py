@@ -19,8 +19,8 @@ from taichi_slides.recorder.reader import read_run
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--L", "64", "--mu0", "0.7", "--grains", "1000000", "--replicas", "2", "--seed", "23",
         "--transient", "2000", "--init", "random", "--threads", "1", "--quiet"]
-# the writer checkpoints every 0.1 s (runner.FLUSH_SECONDS), so a reader sees many checkpoints
-WRITER = ("import sys\nfrom taichi_slides import runner, simulate\nrunner.FLUSH_SECONDS = 0.1\n"
+# the writer checkpoints every 0.1 s (runner.FLUSH_SECONDS, no CHECKPOINT_SHARE), so a reader sees many checkpoints
+WRITER = ("import sys\nfrom taichi_slides import runner, simulate\nrunner.FLUSH_SECONDS = 0.1\nrunner.CHECKPOINT_SHARE = float(\"inf\")\n"
           "sys.exit(simulate.main(sys.argv[1:]))")
 
 

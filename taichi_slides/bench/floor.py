@@ -143,7 +143,7 @@ def kernel_large(sizes, rounds: int = 3) -> dict[int, dict]:
     return rows
 
 
-def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | None = None) -> list[dict]:
+def bench_large(exe: str | None, quick: bool, repeats: int = 3, grains: int | None = None) -> list[dict]:
     """The large-lattice table: cost per toppling as the lattice outgrows the caches, by two
     methods, with C beside, and memory.
 
@@ -151,7 +151,9 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
       CPU time per toppling;
     - whole process, as a user meets it: the command line (one thread, random start,
       transient 0, the inline writer, every observable recorded) for G and 2G grains, the
-      extra CPU time over the extra topplings; C the same way (its whole process);
+      extra CPU time over the extra topplings; C the same way (its whole process).  Each L's
+      kernels are compiled first (a short run), so that no timed run compiles; then
+      `repeats` rounds in which the lattices take turns, and the least of each;
     - memory: the engine's Taichi fields per site and replica, and the whole process's peak
       resident size per site above a run at L = SMALL_L;
     - set-up: wall seconds from the 2G run's process start to its first grain (imports, the
@@ -162,44 +164,47 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 2, grains: int | No
     from taichi_slides.bench.whole import Runner, records_of_file
     from taichi_slides.bench.workloads import Workload
     runtime.init("cpu", threads=1)
-    rows = []
-    sizes = LARGE[:2] if quick else LARGE
+    sizes = [(L, grains if grains else (G // 10 if quick else G)) for L, G in (LARGE[:2] if quick else LARGE)]
     repeats = 1 if quick else repeats
     inline = ("--writer", "inline")
-    kernels = kernel_large([(L, grains if grains else (G // 10 if quick else G)) for L, G in sizes],
-                           rounds=1 if quick else 3)
+    kernels = kernel_large(sizes, rounds=1 if quick else 3)
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         run = Runner(tmp, exe)
         small_w = Workload("small", dict(L=SMALL_L, mu0=0.7), 64)
         run.project(small_w, 64, 1, 1, "small", 0, inline)  # warms the kernel cache: no compile in the next
         small_rss = 1024 * run.project(small_w, 64, 1, 1, "small", 0, inline)["parts"]["maxrss_kib"]
-        for L, G in sizes:
-            G = grains if grains else (G // 10 if quick else G)
-            cfg = ModelConfig(L=L, mu0=0.7)
-            w = Workload(f"L={L}", dict(L=L, mu0=0.7), G)
-            row = {"L": L, **kernels[L]}
-            p = {G: [], 2 * G: []}
-            c = {G: [], 2 * G: []}
-            for rep in range(repeats):
+        works = {L: Workload(f"L={L}", dict(L=L, mu0=0.7), G) for L, G in sizes}
+        for L, _ in sizes:  # each shape's compile, outside the timed runs
+            run.project(works[L], 16, 1, 1, f"L{L}-warm", 0, inline)
+        p = {L: {G: [], 2 * G: []} for L, G in sizes}
+        c = {L: {G: [], 2 * G: []} for L, G in sizes}
+        for rep in range(repeats):
+            for L, G in sizes:
                 for n in (G, 2 * G):
-                    p[n].append(run.project(w, n, 1, 1, f"L{L}-{n}", 0, inline))
+                    p[L][n].append(run.project(works[L], n, 1, 1, f"L{L}-{n}", 0, inline))
                     if exe:
-                        c[n].append(run.c(w, n, f"L{L}-{n}", transient=0))
-            long_mass = records_of_file(p[2 * G][-1]["out"])["mass"].astype(np.int64)
+                        c[L][n].append(run.c(works[L], n, f"L{L}-{n}", transient=0))
+            print(f"  round {rep + 1} of {repeats} done", flush=True)
+        rows = []
+        for L, G in sizes:
+            cfg = ModelConfig(L=L, mu0=0.7)
+            pl, cl = p[L], c[L]
+            row = {"L": L, **kernels[L]}
+            long_mass = records_of_file(pl[2 * G][-1]["out"])["mass"].astype(np.int64)
             extra = float(long_mass[:, G:].sum())  # the same seed: the first G grains are the G run's
-            row["whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in p[2 * G]) - min(r["cpu"] for r in p[G])) / extra
+            row["whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in pl[2 * G]) - min(r["cpu"] for r in pl[G])) / extra
+            row["whole_ns_runs"] = [1e9 * (b["cpu"] - a["cpu"]) / extra for a, b in zip(pl[G], pl[2 * G])]
             row["whole_mass_per_grain"] = extra / G
-            rss = max(1024 * r["parts"]["maxrss_kib"] for r in p[2 * G])
+            rss = max(1024 * r["parts"]["maxrss_kib"] for r in pl[2 * G])
             row["peak_rss_MiB"] = rss / 2**20
             row["rss_bytes_per_site"] = (rss - small_rss) / cfg.sites
-            # from process start (imports included) to the first grain's kernel call; the cache
-            # is warm in every run but the first at each L
-            row["setup_s"] = min(r["parts"].get("to_first_grain_s", float("nan")) for r in p[2 * G])
+            # from process start (imports included) to the first grain's kernel call, warm cache
+            row["setup_s"] = min(r["parts"].get("to_first_grain_s", float("nan")) for r in pl[2 * G])
             if exe:
-                row["c_whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in c[2 * G])
-                                                        - min(r["cpu"] for r in c[G])) / extra
-                secs, topplings = c[2 * G][0]["stdout"].split()[:2]
-                row["c_ns_per_toppling"] = 1e9 * min(float(r["stdout"].split()[0]) for r in c[2 * G]) \
+                row["c_whole_ns_per_toppling"] = 1e9 * (min(r["cpu"] for r in cl[2 * G])
+                                                        - min(r["cpu"] for r in cl[G])) / extra
+                secs, topplings = cl[2 * G][0]["stdout"].split()[:2]
+                row["c_ns_per_toppling"] = 1e9 * min(float(r["stdout"].split()[0]) for r in cl[2 * G]) \
                     / float(topplings)
             rows.append(row)
             print(f"  L={L}: kernel {row['ns_per_toppling']:.0f} ns/toppling, whole process "

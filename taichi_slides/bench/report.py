@@ -27,7 +27,8 @@ def print_floor(rows: list[dict], whole: list[dict]) -> None:
 def print_large(rows: list[dict]) -> None:
     print("\nlarge lattices (mu0=0.7, open, 1 thread, CPU ns per toppling; kernel: the engine alone after a "
           "random start + G/4 grains, the least of 3 rounds of G; whole: the command line's marginal cost, G and 2G grains from a random "
-          "start, transient 0, inline writer; C the same ways; x256: over L = 256's)")
+          "start, transient 0, inline writer, each L compiled first, the least of 3 rounds; C the same ways; "
+          "x256: over L = 256's)")
     print(f"{'L':>5s} {'topl/grain':>10s} {'kernel':>7s} {'x256':>5s} {'C loop':>7s} {'whole':>7s} {'x256':>5s} "
           f"{'C whole':>7s} {'B/site/repl':>11s} {'shared B/site':>13s} {'peak MiB':>8s} {'RSS B/site':>10s} "
           f"{'set-up s':>8s}")
