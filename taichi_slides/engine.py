@@ -59,6 +59,11 @@ FLAG_BITS = ~LEVEL_MASK            # both flags
 # From this many sites (L = 1024) the fields get 2 MiB pages (`hugepages`): 8 % less per
 # toppling at L = 4096, measured (docs/performance.md).
 HUGE_PAGE_SITES = 2**20
+# From this many sites each row also keeps the columns its toppled sites span, so that an
+# avalanche too large for the toppled list clears its flags in those spans, not in its whole
+# rows: at L = 4096 the whole rows cost 300 bytes of memory traffic per toppling, 5 misses
+# of a 32 MiB cache (docs/performance.md, "Large lattices").  Below it the rows fit the caches.
+ROW_SPAN_SITES = 2**20
 
 
 @ti.data_oriented
@@ -69,7 +74,8 @@ class FastWorkspace(Workspace):
     change of the step (4) and one candidate list (4): 12 bytes.  A finite memory adds each
     site's last-affected step (4); maps add the exact toppling counts (4, and the largest
     avalanche's map in `Workspace`, 4).  Per replica: the toppled list (`toppled_capacity`,
-    at most 1/64 of the sites) and the toppled sites per row."""
+    at most 1/64 of the sites) and the toppled sites per row (on large lattices without maps,
+    also their first and last columns: `ROW_SPAN_SITES`)."""
 
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
                  ahead: bool = False, periodic: bool = False, timed: bool = False):
@@ -93,6 +99,11 @@ class FastWorkspace(Workspace):
         self.count = ti.field(ti.i32, shape=(replicas, n if capture else 1))
         self.n_toppled = self.replica_scalar(ti.i32)  # distinct sites toppled in the last avalanche
         self.row_count = ti.field(ti.i32, shape=(replicas, L))   # toppled sites per row, for `width`
+        # On large lattices without maps, the first and last toppled column of each row (W and
+        # -1 when none): where `close_record` clears the flags of an avalanche the list missed.
+        self.row_spans = not capture and n >= ROW_SPAN_SITES
+        self.row_first = ti.field(ti.i32, shape=(replicas, L if self.row_spans else 1))
+        self.row_last = ti.field(ti.i32, shape=(replicas, L if self.row_spans else 1))
         # Running ahead: replicas that have driven their share, counted atomically.
         self.finished = ti.field(ti.i32, shape=())
         self.place_replica_scalars()
@@ -103,6 +114,8 @@ class FastWorkspace(Workspace):
         self.n_toppled.fill(0)
         self.delta.fill(0)
         self.row_count.fill(0)
+        self.row_first.fill(self.W)
+        self.row_last.fill(-1)
 
     @ti.func
     def reset_site_fields(self):
@@ -182,6 +195,11 @@ class FastWorkspace(Workspace):
         av.length = ti.max(av.length, first * (i + 1))
         c = self.row_count[r, i] + first  # `width`: rows 0 .. length-1 are cleared at the end
         self.row_count[r, i] = c
+        if ti.static(self.row_spans):
+            if first:
+                j = s - i * self.W
+                self.row_first[r, i] = ti.min(self.row_first[r, i], j)
+                self.row_last[r, i] = ti.max(self.row_last[r, i], j)
         av.width = ti.max(av.width, c)
         av.grains_moved += sent
         av.mass += 1
@@ -294,16 +312,24 @@ class FastWorkspace(Workspace):
         av.slope_grains = av.grains_moved - 2 * av.diffusion_topplings  # moved by rule (ii)
         self.n_toppled[r] = av.size
         self.n_rows[r] = av.length
-        for i in range(av.length):  # every toppled row is < length
-            self.row_count[r, i] = 0
         if ti.static(not self.capture):
             if av.size < self.toppled_cap:
                 for k in range(av.size):
                     x = self.toppled[r, k]
                     self.h[r, x] = self.h[r, x] & UNTOPPLED_MASK
+            elif ti.static(self.row_spans):  # the list ran full: clear the rows' toppled spans
+                for i in range(av.length):
+                    for j in range(self.row_first[r, i], self.row_last[r, i] + 1):
+                        x = i * self.W + j
+                        self.h[r, x] = self.h[r, x] & UNTOPPLED_MASK
             else:  # the list ran full: clear the avalanche's rows
                 for x in range(av.length * self.W):
                     self.h[r, x] = self.h[r, x] & UNTOPPLED_MASK
+        for i in range(av.length):  # every toppled row is < length
+            self.row_count[r, i] = 0
+            if ti.static(self.row_spans):
+                self.row_first[r, i] = self.W
+                self.row_last[r, i] = -1
         self.capture_if_largest(r, av.size)
         self.finish_record(r, g, slot, av, out32, out64)
 

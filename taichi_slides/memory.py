@@ -68,10 +68,10 @@ def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
     timed = model.memory_steps < 2**31  # base.MEMORY_INF_STEPS
     per_site = ENGINE_SITE_BYTES[run.engine] + (TIMED_SITE_BYTES[run.engine] if timed else 0) \
         + (CAPTURE_SITE_BYTES[run.engine] if run.maps else 0)
-    # + per replica: padded scalars and totals (256 bytes), list slack, per-row and
-    # per-avalanche scratch
+    # + per replica: padded scalars and totals (256 bytes), list slack, per-row (counts, and
+    # on large lattices the toppled spans: 12 bytes) and per-avalanche scratch
     toppled = toppled_list_bytes(model.sites) if run.engine == "fast" else 0
-    return run.replicas * (model.sites * per_site + toppled + 512 + 8 * model.L)
+    return run.replicas * (model.sites * per_site + toppled + 512 + 16 * model.L)
 
 
 def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:

@@ -48,17 +48,20 @@ def _fresh(cls, cfg, **kw):
     return eng
 
 
-@pytest.mark.parametrize("maps", [False, True])
-def test_a_full_toppled_list_clears_the_flags_or_counts_by_rows(monkeypatch, maps):
+@pytest.mark.parametrize("maps, spans", [(False, False), (True, False), (False, True)])
+def test_a_full_toppled_list_clears_the_flags_or_counts_by_rows(monkeypatch, maps, spans):
     # a list of 2 entries: every avalanche of 2 or more sites is cleared by its rows (the
-    # TOPPLED flags of the heights, or with maps the counts), and the records, heights and
-    # maps equal the dense reference's
+    # TOPPLED flags of the heights, or with maps the counts), or with row spans (large
+    # lattices, here forced) by the columns each row's toppled sites span; the records,
+    # heights and maps equal the dense reference's.  Periodic: a span may wrap the row's ends.
     runtime.ensure_initialized()
     monkeypatch.setattr(memory, "TOPPLED_MIN", 1)
     monkeypatch.setattr(memory, "TOPPLED_SHARE", 10**6)
+    monkeypatch.setattr(engine_module, "ROW_SPAN_SITES", 0 if spans else 2**20)
     cfg = ModelConfig(L=9, W=6, mu0=1.0, boundary="periodic")
     fast = _fresh(FastEngine, cfg, replicas=2, seed=4, batch=64, capture_largest=maps)
     assert fast._ws.toppled_cap == 2
+    assert fast._ws.row_spans == spans
     try:
         with DenseEngine(cfg, replicas=2, seed=4, batch=64) as dense:
             for eng in (fast, dense):
