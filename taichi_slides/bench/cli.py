@@ -19,7 +19,7 @@ def main() -> int:
     p = argparse.ArgumentParser(prog="bench.py", description=_package.__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="smoke run: G/10 grains, one repeat")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3, help="interleaved runs per figure (--large: rounds of the whole process)")
     p.add_argument("--rounds", type=int, default=8,
                    help="rounds of 1 x 1 against 2 x 2 for the 2-thread speed-up's median (default 8; "
                         "the repeats' own pairs count; --quick takes only those)")
@@ -52,7 +52,7 @@ def main() -> int:
         print(f"bench: {exc}")
         exe = None
     if a.large:
-        rows = bench_large(exe, a.quick, grains=a.large_grains)
+        rows = bench_large(exe, a.quick, repeats=a.repeats, grains=a.large_grains)
         print_large(rows)
         write_json(a.json, large=rows)
         return 0

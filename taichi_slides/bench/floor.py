@@ -147,7 +147,7 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 3, grains: int | No
     """The large-lattice table: cost per toppling as the lattice outgrows the caches, by two
     methods, with C beside, and memory.
 
-    - kernel: the engine alone (`kernel_large`: three rounds, the lattices taking turns),
+    - kernel: the engine alone (`kernel_large`: `repeats` rounds, the lattices taking turns),
       CPU time per toppling;
     - whole process, as a user meets it: the command line (one thread, random start,
       transient 0, the inline writer, every observable recorded) for G and 2G grains, the
@@ -167,7 +167,7 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 3, grains: int | No
     sizes = [(L, grains if grains else (G // 10 if quick else G)) for L, G in (LARGE[:2] if quick else LARGE)]
     repeats = 1 if quick else repeats
     inline = ("--writer", "inline")
-    kernels = kernel_large(sizes, rounds=1 if quick else 3)
+    kernels = kernel_large(sizes, rounds=1 if quick else repeats)
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         run = Runner(tmp, exe)
         small_w = Workload("small", dict(L=SMALL_L, mu0=0.7), 64)
@@ -210,8 +210,15 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 3, grains: int | No
             print(f"  L={L}: kernel {row['ns_per_toppling']:.0f} ns/toppling, whole process "
                   f"{row['whole_ns_per_toppling']:.0f}, C {row.get('c_whole_ns_per_toppling', float('nan')):.0f}, "
                   f"peak {row['peak_rss_MiB']:.0f} MiB", flush=True)
+    import statistics
     base = rows[0]
     for r in rows:
         r["kernel_ratio_to_256"] = r["ns_per_toppling"] / base["ns_per_toppling"]
         r["whole_ratio_to_256"] = r["whole_ns_per_toppling"] / base["whole_ns_per_toppling"]
+        # each round measures every L within minutes: the median of the rounds' own ratios
+        # is steadier than a ratio of minima taken at different times
+        r["kernel_round_ratios"] = [a / b for a, b in zip(r["ns_runs"], base["ns_runs"])]
+        r["whole_round_ratios"] = [a / b for a, b in zip(r["whole_ns_runs"], base["whole_ns_runs"])]
+        r["kernel_ratio_median"] = statistics.median(r["kernel_round_ratios"])
+        r["whole_ratio_median"] = statistics.median(r["whole_round_ratios"])
     return rows

@@ -26,18 +26,18 @@ def print_floor(rows: list[dict], whole: list[dict]) -> None:
 
 def print_large(rows: list[dict]) -> None:
     print("\nlarge lattices (mu0=0.7, open, 1 thread, CPU ns per toppling; kernel: the engine alone after a "
-          "random start + G/4 grains, the least of 3 rounds of G; whole: the command line's marginal cost, G and 2G grains from a random "
-          "start, transient 0, inline writer, each L compiled first, the least of 3 rounds; C the same ways; "
-          "x256: over L = 256's)")
-    print(f"{'L':>5s} {'topl/grain':>10s} {'kernel':>7s} {'x256':>5s} {'C loop':>7s} {'whole':>7s} {'x256':>5s} "
-          f"{'C whole':>7s} {'B/site/repl':>11s} {'shared B/site':>13s} {'peak MiB':>8s} {'RSS B/site':>10s} "
-          f"{'set-up s':>8s}")
+          "random start + G/4 grains, the least of --repeats rounds of G (the lattices taking turns); whole: the command line's marginal cost, G and 2G grains from a random "
+          "start, transient 0, inline writer, each L compiled first, the least of --repeats rounds; C the same ways; "
+          "x256: over L = 256's, of the minima; med: the median of the rounds' own ratios)")
+    print(f"{'L':>5s} {'topl/grain':>10s} {'kernel':>7s} {'x256':>5s} {'med':>5s} {'C loop':>7s} {'whole':>7s} "
+          f"{'x256':>5s} {'med':>5s} {'C whole':>7s} {'B/site/repl':>11s} {'shared B/site':>13s} {'peak MiB':>8s} "
+          f"{'RSS B/site':>10s} {'set-up s':>8s}")
     print(f"  (RSS B/site: the whole process's peak resident size per site above a run at L = 32)")
     nan = float("nan")
     for r in rows:
         print(f"{r['L']:5d} {r['whole_mass_per_grain']:10.0f} {r['ns_per_toppling']:7.0f} "
-              f"{r['kernel_ratio_to_256']:5.2f} {r.get('c_ns_per_toppling', nan):7.0f} "
-              f"{r['whole_ns_per_toppling']:7.0f} {r['whole_ratio_to_256']:5.2f} "
+              f"{r['kernel_ratio_to_256']:5.2f} {r['kernel_ratio_median']:5.2f} {r.get('c_ns_per_toppling', nan):7.0f} "
+              f"{r['whole_ns_per_toppling']:7.0f} {r['whole_ratio_to_256']:5.2f} {r['whole_ratio_median']:5.2f} "
               f"{r.get('c_whole_ns_per_toppling', nan):7.0f} {r['bytes_per_site_replica']:11.2f} "
               f"{r['bytes_per_site_shared']:13.1f} {r['peak_rss_MiB']:8.0f} {r['rss_bytes_per_site']:10.1f} "
               f"{r['setup_s']:8.2f}")
