@@ -61,8 +61,9 @@ FLAG_BITS = ~LEVEL_MASK            # both flags
 HUGE_PAGE_SITES = 2**20
 # From this many sites each row also keeps the columns its toppled sites span, so that an
 # avalanche too large for the toppled list clears its flags in those spans, not in its whole
-# rows: at L = 4096 the whole rows cost 300 bytes of memory traffic per toppling, 5 misses
-# of a 32 MiB cache (docs/performance.md, "Large lattices").  Below it the rows fit the caches.
+# rows: at L = 4096 the whole rows cost 300 bytes of memory traffic per toppling (cachegrind:
+# 5.2 misses of a 32 MiB L3 per toppling, 0.23 with the spans; docs/performance.md, "Large
+# lattices").  Below it the rows fit the caches.
 ROW_SPAN_SITES = 2**20
 
 

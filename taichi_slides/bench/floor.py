@@ -3,6 +3,7 @@ and a cost per toppling), and the large lattices (cost per toppling, memory per 
 from __future__ import annotations
 
 import os
+import statistics
 import subprocess
 import tempfile
 import time
@@ -210,7 +211,6 @@ def bench_large(exe: str | None, quick: bool, repeats: int = 3, grains: int | No
             print(f"  L={L}: kernel {row['ns_per_toppling']:.0f} ns/toppling, whole process "
                   f"{row['whole_ns_per_toppling']:.0f}, C {row.get('c_whole_ns_per_toppling', float('nan')):.0f}, "
                   f"peak {row['peak_rss_MiB']:.0f} MiB", flush=True)
-    import statistics
     base = rows[0]
     for r in rows:
         r["kernel_ratio_to_256"] = r["ns_per_toppling"] / base["ns_per_toppling"]
