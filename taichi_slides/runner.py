@@ -5,6 +5,7 @@ sequences them.  Everything it needs was validated before (see `simulate.plan`).
 """
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import sys
@@ -53,14 +54,20 @@ TARGET_CALL_SECONDS = 0.5  # kernel calls this long keep Ctrl-C responsive
 FLUSH_SECONDS = 2.0
 FLUSH_BYTES = 1 << 20
 # A large state's checkpoint is slow (L = 4096, 2 replicas: 0.2 to 0.7 s to copy, hash and write
-# 128 MB), so the interval grows with the last checkpoint's cost: checkpoints take at most this
-# share of a run's time, and a kill loses at most max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE).
+# 128 MB), so the interval grows with the checkpoints' cost: they take at most this share of a
+# run's time.  The cost is the least of the last CHECKPOINT_COSTS (a stall in one, a full disk's
+# retry or a suspended process, does not stretch the next interval), and the interval is at most
+# CHECKPOINT_MAX_SECONDS: a kill loses at most that.
 CHECKPOINT_SHARE = 0.02
+CHECKPOINT_COSTS = 3
+CHECKPOINT_MAX_SECONDS = 300.0
 
 
 def checkpoint_interval(cost: float) -> float:
-    """Seconds from the end of a checkpoint that took `cost` seconds to the next one."""
-    return max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE)
+    """Seconds from the end of one checkpoint to the next, where they cost `cost` seconds."""
+    return min(max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE), max(FLUSH_SECONDS, CHECKPOINT_MAX_SECONDS))
+
+
 # Record chunks are encoded on the run's threads, up to this many (h5chunk.encode_all).
 ENCODE_THREADS = 8
 
@@ -296,6 +303,7 @@ class _Run:
         self.batch = memory.engine_batch(plan.run)
         self.wall0 = time.perf_counter()
         self.next_checkpoint = self.wall0 + checkpoint_interval(0.0)  # see `checkpoint_due`
+        self.checkpoint_costs: collections.deque = collections.deque(maxlen=CHECKPOINT_COSTS)
         self.heights_buffer: np.ndarray | None = None  # see `checkpoint`
         self.record_started: float | None = None
 
@@ -331,15 +339,21 @@ class _Run:
         if self.writer is None:  # a transient driven for render: nothing is written
             return {}
         t0 = time.perf_counter()
-        if self.heights_buffer is None:  # one array for every checkpoint (EngineBase.heights); the
-            # writers are done with it when `checkpoint` returns (the background one has sent it)
-            self.heights_buffer = np.empty((self.eng.replicas, self.plan.model.L, self.plan.model.W), np.int32)
-        state = {**self.eng.state(self.heights_buffer), **self.progress.saved()}
+        state = {**self.eng.state(self.host_heights()), **self.progress.saved()}
         summary = self.summary(state)
         self.writer.checkpoint(state, summary, self.progress.transient if transient else None)
         done = time.perf_counter()
-        self.next_checkpoint = done + checkpoint_interval(done - t0)
+        self.checkpoint_costs.append(done - t0)
+        self.next_checkpoint = done + checkpoint_interval(min(self.checkpoint_costs))
         return summary
+
+    def host_heights(self) -> np.ndarray:
+        """One host array for every read of the heights (EngineBase.heights(out)): a fresh one
+        of 64 MB (L = 4096) costs 0.12 s of page faults.  Its readers are done with it when they
+        return (the writers have written or sent it, the transient has taken its mean)."""
+        if self.heights_buffer is None:
+            self.heights_buffer = np.empty((self.eng.replicas, self.plan.model.L, self.plan.model.W), np.int32)
+        return self.heights_buffer
 
     def checkpoint_due(self) -> bool:
         """Is the interval since the last checkpoint over (`checkpoint_interval`)?"""
@@ -449,7 +463,7 @@ class _Run:
                     n = block if total is None else min(block, total - done)
                     recs = eng.run(n)
                     done += n
-                    heights.append(float(eng.heights().mean()))
+                    heights.append(float(eng.heights(self.host_heights()).mean()))
                     outflow.append(float((recs["outflow_bottom"] + recs["outflow_side"]).mean()))
                     tr.update(grains=done, mean_height=heights, mean_outflow=outflow)
                     if self.checkpoint_due():
