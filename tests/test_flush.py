@@ -17,12 +17,20 @@ ARGS = ["--L", "12", "--mu0", "0.6", "--transient", "40", "--grains", "120", "--
         "--seed", "5", "--init", "random", "--quiet"]
 
 
-def run(tmp_path, name, monkeypatch, flush_seconds, *extra):
+def run(tmp_path, name, monkeypatch, flush_seconds, *extra, share=float("inf"), delay=0.0):
+    """The run's file and its checkpoints' count.  share: runner.CHECKPOINT_SHARE (infinite: the
+    interval is FLUSH_SECONDS alone); delay: seconds each checkpoint is made to take more."""
     flushes = []  # checkpoints: each writes the state and summary and flushes the file
     plain = RunWriter.checkpoint
-    monkeypatch.setattr(RunWriter, "checkpoint", lambda self, *a, **k: (flushes.append(1), plain(self, *a, **k))[1])
+
+    def counted(self, *a, **k):
+        flushes.append(1)
+        time.sleep(delay)
+        return plain(self, *a, **k)
+
+    monkeypatch.setattr(RunWriter, "checkpoint", counted)
     monkeypatch.setattr(runner, "FLUSH_SECONDS", flush_seconds)
-    monkeypatch.setattr(runner, "CHECKPOINT_SHARE", float("inf"))  # the interval is FLUSH_SECONDS alone
+    monkeypatch.setattr(runner, "CHECKPOINT_SHARE", share)
     out = tmp_path / name
     assert simulate.main([*ARGS, *extra, "--out", str(out)]) == 0
     return read_run(str(out)), len(flushes)
@@ -49,26 +57,13 @@ def test_a_slow_checkpoint_stretches_the_interval(tmp_path, monkeypatch):
     followed by 2.5 s without one, so a short run asked to checkpoint after every batch
     checkpoints only where it must (creation, the transient's end, the end),
     and still holds what a rarely flushed run holds."""
-    flushes = []
-    plain = RunWriter.checkpoint
-
-    def slow(self, *a, **k):
-        flushes.append(1)
-        time.sleep(0.05)
-        return plain(self, *a, **k)
-
-    monkeypatch.setattr(RunWriter, "checkpoint", slow)
-    monkeypatch.setattr(runner, "FLUSH_SECONDS", 0.0)
-    monkeypatch.setattr(runner, "CHECKPOINT_SHARE", 0.02)
-    out = tmp_path / "slow.h5"
+    rare, _ = run(tmp_path, "rare.h5", monkeypatch, 1e9, "--batch", "1")
     t0 = time.perf_counter()
-    assert simulate.main([*ARGS, "--batch", "1", "--out", str(out)]) == 0
+    slow, n_slow = run(tmp_path, "slow.h5", monkeypatch, 0.0, "--batch", "1", share=0.02, delay=0.05)
     elapsed = time.perf_counter() - t0
     # 160 batches: one checkpoint each without the share; with it, the three that are due
     # plus at most one per 2.5 s of the run
-    assert 3 <= len(flushes) <= 3 + elapsed / 2.5, (len(flushes), elapsed)
-    rare, _ = run(tmp_path, "rare.h5", monkeypatch, 1e9, "--batch", "1")
-    slow_run = read_run(str(out))
+    assert 3 <= n_slow <= 3 + elapsed / 2.5, (n_slow, elapsed)
     for k, v in rare.records.items():
-        np.testing.assert_array_equal(slow_run.records[k], v, err_msg=k)
-    np.testing.assert_array_equal(rare.state["heights"], slow_run.state["heights"])
+        np.testing.assert_array_equal(slow.records[k], v, err_msg=k)
+    np.testing.assert_array_equal(rare.state["heights"], slow.state["heights"])
