@@ -19,7 +19,8 @@ from taichi._kernels import tensor_to_ext_arr  # Field.to_numpy's copy, into an 
 from . import hugepages, runtime
 from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
 from .schema import record_buffers, records_from_buffers, totals_from_rows, totals_to_rows
-from .state import check_grains, check_heights, ramp_heights, random_heights
+from .state import (check_grains, check_heights, check_thresholds, ramp_heights, random_heights, relax_start,
+                    start_thresholds)
 from .workspace import POOL, TOTALS_STRIDE, run_params
 
 
@@ -59,16 +60,18 @@ class EngineBase:
                               "results would need to be held back too)")
         self.config, self.replicas, self.seed, self.batch = config, replicas, int(seed), batch
         self.ahead = bool(ahead)
+        self.relax_steps = 0  # steps the last state set took to relax (held thresholds)
         # the sides and whether memory is finite are compiled in (neighbours by arithmetic;
         # the fast engine's stamps exist only for a finite memory)
         periodic, timed = config.boundary == "periodic", config.memory_steps < MEMORY_INF_STEPS
+        held = config.held_thresholds  # scsm, redraw = toppling: a threshold per site (1 byte)
         self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
-                     bool(capture_largest), bool(check_conservation), self.ahead, periodic, timed)
+                     bool(capture_largest), bool(check_conservation), self.ahead, periodic, timed, held)
         start = time.perf_counter()
         before = hugepages.mappings() if self._wants_huge_pages() else None
         self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
             replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead,
-            periodic, timed))
+            periodic, timed, held))
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
         # Running ahead, a replica may drive up to AHEAD_BATCHES batches in one call.
@@ -78,9 +81,10 @@ class EngineBase:
         self._lead = np.zeros(replicas, np.int64)
         self._held = record_buffers(replicas, self._capacity) if self.ahead else None
         # ... and the state at the records returned, saved there by the kernel (a stub of
-        # one column without running ahead)
+        # one column without running ahead): heights, totals and grains, held thresholds
         self._saved = (np.zeros((replicas, config.sites if self.ahead else 1), np.int32),
-                       np.zeros((replicas, TOTALS_STRIDE + 1), np.int64))
+                       np.zeros((replicas, TOTALS_STRIDE + 1), np.int64),
+                       np.zeros((replicas, config.sites if self.ahead and held else 1), np.uint8))
         self.compile_seconds = self.compile()
         # the fields exist and are written (compile loads a state): back them with huge pages
         self._huge_pages = hugepages.collapse_new_in_background(before) if before is not None else None
@@ -144,12 +148,23 @@ class EngineBase:
         self.close()
 
     # --- state --------------------------------------------------------------
-    def set_state(self, heights=None, grains=None, totals=None) -> None:
-        """Load heights (replicas, L, W) or (L, W); None means an empty lattice."""
+    def set_state(self, heights=None, grains=None, totals=None, thresholds=None) -> None:
+        """Load heights (replicas, L, W) or (L, W); None means an empty lattice.
+
+        thresholds: held thresholds (scsm, redraw = toppling; `state.check_thresholds`); None
+        draws each site's first one (`state.start_thresholds`).  A start unstable under its
+        thresholds is relaxed by the rule first, unrecorded (`state.relax_start`)."""
         self._lead[:] = 0  # grains driven ahead are forgotten with the state they led to
         cfg = self.config
         h = np.zeros((self.replicas, cfg.L, cfg.W), np.int32) if heights is None \
             else check_heights(heights, cfg, self.replicas)
+        if cfg.held_thresholds:
+            theta = start_thresholds(cfg, self.replicas, self.seed) if thresholds is None \
+                else check_thresholds(thresholds, cfg, self.replicas)
+            h, theta, self.relax_steps = relax_start(h, theta, cfg, self.seed)
+            self._ws.loose.from_numpy((theta == cfg.sigma_1).astype(np.uint8).reshape(self.replicas, cfg.sites))
+        elif thresholds is not None:
+            raise ConfigError(f"thresholds apply only to scsm with redraw = toppling, not to {cfg.label}")
         self._ws.h.from_numpy(h.reshape(self.replicas, cfg.sites))
         self._ws.grain_index.from_numpy(check_grains(grains, self.replicas))
         self._ws.totals.from_numpy(totals_to_rows(totals, self.replicas, TOTALS_STRIDE))
@@ -180,6 +195,15 @@ class EngineBase:
             tensor_to_ext_arr(self._ws.h, flat)  # to_numpy's own kernel: no compile of its own
         return out
 
+    def thresholds(self) -> np.ndarray | None:
+        """Held thresholds (replicas, L, W) int32, sigma_1 or sigma_2 (None for the other rules)."""
+        cfg = self.config
+        if not cfg.held_thresholds:
+            return None
+        loose = self._saved[2] if self._lead.any() else self._ws.loose.to_numpy()
+        theta = np.where(loose != 0, np.int32(cfg.sigma_1), np.int32(cfg.sigma_2))
+        return theta.reshape(self.replicas, cfg.L, cfg.W)
+
     def grains(self) -> np.ndarray:
         if self._lead.any():
             return self._saved[1][:, TOTALS_STRIDE].copy()
@@ -194,8 +218,12 @@ class EngineBase:
         return self._lead.copy()
 
     def state(self, heights_out: np.ndarray | None = None) -> dict:
-        """Heights (see `heights`: into `heights_out` when given), grains and totals."""
-        return {"heights": self.heights(heights_out), "grains": self.grains(), "totals": self.totals()}
+        """Heights (see `heights`: into `heights_out` when given), grains and totals; with held
+        thresholds also `thresholds`."""
+        out = {"heights": self.heights(heights_out), "grains": self.grains(), "totals": self.totals()}
+        if self.config.held_thresholds:
+            out["thresholds"] = self.thresholds()
+        return out
 
     def toppling_map(self) -> np.ndarray:
         """Per-site topplings of each replica's most recent grain, (replicas, L, W)."""

@@ -88,9 +88,17 @@ def parse_memory(value: Any) -> int | str:
 MODELS = ("tadic", "scsm")
 # Each model's own parameters, and their defaults (used when not given).  A parameter of
 # the other model, given explicitly, is refused (docs/MODEL.md, "A second model").
-MODEL_PARAMETERS = {"tadic": ("mu0", "hc", "sigma_c"), "scsm": ("sigma_1", "sigma_2", "p")}
+MODEL_PARAMETERS = {"tadic": ("mu0", "hc", "sigma_c"), "scsm": ("sigma_1", "sigma_2", "p", "redraw")}
 DEFAULT_HC, DEFAULT_SIGMA_C = 2, 8
 DEFAULT_SIGMA_1, DEFAULT_SIGMA_2, DEFAULT_P = 2, 4, 0.5
+# scsm: when a site's critical slope is redrawn (docs/MODEL.md, "When the critical slope is
+# redrawn"): every step (`step`, the first rule), or only when the site topples (`toppling`,
+# Oslo type: the threshold is part of the state).  A stored model without the key (files and
+# sweep points made before it existed) reads as `step` (`ModelConfig.from_stored`); a model
+# given by a user without it gets the default.
+REDRAWS = ("toppling", "step")
+DEFAULT_REDRAW = "toppling"
+LEGACY_REDRAW = "step"
 
 
 def _probability(name: str, value: Any) -> float:
@@ -130,6 +138,7 @@ class ModelConfig:
     sigma_1: int | None = None
     sigma_2: int | None = None
     p: float | None = None
+    redraw: str | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -159,9 +168,19 @@ class ModelConfig:
             set_("sigma_1", sigma_1)
             set_("sigma_2", self._slope("sigma_2", sigma_2, sigma_1 + 1))
             set_("p", _probability("p", DEFAULT_P if self.p is None else self.p))
+            set_("redraw", _choice("redraw", DEFAULT_REDRAW if self.redraw is None else self.redraw, REDRAWS))
         set_("boundary", _choice("boundary", self.boundary, BOUNDARIES))
         set_("memory", parse_memory(self.memory))
         set_("disorder", _choice("disorder", self.disorder, DISORDERS))
+        if self.held_thresholds:
+            # a threshold changes only when its site topples, so a site that cannot topple stays
+            # unable until it is affected: no memory window, and no shared draw
+            if self.memory != INF:
+                raise ConfigError(f"memory must be inf with redraw = toppling (a site keeps its threshold "
+                                  f"until it topples), got {self.memory}")
+            if self.disorder != "site":
+                raise ConfigError(f"disorder must be site with redraw = toppling (each site draws its own "
+                                  f"threshold), got {self.disorder}")
 
     def _slope(self, name: str, value: Any, low: int) -> int:
         """A critical slope: an integer >= low, and small enough for 32-bit heights.  A stable
@@ -196,6 +215,12 @@ class ModelConfig:
         return _threshold(self.p)
 
     @property
+    def held_thresholds(self) -> bool:
+        """scsm with redraw = toppling: each site holds its critical slope until it topples
+        (the thresholds are part of the state)."""
+        return self.model == "scsm" and self.redraw == "toppling"
+
+    @property
     def stable_slope(self) -> int:
         """After every avalanche all slopes are below this: sigma_c (tadic), sigma_2 (scsm)."""
         return self.sigma_c if self.model == "tadic" else self.sigma_2
@@ -205,12 +230,26 @@ class ModelConfig:
         """The model's parameters in one short line (plot titles)."""
         if self.model == "tadic":
             return f"mu0={self.mu0}"
-        return f"scsm sigma_1={self.sigma_1} sigma_2={self.sigma_2} p={self.p}"
+        return f"scsm sigma_1={self.sigma_1} sigma_2={self.sigma_2} p={self.p} redraw={self.redraw}"
 
     def to_dict(self) -> dict[str, Any]:
         """The stored model configuration: the model and its own parameters only (the other
-        model's, None here, are left out, as a file of the other model never had them)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        model's, None here, are left out, as a file of the other model never had them).
+        `redraw = step` is left out too: a model stored without the key reads as step
+        (`from_stored`), so files and sweep hashes of the first rule are what they were."""
+        d = {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        if d.get("redraw") == LEGACY_REDRAW:
+            del d["redraw"]
+        return d
+
+    @classmethod
+    def from_stored(cls, data: Mapping[str, Any]) -> "ModelConfig":
+        """A model as a run file or a sweep index stored it (`to_dict`): scsm without `redraw`
+        is the first rule, `step` (made before the key existed, or stored as step)."""
+        data = dict(data)
+        if data.get("model") == "scsm" and "redraw" not in data:
+            data["redraw"] = LEGACY_REDRAW
+        return cls.from_dict(data)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ModelConfig":

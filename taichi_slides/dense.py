@@ -27,8 +27,8 @@ N_SUMS = len(AVALANCHE_FIELDS)
 @ti.data_oriented
 class DenseWorkspace(Workspace):
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
-                 ahead: bool = False, periodic: bool = False, timed: bool = False):
-        super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed)
+                 ahead: bool = False, periodic: bool = False, timed: bool = False, held: bool = False):
+        super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed, held)
         n = self.N
         self.count = ti.field(ti.i32, shape=(replicas, n))      # topplings of the site in the last avalanche
         self.last_affected = ti.field(ti.i64, shape=(replicas, n))  # clock stamp when last affected (-1: never)
@@ -90,7 +90,8 @@ class DenseWorkspace(Workspace):
                 if a >= self.start[r] and now - a < p.memory:  # a candidate
                     step_k = rng.step_key(self.grain_k[r], self.steps[r])
                     # always a drawn rule: the reference does not use the fast engine's shortcut
-                    to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, rule_i)
+                    to_left, to_right, d, loose_next = self.decide_site(r, s, step_k, p, disorder, rule_i)
+                    self.hold_threshold(r, s, loose_next)
                     self.to_left[r, s] = to_left
                     self.to_right[r, s] = to_right
                     if to_left + to_right > 0:

@@ -33,7 +33,7 @@ from .memory import toppled_capacity
 from .rules import kernel_rule
 from .schema import record_buffers
 from .workspace import (CALL_ROWS, TOTALS_STRIDE, Avalanche, CallCounts, RecordBuffer32, RecordBuffer64,
-                        SavedHeights, SavedRows, Workspace, run_params_struct)
+                        SavedHeights, SavedLoose, SavedRows, Workspace, run_params_struct)
 
 NEED, CAP, FIRST, DONE, OVERFLOW = (CALL_ROWS.index(k) for k in ("need", "cap", "first", "done", "overflow"))
 # Heights are int32; every accepted parameter set and state keeps a stable pile far below
@@ -72,15 +72,16 @@ class FastWorkspace(Workspace):
     """Fields and kernels of the candidate-list engine (one compile per shape).
 
     Per site and replica: the height with the avalanche's two flags (4 bytes), the net
-    change of the step (4) and one candidate list (4): 12 bytes.  A finite memory adds each
+    change of the step (4) and one candidate list (4): 12 bytes; held thresholds (scsm,
+    redraw = toppling) add one byte (`Workspace.loose`).  A finite memory adds each
     site's last-affected step (4); maps add the exact toppling counts (4, and the largest
     avalanche's map in `Workspace`, 4).  Per replica: the toppled list (`toppled_capacity`,
     at most 1/64 of the sites) and the toppled sites per row (on large lattices without maps,
     also their first and last columns: `ROW_SPAN_SITES`)."""
 
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
-                 ahead: bool = False, periodic: bool = False, timed: bool = False):
-        super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed)
+                 ahead: bool = False, periodic: bool = False, timed: bool = False, held: bool = False):
+        super().__init__(replicas, L, W, batch, capture, check, ahead, periodic, timed, held)
         n = self.N
         # The candidates that could topple, each once (its LISTED flag), in one list: a step
         # moves its topplers to the front, appends the newly affected sites behind the rest,
@@ -213,7 +214,8 @@ class FastWorkspace(Workspace):
         n_top = 0
         for k in range(n_act):
             s = self.active[r, k]
-            to_left, to_right, d = self.decide_site(r, s, step_k, p, disorder, rule_i)
+            to_left, to_right, d, loose_next = self.decide_site(r, s, step_k, p, disorder, rule_i)
+            self.hold_threshold(r, s, loose_next)
             top = ti.i32(to_left + to_right > 0)
             # branch-free swap of slots k and n_top <= k: the outcome of a draw is unpredictable
             a = self.active[r, n_top]
@@ -358,20 +360,23 @@ class FastWorkspace(Workspace):
         return over
 
     @ti.func
-    def save_state(self, r, saved_h: ti.template(), saved_rows: ti.template()):
+    def save_state(self, r, saved_h: ti.template(), saved_rows: ti.template(), saved_loose: ti.template()):
         """Copy replica r's state (what `EngineBase.state` returns while it leads) to the
-        host arrays `saved_h` (heights) and `saved_rows` (totals, then the grains driven).
-        Only an engine built to run ahead copies (at every share's end, plain calls too)."""
+        host arrays `saved_h` (heights), `saved_rows` (totals, then the grains driven) and
+        `saved_loose` (held thresholds).  Only an engine built to run ahead copies (at every
+        share's end, plain calls too)."""
         if ti.static(self.ahead):
             for s in range(self.N):
                 saved_h[r, s] = self.h[r, s]
+                if ti.static(self.held):
+                    saved_loose[r, s] = self.loose[r, s]
             for col in ti.static(range(TOTALS_STRIDE)):
                 saved_rows[r, col] = self.totals[r, col]
             saved_rows[r, TOTALS_STRIDE] = self.grain_index[r]
 
     @ti.kernel
     def run_batch(self, counts: CallCounts, saved_h: SavedHeights, saved_rows: SavedRows,
-                  seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
+                  saved_loose: SavedLoose, seed: ti.u64, mu0_threshold: ti.i64, hc: ti.i32, sigma_c: ti.i32, sigma_1: ti.i32,
                   memory: ti.i64, column: ti.i32, disorder: ti.template(), rule_i: ti.template(),
                   out32: RecordBuffer32, out64: RecordBuffer64):
         """Drive and relax need[r] grains of replica r, then more while another replica is
@@ -388,7 +393,7 @@ class FastWorkspace(Workspace):
                 # one loop, one inlined avalanche: a second call site doubles the compile time
                 while True:
                     if g == n_need:  # the share is driven
-                        self.save_state(r, saved_h, saved_rows)
+                        self.save_state(r, saved_h, saved_rows, saved_loose)
                         ti.atomic_add(self.finished[None], 1)
                     if g >= n_cap:
                         break

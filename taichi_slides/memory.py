@@ -30,6 +30,9 @@ ENGINE_SITE_BYTES = {"fast": 12, "dense": 28}
 TIMED_SITE_BYTES = {"fast": 4, "dense": 0}
 # with maps: the largest avalanche's map, and (fast) exact 4-byte counts
 CAPTURE_SITE_BYTES = {"fast": 4 + 4, "dense": 4}
+# held thresholds (scsm, redraw = toppling): one byte per site in either engine
+HELD_SITE_BYTES = 1
+HELD_HOST_SITE_BYTES = 4 + 1 + 1  # the thresholds read back (int32), their flags, and running ahead
 RAW_RECORD_BYTES = 48        # one record in the host buffers the kernels write: 4 int32 + 4 int64
 HOST_RECORD_BYTES = RAW_RECORD_BYTES + 2 * 48  # ... plus the named arrays and the runner's join
 # The record buffer holds `batch` grains of every replica.  With many replicas
@@ -67,7 +70,8 @@ def engine_bytes(model: ModelConfig, run: RunConfig) -> int:
     record buffers are host arrays (schema.record_buffers), counted in `estimate_bytes`."""
     timed = model.memory_steps < 2**31  # base.MEMORY_INF_STEPS
     per_site = ENGINE_SITE_BYTES[run.engine] + (TIMED_SITE_BYTES[run.engine] if timed else 0) \
-        + (CAPTURE_SITE_BYTES[run.engine] if run.maps else 0)
+        + (CAPTURE_SITE_BYTES[run.engine] if run.maps else 0) \
+        + (HELD_SITE_BYTES if model.held_thresholds else 0)
     # + per replica: padded scalars and totals (256 bytes), list slack, per-row (counts, and
     # on large lattices the toppled spans: 12 bytes) and per-avalanche scratch
     toppled = toppled_list_bytes(model.sites) if run.engine == "fast" else 0
@@ -78,7 +82,7 @@ def estimate_bytes(model: ModelConfig, run: RunConfig) -> int:
     """Peak memory of the whole run, about (an upper estimate)."""
     R, n, batch = run.replicas, model.sites, engine_batch(run)
     host_site = HOST_SITE_BYTES + (MAPS_SITE_BYTES if run.maps else 0) \
-        + (AHEAD_SITE_BYTES if run.runs_ahead else 0)
+        + (AHEAD_SITE_BYTES if run.runs_ahead else 0) + (HELD_HOST_SITE_BYTES if model.held_thresholds else 0)
     # running ahead: the kernels' buffers hold two batches, and the records held back as many
     held = 3 * RAW_RECORD_BYTES if run.runs_ahead else 0
     return (BASE_BYTES + engine_bytes(model, run) + n * LATTICE_SITE_BYTES + R * n * host_site

@@ -10,6 +10,9 @@ critical slope of this step: sigma_c always (tadic), or a draw between the loose
 sigma_1 and the firm sigma_2 (scsm, RULE_SLOPE_DRAWN).  scsm at p = 0 or p = 1 draws
 nothing (the slope is certain): it is the tadic rule at mu0 = 0 with sigma_c = sigma_2
 or sigma_1, and runs that very kernel (`kernel_rule`).
+
+scsm's second rule, `redraw = toppling` (RULE_SLOPE_HELD, `topple_held`), is the Oslo type:
+each site holds its threshold until it topples; a toppling moves one grain and redraws it.
 """
 from typing import NamedTuple
 
@@ -25,6 +28,11 @@ DISORDER_SITE, DISORDER_GLOBAL = DISORDERS
 RULE_I_DRAWN, RULE_I_ALWAYS, RULE_I_NEVER = "drawn", "always", "never"
 # scsm with 0 < p < 1: rule (i) off, the critical slope drawn per candidate and step.
 RULE_SLOPE_DRAWN = "slope_drawn"
+# scsm with redraw = toppling and 0 < p < 1: each site holds its critical slope (its threshold,
+# part of the state) until it topples; a toppling moves one grain and redraws it (`topple_held`).
+RULE_SLOPE_HELD = "slope_held"
+# `decide`'s last value when the site's threshold stays as it is
+KEEP_THRESHOLD = -1
 # scsm: rule (i) is off; a critical height no pile reaches (heights stay < 2**30) says so
 # to the candidate predicates without a switch.
 NO_HC = 2**31 - 1
@@ -54,8 +62,11 @@ def kernel_rule(config, reference: bool = False) -> KernelRule:
     if config.model == "scsm":
         thr = config.p_threshold
         if reference or 0 < thr < 2**32:
-            return KernelRule(RULE_SLOPE_DRAWN, thr, NO_HC, config.sigma_2, config.sigma_1)
-        # certain: the deterministic critical-slope model, i.e. tadic at mu0 = 0
+            mode = RULE_SLOPE_HELD if config.held_thresholds else RULE_SLOPE_DRAWN
+            return KernelRule(mode, thr, NO_HC, config.sigma_2, config.sigma_1)
+        # certain: the deterministic critical-slope model, i.e. tadic at mu0 = 0 (with held
+        # thresholds too: every threshold is then that slope, and from a stable start every
+        # avalanche is a single walker, one grain per toppling, whichever rule moves it)
         sigma = config.sigma_1 if thr >= 2**32 else config.sigma_2
         return KernelRule(RULE_I_NEVER, thr, NO_HC, sigma, sigma)
     mode = RULE_I_DRAWN if reference else rule_i_mode(config.mu0_threshold)
@@ -84,9 +95,33 @@ def slope_possible(h: ti.i32, sigma_c: ti.i32) -> ti.i32:
 
 
 @ti.func
+def topple_held(v: ti.template(), theta: ti.i32, p: ti.template(), step_k: ti.u64, site: ti.i32):
+    """redraw = toppling (docs/MODEL.md, "When the critical slope is redrawn"): the site topples
+    when its larger downward slope (a sink reads 0) is >= its threshold theta.  A toppling
+    moves ONE grain down the steeper slope (a tie: a coin, draw 1 of the site's stream), then
+    the site draws its next threshold (draw 0): loose (sigma_1) when u < p, else firm.
+    Returns (to_left, to_right, loose_next); loose_next is KEEP_THRESHOLD when it did not topple."""
+    left = 0 if v.left_is_sink else v.h_left
+    right = 0 if v.right_is_sink else v.h_right
+    to_left = 0
+    to_right = 0
+    loose_next = KEEP_THRESHOLD
+    if ti.max(v.h - left, v.h - right) >= theta:
+        go_left = left < right
+        if left == right:  # a tie (also the one site below of W = 1): a fair coin
+            go_left = (rng.site_draw(step_k, ti.u64(site), 1) >> ti.u64(63)) == ti.u64(0)
+        to_left = ti.i32(go_left)
+        to_right = 1 - to_left
+        u_bits = ti.i64(rng.site_draw(step_k, ti.u64(site), 0) >> ti.u64(32))
+        loose_next = ti.i32(u_bits < p.mu0_threshold)
+    return to_left, to_right, loose_next
+
+
+@ti.func
 def decide(v: ti.template(), p: ti.template(), disorder: ti.template(), rule_i: ti.template(),
            step_k: ti.u64, site: ti.i32):
-    """Grains (to_left, to_right, d) sent by a candidate site with neighbourhood `v`.
+    """Grains (to_left, to_right, d) sent by a candidate site with neighbourhood `v`
+    (rule (i) and the per-step rules; `topple_held` is redraw = toppling's).
 
     p: the run parameters (hc, sigma_c, sigma_1, threshold are used here).
     disorder: DISORDER_SITE or DISORDER_GLOBAL, compiled in.

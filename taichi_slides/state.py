@@ -4,6 +4,8 @@ Shapes and dtypes (the record and total layout is in `schema`)
 -----------------
 heights : ndarray (replicas, L, W) int32
 grains  : ndarray (replicas,) int64, grains driven so far (the RNG counter)
+thresholds : ndarray (replicas, L, W) int32, each site's critical slope, sigma_1 or sigma_2
+          (scsm with redraw = toppling only: `ModelConfig.held_thresholds`)
 """
 from __future__ import annotations
 
@@ -11,9 +13,15 @@ import numpy as np
 
 from . import rng
 from .config import ConfigError, ModelConfig
-from .lattice import SLAB_SITES, sink_distance, slopes_stable
+from .lattice import SLAB_SITES, build_neighbours, sink_distance, slopes_stable
 
 _RANDOM_INIT_TAG = 0x5EED1A7714A1
+# Held thresholds (redraw = toppling): the start's key of replica r is
+# combine(combine(finalize(seed), r), START_THRESHOLD_TAG).  Grain keys absorb a grain index
+# < 2**63 in that place, so no grain's draw uses it.  Site x's first threshold is draw 0 of x
+# under that key; the start's unrecorded relaxation (`relax_start`) uses the step keys
+# step_key(start_key, t) with the draws of an avalanche's step (0: threshold, 1: tie coin).
+START_THRESHOLD_TAG = 0xF0C0_5A1E_0000_0001
 
 
 def loose_slope(config: ModelConfig) -> int:
@@ -74,3 +82,96 @@ def check_grains(grains, replicas: int) -> np.ndarray:
     if g.shape != (replicas,) or (g.size and g.min() < 0):
         raise ConfigError(f"grains must be {replicas} counts >= 0")
     return g
+
+
+# --- held thresholds (scsm, redraw = toppling; docs/MODEL.md, "When the critical slope is redrawn")
+
+def start_key(seed: int, replica: int) -> int:
+    """The key of replica r's start: its first thresholds and the start's relaxation."""
+    return rng.combine_py(rng.combine_py(rng.finalize_py(seed), replica), START_THRESHOLD_TAG)
+
+
+def _loose_draws(key: int, sites: np.ndarray, draw: int, threshold: int) -> np.ndarray:
+    """Draw `draw` of each site under step key `key`: True where u < p (the loose slope)."""
+    with np.errstate(over="ignore"):
+        z = np.uint64(key) + sites.astype(np.uint64) * np.uint64(rng._GOLDEN) + \
+            np.uint64((draw * rng._DRAW_MUL) & rng._MASK)
+    return (rng.finalize_np(z) >> np.uint64(32)).astype(np.int64) < threshold
+
+
+def _coins_left(key: int, sites: np.ndarray) -> np.ndarray:
+    """The tie coin (draw 1) of each site under step key `key`: True for left."""
+    with np.errstate(over="ignore"):
+        z = np.uint64(key) + sites.astype(np.uint64) * np.uint64(rng._GOLDEN) + np.uint64(rng._DRAW_MUL)
+    return (rng.finalize_np(z) >> np.uint64(63)) == 0
+
+
+def start_thresholds(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
+    """Every site's first threshold: sigma_1 with probability p, else sigma_2 (draw 0 of the
+    site under `start_key`); (replicas, L, W) int32."""
+    sites = np.arange(config.sites, dtype=np.int64)
+    out = np.empty((replicas, config.sites), np.int32)
+    for r in range(replicas):
+        loose = _loose_draws(start_key(seed, r), sites, 0, config.p_threshold)
+        out[r] = np.where(loose, config.sigma_1, config.sigma_2)
+    return out.reshape(replicas, config.L, config.W)
+
+
+def check_thresholds(thresholds, config: ModelConfig, replicas: int) -> np.ndarray:
+    """Validate given thresholds; returns them shaped (replicas, L, W) int32."""
+    t = np.asarray(thresholds)
+    if t.shape == (config.L, config.W):
+        t = np.broadcast_to(t, (replicas, config.L, config.W))
+    if t.shape != (replicas, config.L, config.W):
+        raise ConfigError(f"thresholds must be shaped ({replicas}, {config.L}, {config.W}) or "
+                          f"({config.L}, {config.W}), got {t.shape}")
+    if not np.issubdtype(t.dtype, np.integer) or not np.isin(t, (config.sigma_1, config.sigma_2)).all():
+        raise ConfigError(f"thresholds must each be sigma_1 = {config.sigma_1} or sigma_2 = {config.sigma_2}")
+    return np.ascontiguousarray(t, dtype=np.int32)
+
+
+# A start that is still unstable after this many synchronous steps is refused (a slope-stable
+# start under sigma_2 relaxes in far fewer: each step moves grains down by one row).
+MAX_RELAX_STEPS = 1 << 24
+
+
+def relax_start(heights: np.ndarray, thresholds: np.ndarray, config: ModelConfig,
+                seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Relax a start that is unstable under its held thresholds (some slope >= theta(x)) by
+    the rule itself (`rules.topple_held`), unrecorded, as docs/MODEL.md asks: every site
+    is a candidate; in each synchronous step every site whose larger downward slope (a sink
+    reads 0) is >= its threshold moves one grain down the steeper slope (a tie: its coin)
+    and draws its next threshold.  Keys: `start_key`, step t: step_key(start_key, t).
+    Returns (heights, thresholds, steps), new arrays; a stable start comes back unchanged.
+    Both engines start from what this returns, so they agree from the first grain."""
+    nb = build_neighbours(config)
+    n = config.sites
+    h_all = np.array(heights, np.int64).reshape(-1, n)
+    t_all = np.array(thresholds, np.int64).reshape(-1, n)
+    sites = np.arange(n, dtype=np.int64)
+    most = 0
+    for r in range(h_all.shape[0]):
+        h, theta = h_all[r], t_all[r]
+        key = start_key(seed, r)
+        for t in range(MAX_RELAX_STEPS + 1):
+            padded = np.append(h, 0)  # index n: a sink, height 0
+            left = padded[np.where(nb.down_left < 0, n, nb.down_left)]
+            right = padded[np.where(nb.down_right < 0, n, nb.down_right)]
+            top = np.flatnonzero(np.maximum(h - left, h - right) >= theta)
+            if top.size == 0:
+                break
+            if t == MAX_RELAX_STEPS:
+                raise ConfigError(f"the start is still unstable after {MAX_RELAX_STEPS} steps of relaxation")
+            step_k = rng.step_key_py(key, t)
+            go_left = left[top] < right[top]
+            tie = left[top] == right[top]
+            go_left[tie] = _coins_left(step_k, top[tie])
+            target = np.where(go_left, nb.down_left[top], nb.down_right[top])
+            np.subtract.at(h, top, 1)
+            into = target >= 0  # grains sent into a sink leave the lattice
+            np.add.at(h, target[into], 1)
+            theta[top] = np.where(_loose_draws(step_k, top, 0, config.p_threshold),
+                                  config.sigma_1, config.sigma_2)
+            most = max(most, t + 1)
+    shape = (h_all.shape[0], config.L, config.W)
+    return h_all.astype(np.int32).reshape(shape), t_all.astype(np.int32).reshape(shape), most

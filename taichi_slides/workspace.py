@@ -19,7 +19,8 @@ import taichi as ti
 
 from . import runtime
 from .lattice import BOTTOM_SINK, NO_SITE, SIDE_SINK
-from .rules import Neighbourhood, decide, is_unstable, kernel_rule, slope_possible
+from .rules import (KEEP_THRESHOLD, RULE_SLOPE_HELD, Neighbourhood, decide, is_unstable, kernel_rule,
+                    slope_possible, topple_held)
 from .schema import (AVALANCHE, AVALANCHE_FIELDS, GRAIN, RECORD_DTYPES, RECORD_FIELDS, RECORD_ROW,
                      TOTAL_FIELDS, TOTAL_INDEX, TOTAL_SOURCES)
 
@@ -43,6 +44,7 @@ CALL_ROWS = ("need", "cap", "first", "done", "overflow")  # overflow: see engine
 # (R, N), and per replica the totals' row then the grains driven (R, TOTALS_STRIDE + 1).
 SavedHeights = ti.types.ndarray(dtype=ti.i32, ndim=2)
 SavedRows = ti.types.ndarray(dtype=ti.i64, ndim=2)
+SavedLoose = ti.types.ndarray(dtype=ti.u8, ndim=2)  # held thresholds (a stub without them)
 RecordBuffer32 = ti.types.ndarray(dtype=ti.i32, ndim=3)
 RecordBuffer64 = ti.types.ndarray(dtype=ti.i64, ndim=3)
 RECORD_IS_INT32 = {name: RECORD_DTYPES[name] is np.int32 for name in RECORD_FIELDS}
@@ -88,14 +90,18 @@ class Workspace:
     """Fields both engines own, with the same names and meanings."""
 
     def __init__(self, replicas: int, L: int, W: int, batch: int, capture: bool, check: bool,
-                 ahead: bool = False, periodic: bool = False, timed: bool = False):
+                 ahead: bool = False, periodic: bool = False, timed: bool = False, held: bool = False):
         n = L * W
         self.R, self.L, self.W, self.N, self.G = replicas, L, W, n, batch
         self.capture, self.check, self.ahead = capture, check, ahead
         self.periodic = periodic  # the sides, compiled into `neighbour`
         self.timed = timed        # finite memory (t_c < inf): the fast engine keeps stamps
+        self.held = held          # scsm, redraw = toppling: each site holds its threshold
         self.pad = 1 if runtime.is_gpu() else CPU_REPLICA_PAD
         self.h = ti.field(ti.i32, shape=(replicas, n))          # height h(i, j)
+        # held thresholds: 1 where the site's critical slope is the loose sigma_1, 0 the firm
+        # sigma_2 (one byte per site; a stub without them)
+        self.loose = ti.field(ti.u8, shape=(replicas, n if held else 1))
         self._replica_scalars = []              # (field, bytes), placed by place_replica_scalars
         self.clock = self.replica_scalar(ti.i64)        # internal-time stamp, grows across avalanches
         self.grain_index = self.replica_scalar(ti.i64)  # grains driven so far: the RNG counter
@@ -205,17 +211,29 @@ class Workspace:
         return v
 
     @ti.func
+    def threshold(self, r, s, p: ti.template()):
+        """The smallest critical slope site s can have now: its held threshold, else p.sigma_1
+        (the loose slope, or the one slope of the other rules).  (With held thresholds and a
+        certain p the kernel's sigma_1 = sigma_c, so the held flag changes nothing.)"""
+        sigma = p.sigma_1
+        if ti.static(self.held):
+            sigma = ti.select(self.loose[r, s] != 0, p.sigma_1, p.sigma_c)
+        return sigma
+
+    @ti.func
     def site_unstable(self, r, s, p: ti.template()):
         h = self.level(r, s)
         u = ti.i32(h >= p.hc)
         if not u and slope_possible(h, p.sigma_1):  # rare: only then read the neighbours
             dl, dr = self.neighbour_pair(s, True)
-            u = is_unstable(h, self.height(r, dl), self.height(r, dr), p.hc, p.sigma_1)
+            u = is_unstable(h, self.height(r, dl), self.height(r, dr), p.hc, self.threshold(r, s, p))
         return u
 
     @ti.func
     def decide_site(self, r, s, step_k, p: ti.template(), disorder: ti.template(), rule_i: ti.template()):
-        """`rules.decide` for site s of replica r, with its neighbourhood read from the lattice."""
+        """`rules.decide` (or `rules.topple_held`) for site s of replica r, with its neighbourhood
+        read from the lattice: (to_left, to_right, d, loose_next).  loose_next is the threshold
+        a held-threshold toppler draws (KEEP_THRESHOLD: none); the caller stores it."""
         # The neighbours matter only if rule (ii) can fire; otherwise any heights
         # >= 0 give the same decision, so pass non-sink zeros and skip the reads.
         view = Neighbourhood(h=self.level(r, s), h_left=0, h_right=0, left_is_sink=0, right_is_sink=0,
@@ -228,7 +246,20 @@ class Workspace:
             view.right_is_sink = ti.i32(dr < 0)
             if ti.static(self.W == 1):  # one site below: only possible for W == 1
                 view.same_site = ti.i32(dl == dr and dl >= 0)
-        return decide(view, p, disorder, rule_i, step_k, s)
+        to_left, to_right, d, loose_next = 0, 0, 0, KEEP_THRESHOLD
+        if ti.static(rule_i == RULE_SLOPE_HELD):
+            to_left, to_right, loose_next = topple_held(view, self.threshold(r, s, p), p, step_k, s)
+        else:
+            to_left, to_right, d = decide(view, p, disorder, rule_i, step_k, s)
+        return to_left, to_right, d, loose_next
+
+    @ti.func
+    def hold_threshold(self, r, s, loose_next):
+        """A held-threshold toppler keeps the threshold it drew (only its own decision reads it,
+        so it may change while the others of the step still decide)."""
+        if ti.static(self.held):
+            if loose_next != KEEP_THRESHOLD:
+                self.loose[r, s] = ti.u8(loose_next)
 
     # --- closing an avalanche -------------------------------------------------
     @ti.func

@@ -87,7 +87,7 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
     if not 1 <= fmt <= FORMAT:
         raise RunFileError(f"{path} has format {fmt}; this taichi_slides ({__version__}) reads 1 .. {FORMAT}")
     config = json.loads(f.attrs["config"])
-    model = ModelConfig.from_dict(config["model"])
+    model = ModelConfig.from_stored(config["model"])
     if f.attrs["model"] != MODEL_NAMES[model.model]:
         raise RunFileError(f"{path}: its model attribute {f.attrs['model']!r} and its config "
                            f"(model {model.model}) disagree")
