@@ -29,7 +29,7 @@ from .recorder.writer import RunWriter
 from .recorder_process import BackgroundWriter
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS, split_records
-from .state import check_heights
+from .state import check_heights, check_thresholds
 
 # Automatic transient (documented in docs/cli.md, "Transient"): blocks of
 # max(1000, L*W/4) grains per replica, the mean height taken after each block.
@@ -83,7 +83,7 @@ class Plan:
     resume: bool = False
     force: bool = False
     quiet: bool = False
-    init_state: tuple[np.ndarray, np.ndarray] | None = None  # (heights, grains) from --init PATH
+    init_state: tuple | None = None  # (heights, grains, thresholds or None) from --init PATH
     more: int | None = None  # --resume: grains per replica to add; None finishes the file's target
     stop_after_batches: int | None = None  # tests: behave as if interrupted after K batches
 
@@ -237,7 +237,7 @@ def execute(plan: Plan) -> dict[str, Any]:
             try:
                 if plan.resume:
                     st = old.state
-                    eng.set_state(st["heights"], st["grains"], st["totals"])
+                    eng.set_state(st["heights"], st["grains"], st["totals"], thresholds=st.get("thresholds"))
                 else:
                     start_engine(eng, plan.run, plan.init_state)
                 writer = _open_writer(plan, progress.recorded, child)
@@ -258,9 +258,11 @@ class InitReplicasError(RunFileError):
         self.path, self.held = path, held
 
 
-def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The one reader of `--init PATH`: its final heights and RNG counters, as `run.replicas`
-    copies, validated for `model` (RunFileError, in one line, if they do not fit)."""
+def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The one reader of `--init PATH`: its final heights, RNG counters and, where `model` holds
+    thresholds (redraw = toppling) and the file has them, its thresholds (else None: the run
+    draws its own and relaxes the start, `EngineBase.set_state`), as `run.replicas` copies,
+    validated for `model` (RunFileError, in one line, if they do not fit)."""
     path, replicas = run.init, run.replicas
     state = read_run(path, records=False).state
     h = state["heights"]
@@ -269,18 +271,23 @@ def initial_state(run: RunConfig, model: ModelConfig) -> tuple[np.ndarray, np.nd
                            f"not {model.L}x{model.W}")
     if h.shape[0] not in (1, replicas):
         raise InitReplicasError(path, h.shape[0])
+    copies = replicas // h.shape[0]
+    thresholds = None
     try:
-        heights = check_heights(np.repeat(h, replicas // h.shape[0], axis=0), model, replicas)
+        heights = check_heights(np.repeat(h, copies, axis=0), model, replicas)
+        if model.held_thresholds and state.get("thresholds") is not None:
+            thresholds = check_thresholds(np.repeat(state["thresholds"], copies, axis=0), model, replicas)
     except ConfigError as exc:
         raise RunFileError(f"--init: {path}: {exc}") from None
-    return heights, np.resize(np.asarray(state["grains"], np.int64), replicas)  # continue its RNG counter
+    return heights, np.resize(np.asarray(state["grains"], np.int64), replicas), thresholds  # continue its RNG counter
 
 
-def start_engine(eng, run: RunConfig, init_state: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+def start_engine(eng, run: RunConfig, init_state: tuple | None = None) -> None:
     """Put `eng` in `run`'s initial state: empty, random, or an earlier run's final state
     (`init_state`, as `initial_state` returns it; read here when not given)."""
     if run.init_is_file:
-        eng.set_state(*(init_state if init_state is not None else initial_state(run, eng.config)))
+        heights, grains, thresholds = init_state if init_state is not None else initial_state(run, eng.config)
+        eng.set_state(heights, grains, thresholds=thresholds)
     else:
         eng.initialize(run.init)
 

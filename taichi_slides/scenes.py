@@ -53,11 +53,18 @@ _SCENES = [
     Scene("fig8", "Fig. 8: outflow time series J(t), L=54, periodic (set --mu0: 1, 0.7, 0.4, 0.3)",
           dict(L=54, mu0=0.7, boundary="periodic", init="random", transient="auto",
                grains=1_000_000, replicas=1, record=OUTFLOW, out="fig8_current.h5")),
-    # the second model (docs/MODEL.md, "A second model"): from the stable ramp at the loose
-    # angle, a fixed transient long enough to move the pile off it
-    Scene("scsm", "the stochastic critical-slope model: sigma_1=2, sigma_2=4, p=0.5, L=64, open, ramp start",
+    # the second model (docs/MODEL.md, "A second model"), its default rule redraw = toppling
+    # (held thresholds): from the stable ramp at the loose angle, a fixed transient long enough
+    # to fill the pile beyond it (about 0.23 L^3 grains)
+    Scene("scsm", "the stochastic critical-slope model (held thresholds): sigma_1=2, sigma_2=4, p=0.5, L=64, "
+                  "open, ramp start",
           dict(model="scsm", L=64, sigma_1=2, sigma_2=4, p=0.5, boundary="open", init="ramp",
-               transient=50_000, grains=200_000, replicas=2, out="scsm.h5")),
+               transient=100_000, grains=200_000, replicas=2, out="scsm.h5")),
+    # its control (docs/MODEL.md, "the one-dimensional Oslo model"): W = 1 with periodic sides is
+    # a chain of L sites; thresholds z_c in {1, 2}; the empty chain fills in about 0.9 L^2 grains
+    Scene("oslo-1d", "the 1D Oslo model as scsm: W=1, periodic, sigma_1=2, sigma_2=3, p=0.5, L=128, empty start",
+          dict(model="scsm", L=128, width=1, sigma_1=2, sigma_2=3, p=0.5, redraw="toppling", boundary="periodic",
+               init="empty", transient=100_000, grains=500_000, replicas=2, out="oslo_1d.h5")),
 ]
 SCENES = {s.name: s for s in _SCENES}
 DEFAULTS = SCENES["default"].settings  # under every scene: L, mu0, grains and out

@@ -18,9 +18,9 @@ except ModuleNotFoundError:  # Python 3.10
 from typing import Any
 
 from . import memory
-from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_RUN_BATCH, DEFAULT_SIGMA_1,
-                     DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS, MODELS,
-                     WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
+from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_REDRAW, DEFAULT_RUN_BATCH,
+                     DEFAULT_SIGMA_1, DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS,
+                     MODELS, REDRAWS, WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
 from .recorder.recovery import recover_partial
 from .recorder.claim import check_output, claimed_by
 from .recorder.errors import RunFileError, RunWriteError, reason
@@ -32,7 +32,7 @@ from .runtime import RuntimeSetupError
 from .scenes import DEFAULTS, SCENES, get_scene
 
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder", "model", "sigma_1",
-              "sigma_2", "p")
+              "sigma_2", "p", "redraw")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
             "batch", "record", "maps", "movie", "writer")
 OTHER_KEYS = ("out",)
@@ -67,6 +67,9 @@ def add_model_flags(p: argparse.ArgumentParser):
     m.add_argument("--sigma-2", dest="sigma_2", type=int,
                    help=f"scsm: the firm critical slope, > sigma_1 (default {DEFAULT_SIGMA_2})")
     m.add_argument("--p", type=float, help=f"scsm: probability of the loose slope, in [0, 1] (default {DEFAULT_P})")
+    m.add_argument("--redraw", choices=REDRAWS,
+                   help=f"scsm: redraw a site's critical slope when it topples (Oslo type, held thresholds) "
+                        f"or every step (default {DEFAULT_REDRAW})")
     m.add_argument("--boundary", choices=BOUNDARIES, help=f"transverse boundary (default {ModelConfig.boundary})")
     m.add_argument("--memory", help=f"correlation time t_c: an integer >= 1 or inf (default {ModelConfig.memory})")
     m.add_argument("--disorder", choices=DISORDERS, help="random numbers per site or per step")
@@ -238,6 +241,8 @@ def _resume_plan(explicit: dict[str, Any], quiet: bool, stop_after):
         raise UsageError(f"--resume: {out} is a movie run; movies are made in one go")
     file_settings = {**{("width" if k == "W" else k): v for k, v in old.model.to_dict().items()},
                      **old.run}
+    if old.model.redraw is not None:  # to_dict leaves out step, which a stored model means without the key
+        file_settings["redraw"] = old.model.redraw
     for key, value in explicit.items():
         if key in RESUME_FREE_KEYS or key == "out":
             continue

@@ -7,19 +7,79 @@ checks the Taichi rule and both Taichi engines, not just one against the other.
 
 It knows both models of docs/MODEL.md: tadic, and scsm ("A second model": rule (i)
 off, the critical slope of a step drawn between sigma_1 and sigma_2 by draw 0, in
-rule (i)'s place, with the same 32-bit threshold of p).
+rule (i)'s place, with the same 32-bit threshold of p), and its second rule, redraw =
+toppling ("When the critical slope is redrawn": each site holds a threshold until it
+topples; a toppling moves one grain and redraws it), with the draw keys docs/MODEL.md states.
 """
 from taichi_slides import rng
 
 BOTTOM, SIDE = "bottom", "side"
 
 
+# docs/MODEL.md, "Draw keys" of redraw = toppling: the start's key absorbs this tag where a
+# grain's key absorbs its index
+START_TAG = 0xF0C0_5A1E_0000_0001
+
+
 class Oracle:
-    def __init__(self, config, seed, heights, replica=0, grains=0):
+    def __init__(self, config, seed, heights, replica=0, grains=0, thresholds=None):
         self.c, self.seed, self.replica, self.grains = config, seed, replica, grains
         self.h = {(i, j): int(heights[i][j]) for i in range(config.L) for j in range(config.W)}
         self.scsm = config.model == "scsm"
+        self.held = self.scsm and config.redraw == "toppling"
         self.thr = config.p_threshold if self.scsm else config.mu0_threshold
+        if self.held:
+            start = rng.combine_py(rng.combine_py(rng.finalize_py(seed), replica), START_TAG)
+            if thresholds is None:  # each site's first threshold: draw 0 under the start key
+                thresholds = [[self.draw_threshold(start, (i, j)) for j in range(config.W)]
+                              for i in range(config.L)]
+            self.theta = {(i, j): int(thresholds[i][j]) for i in range(config.L) for j in range(config.W)}
+            self.relax_steps = self.relax_start(start)
+
+    def draw_threshold(self, key, x):
+        return self.c.sigma_1 if rng.site_draw_py(key, self.site_index(x), 0) >> 32 < self.thr else self.c.sigma_2
+
+    def topples_held(self, x):
+        left, right = self.down(*x)
+        return max(self.h[x] - self.height(left), self.h[x] - self.height(right)) >= self.theta[x]
+
+    def decide_held(self, x, step_k):
+        """redraw = toppling: (to_left, to_right, next threshold or None)."""
+        if not self.topples_held(x):
+            return 0, 0, None
+        left, right = self.down(*x)
+        hl, hr = self.height(left), self.height(right)
+        if hl == hr:
+            go_left = (rng.site_draw_py(step_k, self.site_index(x), 1) >> 63) == 0
+        else:
+            go_left = hl < hr
+        return (1, 0, self.draw_threshold(step_k, x)) if go_left else (0, 1, self.draw_threshold(step_k, x))
+
+    def relax_start(self, start):
+        """An unstable start relaxes, unrecorded: all sites decide each step t (key
+        step_key(start, t)), all moves at once."""
+        t = 0
+        while True:
+            step_k = rng.step_key_py(start, t)
+            moves = {x: self.decide_held(x, step_k) for x in self.h}
+            moves = {x: m for x, m in moves.items() if m[0] + m[1]}
+            if not moves:
+                return t
+            self.apply(moves, {"outflow_bottom": 0, "outflow_side": 0})
+            t += 1
+
+    def apply(self, moves, rec):
+        for x, (tl, tr, nxt) in moves.items():
+            self.h[x] -= tl + tr
+            for nb, n in zip(self.down(*x), (tl, tr)):
+                if nb == BOTTOM:
+                    rec["outflow_bottom"] += n
+                elif nb == SIDE:
+                    rec["outflow_side"] += n
+                else:
+                    self.h[nb] += n
+            if self.held:
+                self.theta[x] = nxt
 
     def down(self, i, j):
         """Left and right downward neighbours: a site (i, j) or a sink name."""
@@ -108,22 +168,15 @@ class Oracle:
             moves = {}
             self.supercritical.append(set() if self.scsm else {x for x in candidates if self.h[x] >= c.hc})
             for x in candidates:
-                m = self.decide(x, step_k)
+                m = self.decide_held(x, step_k) if self.held else self.decide(x, step_k)
                 if m[0] + m[1] > 0:
                     moves[x] = m
             self.trace.append(moves)
             if not moves:
                 break
             before = dict(self.h)
+            self.apply(moves, rec)
             for x, (tl, tr, _) in moves.items():
-                self.h[x] -= tl + tr
-                for nb, n in zip(self.down(*x), (tl, tr)):
-                    if nb == BOTTOM:
-                        rec["outflow_bottom"] += n
-                    elif nb == SIDE:
-                        rec["outflow_side"] += n
-                    else:
-                        self.h[nb] += n
                 counts[x] = counts.get(x, 0) + 1
                 rec["mass"] += 1
                 rec["grains_moved"] += tl + tr
@@ -148,3 +201,6 @@ class Oracle:
 
     def heights(self):
         return [[self.h[(i, j)] for j in range(self.c.W)] for i in range(self.c.L)]
+
+    def thresholds(self):
+        return [[self.theta[(i, j)] for j in range(self.c.W)] for i in range(self.c.L)]

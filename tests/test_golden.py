@@ -41,12 +41,23 @@ CASES = {
                         dict(replicas=3, seed=15, init="empty", grains=300)),
     "open_mu0_slope_only": (dict(L=9, W=7, mu0=0.0, sigma_c=3),
                             dict(replicas=2, seed=16, init="empty", grains=300)),
-    # the second model (docs/MODEL.md, "A second model"), added with it
-    "scsm_open_p05": (dict(L=14, W=12, model="scsm", sigma_1=2, sigma_2=4, p=0.5),
+    # the second model (docs/MODEL.md, "A second model"), added with it; its first rule,
+    # redraw = step, named since redraw = toppling became scsm's default
+    "scsm_open_p05": (dict(L=14, W=12, model="scsm", sigma_1=2, sigma_2=4, p=0.5, redraw="step"),
                       dict(replicas=2, seed=17, init="ramp", grains=400)),
     "scsm_periodic_global_memory2": (dict(L=10, model="scsm", sigma_1=1, sigma_2=3, p=0.3, boundary="periodic",
-                                          disorder="global", memory=2),
+                                          disorder="global", memory=2, redraw="step"),
                                      dict(replicas=2, seed=18, init="random", grains=300)),
+    # redraw = toppling (held thresholds, "When the critical slope is redrawn"), added with it:
+    # the thresholds are pinned with the state
+    "scsm_toppling_open_p05": (dict(L=14, W=12, model="scsm", sigma_1=2, sigma_2=4, p=0.5, redraw="toppling"),
+                               dict(replicas=2, seed=19, init="ramp", grains=400)),
+    "scsm_toppling_periodic_p03": (dict(L=10, W=8, model="scsm", sigma_1=2, sigma_2=3, p=0.3,
+                                        boundary="periodic", redraw="toppling"),
+                                   dict(replicas=2, seed=20, init="random", grains=300)),
+    "oslo_1d": (dict(L=24, W=1, model="scsm", sigma_1=2, sigma_2=3, p=0.5, boundary="periodic",
+                     redraw="toppling"),
+                dict(replicas=2, seed=21, init="empty", grains=600)),
 }
 DENSE_GRAINS = 40  # the dense stepper is slow: it checks a prefix of every case
 CLI_ARGS = ["--L", "16", "--width", "12", "--mu0", "0.6", "--transient", "300", "--grains", "500",
@@ -64,6 +75,8 @@ def run_case(name: str, engine=FastEngine, grains: int | None = None) -> dict[st
         out["state/grains"] = eng.grains()
         for k, v in eng.totals().items():
             out[f"state/totals/{k}"] = v
+        if cfg.held_thresholds:
+            out["state/threshold"] = eng.thresholds()
     return out
 
 

@@ -27,8 +27,10 @@ from .oracle import Oracle
 ENGINES = [FastEngine, DenseEngine]
 
 
-def scsm(L=8, W=None, p=0.5, sigma_1=2, sigma_2=4, **kw) -> ModelConfig:
-    return ModelConfig(L=L, W=W, model="scsm", sigma_1=sigma_1, sigma_2=sigma_2, p=p, **kw)
+def scsm(L=8, W=None, p=0.5, sigma_1=2, sigma_2=4, redraw="step", **kw) -> ModelConfig:
+    """The first rule (redraw = step), named explicitly: this file tests it; the held
+    thresholds of redraw = toppling are tests/test_oslo.py's."""
+    return ModelConfig(L=L, W=W, model="scsm", sigma_1=sigma_1, sigma_2=sigma_2, p=p, redraw=redraw, **kw)
 
 
 def as_lists(records, replica=0):
@@ -47,7 +49,7 @@ def test_scsm_config_stores_only_its_own_parameters():
     d = c.to_dict()
     assert d["model"] == "scsm" and (d["sigma_1"], d["sigma_2"], d["p"]) == (2, 4, 0.5)
     assert not {"mu0", "hc", "sigma_c"} & set(d)
-    assert ModelConfig.from_dict(d) == c
+    assert "redraw" not in d and ModelConfig.from_stored(d) == c  # step is stored as files before it were
     t = ModelConfig(L=8, mu0=0.5)
     assert not {"sigma_1", "sigma_2", "p"} & set(t.to_dict()) and t.to_dict()["model"] == "tadic"
     # a stored config without `model` (every file before scsm) is tadic

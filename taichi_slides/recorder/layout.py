@@ -72,6 +72,8 @@ def state_digest(state: dict[str, Any]) -> str:
     h = hashlib.sha256()
     # the array's own buffer, not a bytes copy of it (4 bytes per site at L = 8192: 256 MiB)
     h.update(np.ascontiguousarray(state["heights"], "<i4").reshape(-1).view(np.uint8).data)
+    if state.get("thresholds") is not None:  # held thresholds (files without them hash as before)
+        h.update(np.ascontiguousarray(state["thresholds"], "<i4").reshape(-1).view(np.uint8).data)
     h.update(np.ascontiguousarray(state["grains"], "<i8").tobytes())
     for group in ("totals", "start_totals"):
         for name in TOTAL_FIELDS if state[group] is not None else ():

@@ -28,7 +28,8 @@ class RunData:
 
     state: heights (replicas, L, W) int32, grains (replicas,) int64, totals and
     start_totals (None before recording began) as dicts of (replicas,) int64,
-    recorded, target (grains per replica), transient_done.
+    recorded, target (grains per replica), transient_done; thresholds (replicas, L, W) int32
+    for scsm with redraw = toppling (its held critical slopes).
     """
 
     path: str
@@ -98,6 +99,10 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
     st = f["state"]
     state = {"heights": st["height"][()], "grains": st["grains"][()],
              "totals": {n: st["totals"][n][()] for n in TOTAL_FIELDS}, **_attrs(st)}
+    if "threshold" in st:  # scsm, redraw = toppling: the held thresholds
+        state["thresholds"] = st["threshold"][()]
+    elif model.held_thresholds:
+        raise RunFileError(f"{path} is damaged: a run of redraw = toppling without /state/threshold")
     state["recorded"] = int(state["recorded"])
     state["transient_done"] = bool(state["transient_done"])
     state["target"] = int(state.get("target", run["grains"]))
@@ -110,6 +115,7 @@ def _read(f: h5py.File, path: str, records: bool) -> RunData:
         state["start_totals"] = None
     summary = {k: v for k, v in summary.items() if not k.startswith("start_")}
     shapes = {"height": (state["heights"].shape, (R, model.L, model.W)),
+              **({"threshold": (state["thresholds"].shape, (R, model.L, model.W))} if "thresholds" in state else {}),
               "grains": (state["grains"].shape, (R,)),
               **{f"totals/{n}": (v.shape, (R,)) for n, v in state["totals"].items()},
               **{f"start_totals/{n}": (v.shape, (R,)) for n, v in (state["start_totals"] or {}).items()}}

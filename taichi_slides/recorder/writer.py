@@ -133,6 +133,8 @@ class RunWriter:
             # chunk at a time, not a whole replica (8 bytes per site of buffers at L = 8192)
             chunks = (1, max(1, min(model.L, STATE_CHUNK_BYTES // (4 * model.W))), model.W)
         _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=chunks)
+        if model.held_thresholds:  # scsm, redraw = toppling: each site's critical slope is state
+            _dataset(st, "threshold", shape=(R, model.L, model.W), dtype=np.int32, chunks=chunks)
         _dataset(st, "grains", shape=(R,), dtype=np.int64)
         tot = st.create_group("totals")
         for name in TOTAL_FIELDS:
@@ -268,6 +270,8 @@ class RunWriter:
             self._write_transient(transient)
         st = self.h5["state"]
         st["height"][...] = state["heights"]
+        if state.get("thresholds") is not None:
+            st["threshold"][...] = state["thresholds"]
         st["grains"][...] = state["grains"]
         for name in TOTAL_FIELDS:
             st["totals"][name][...] = state["totals"][name]

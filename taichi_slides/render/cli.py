@@ -295,7 +295,8 @@ def _search_file(a, d) -> int:
               f"stationary yet", file=sys.stderr)
     print(f"render: from {a.file}, replica {r} of {replicas}: its final state after "
           f"{int(st['grains'][r]):,} grains, L={d.model.L} W={d.model.W} {d.model.label}, seed {run.seed}")
-    init_state = (st["heights"][r:r + 1], st["grains"][r:r + 1])
+    held = st.get("thresholds")  # scsm, redraw = toppling: the replica's held thresholds
+    init_state = (st["heights"][r:r + 1], st["grains"][r:r + 1], None if held is None else held[r:r + 1])
     return draw_searched(a, a.crit, d.model, run, init_state)
 
 

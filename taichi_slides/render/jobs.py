@@ -91,7 +91,7 @@ def draw_stored(d, out: str, a) -> int:
 
 def start(model, run, quiet: bool, init_state=None):
     """A one-replica fast engine in the run's initial state, after its transient;
-    `init_state`: (heights, grains) to start from instead of `run.init`'s."""
+    `init_state`: (heights, grains, thresholds or None) to start from instead of `run.init`'s."""
     from .. import runtime
     from ..engine import FastEngine
     from ..runner import Plan, drive_transient, start_engine
