@@ -152,30 +152,31 @@ def _fss(runs, observables=None, make=None) -> dict[str, Any]:
     """{"exponents": {str(mu0): {OBS: ...}}}: `analysis.fss_pools` per mu0 (docs/analysis.md)."""
     by_mu: dict[float, list] = {}
     ref = runs[0].model.to_dict()
+    var = "mu0" if runs[0].model.model == "tadic" else "p"  # the parameter a family may vary: scsm's p
     for r in runs:
         m = r.model.to_dict()
-        diff = [k for k in sorted(m) if k not in ("mu0", "L", "W") and m[k] != ref[k]]
+        diff = [k for k in sorted(set(m) | set(ref)) if k not in (var, "L", "W") and m.get(k) != ref.get(k)]
         if diff:
-            raise _Refusal(f"{r.path} and {runs[0].path} differ in {diff[0]} ({m[diff[0]]!r} and "
-                           f"{ref[diff[0]]!r}); --fss needs runs that differ only in L and mu0")
-        by_mu.setdefault(float(m["mu0"]), []).append(r)
+            raise _Refusal(f"{r.path} and {runs[0].path} differ in {diff[0]} ({m.get(diff[0])!r} and "
+                           f"{ref.get(diff[0])!r}); --fss needs runs that differ only in L and {var}")
+        by_mu.setdefault(float(m[var]), []).append(r)
     out = {}
     for mu, rs in sorted(by_mu.items(), reverse=True):
-        pools = A.group_runs(rs, make)
         try:
+            pools = A.group_runs(rs, make)
             A.check_sizes(pools)
         except A.AnalysisError as exc:
-            raise _Refusal(f"--fss at mu0 = {mu}: {exc}") from None
+            raise _Refusal(f"--fss at {var} = {mu}: {exc}") from None
         res = A.fss_pools(pools, observables or A.FSS_OBSERVABLES)
         out[str(mu)] = {k: v.to_dict() for k, v in res.items()}
-    return {"exponents": out}
+    return {"exponents": out, "parameter": var}
 
 
 def _fss_table(result: dict[str, Any]) -> str:
     lines = []
     for mu, obs in result["exponents"].items():
         for k, r in obs.items():
-            lines.append(f"mu0 = {mu}, {k}, L = {r['L']}: {r['verdict']} ({r['reason']})")
+            lines.append(f"{result.get('parameter', 'mu0')} = {mu}, {k}, L = {r['L']}: {r['verdict']} ({r['reason']})")
             cols = ("D", "tau", "tau_at_D", "curvature")   # tau_at_D: what tau_inf extrapolates
             lines.append(f"  {'L':<16} " + " ".join(f"{'tau at D_inf' if x == 'tau_at_D' else x:>24}" for x in cols))
             for loc in r["local"]:

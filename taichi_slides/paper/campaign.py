@@ -333,7 +333,14 @@ def parse_args(argv=None):
     p.add_argument("--scsm", action="store_true", help="instead of the paper: the first measurements of the "
                    "stochastic critical-slope model (taichi_slides.paper.scsm; runs in REPO/runs/scsm, "
                    "REPO/runs/scsm-smoke with --smoke)")
+    p.add_argument("--oslo", action="store_true", help="instead of the paper: the 1D Oslo model, the control "
+                   "of the critical-slope model's held thresholds (taichi_slides.paper.oslo; runs in REPO/runs/oslo, "
+                   "REPO/runs/oslo-smoke with --smoke)")
     a = p.parse_args(argv)
+    if sum(map(bool, (a.asymptotics, a.scsm, a.oslo))) > 1:
+        p.exit(2, "reproduce.py: error: --asymptotics, --scsm and --oslo are campaigns of their own: give one\n")
+    if a.oslo and a.mode not in (None, "smoke"):
+        p.exit(2, f"reproduce.py: error: --oslo runs its own plan: combine it with --smoke or nothing, got --{a.mode}\n")
     if a.asymptotics:
         if a.mode not in (None, "smoke"):
             p.exit(2, f"reproduce.py: error: --asymptotics runs its own plan: combine it with --smoke or nothing, "
@@ -359,6 +366,8 @@ def parse_args(argv=None):
         folder = "asymptotics" if a.mode == "full" else "smoke-asymptotics"
     elif a.scsm:
         folder = "scsm-smoke" if a.mode == "smoke" else "scsm"
+    elif a.oslo:
+        folder = "oslo-smoke" if a.mode == "smoke" else "oslo"
     else:
         folder = a.mode
     a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / folder
@@ -375,6 +384,9 @@ def main(argv=None) -> int:
     if a.scsm:
         from taichi_slides.paper import scsm
         return scsm.main(a)
+    if a.oslo:
+        from taichi_slides.paper import oslo
+        return oslo.main(a)
     import matplotlib
     matplotlib.use("Agg")
     if a.asymptotics:

@@ -76,8 +76,10 @@ def seed(p: float, sigma_2: int, L: int) -> int:
 
 
 def run_flags(p: float, sigma_2: int, L: int, size: Size) -> list[str]:
-    """simulate's flags for one point after --scene scsm (the sweep adds --out)."""
-    return ["--L", str(L), "--sigma-1", str(SIGMA_1), "--sigma-2", str(sigma_2), "--p", str(p),
+    """simulate's flags for one point after --scene scsm (the sweep adds --out).  This campaign
+    measured the first rule, redraw = step, and names it: scsm's default is now toppling (a
+    model stored without the key reads as step, so the points keep their hashes)."""
+    return ["--L", str(L), "--sigma-1", str(SIGMA_1), "--sigma-2", str(sigma_2), "--p", str(p), "--redraw", "step",
             "--boundary", "open", "--init", "ramp", "--transient", str(transient_grains(L)),
             "--grains", str(size.grains), "--replicas", str(size.replicas), "--record", RECORD,
             "--seed", str(seed(p, sigma_2, L))]

@@ -150,13 +150,14 @@ def _config_runs(files: Mapping[tuple, str], p: float, s2: int) -> dict[int, str
     return {L: f for (pp, ss, L), f in sorted(files.items()) if pp == p and ss == s2}
 
 
-def analyse_config(paths: Mapping[int, str]) -> dict[str, Any]:
-    """Everything measured for one (p, sigma_2): per L and across L."""
+def analyse_config(paths: Mapping[int, str], discard: float = DISCARD) -> dict[str, Any]:
+    """Everything measured for one (p, sigma_2): per L and across L (the first `discard` share
+    of every chain's record dropped as further transient, `late_part`)."""
     from taichi_slides.analysis import analyze_pool, fss_pools, group_runs, log_binned_density
     from taichi_slides.analysis.scaling import moment_analysis
     from taichi_slides.recorder import read_run
     runs = [read_run(paths[L]) for L in sorted(paths)]
-    pools = {L: late_part(p) for L, p in group_runs(runs).items()}
+    pools = {L: late_part(p, discard) for L, p in group_runs(runs).items()}
     per_L: dict[int, Any] = {}
     for L, pool in pools.items():
         a = analyze_pool(pool, observables=OBSERVABLES + ("outflow",))
