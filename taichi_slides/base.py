@@ -17,7 +17,7 @@ import numpy as np
 from taichi._kernels import tensor_to_ext_arr  # Field.to_numpy's copy, into an array given
 
 from . import hugepages, runtime
-from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig
+from .config import DEFAULT_BATCH, INIT_CHOICES, MAX_BATCH, MAX_REPLICAS, ConfigError, ModelConfig, ramp_slope
 from .schema import record_buffers, records_from_buffers, totals_from_rows, totals_to_rows
 from .state import (check_grains, check_heights, check_thresholds, ramp_heights, random_heights, relax_start,
                     start_thresholds)
@@ -171,10 +171,11 @@ class EngineBase:
         self._ws.reset()
 
     def initialize(self, kind: str = "empty") -> None:
-        if kind not in INIT_CHOICES:
-            raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)}, got {kind!r}")
-        if kind == "ramp":
-            self.set_state(ramp_heights(self.config, self.replicas))
+        slope = ramp_slope(kind)
+        if kind not in INIT_CHOICES and slope is None:
+            raise ConfigError(f"init must be one of {', '.join(INIT_CHOICES)} or ramp:S, got {kind!r}")
+        if kind == "ramp" or slope is not None:
+            self.set_state(ramp_heights(self.config, self.replicas, slope))
         else:
             self.set_state(None if kind == "empty" else random_heights(self.config, self.replicas, self.seed))
 

@@ -268,6 +268,23 @@ class ModelConfig:
 ARCH_CHOICES = ("cpu", "gpu")
 ENGINE_CHOICES = ("fast", "dense")
 INIT_CHOICES = ("empty", "random", "ramp")
+# `ramp:S`: the ramp at slope S (a number >= 0) instead of the loose one: h = floor(S d), so that
+# the larger downward slope is about S; a start near a pile's steady slope shortens its fill.
+RAMP_PREFIX = "ramp:"
+
+
+def ramp_slope(init: str) -> float | None:
+    """S of an init `ramp:S` (ConfigError if S is not a number >= 0), else None."""
+    if not init.startswith(RAMP_PREFIX):
+        return None
+    text = init[len(RAMP_PREFIX):]
+    try:
+        slope = float(text)
+    except ValueError:
+        raise ConfigError(f"init ramp:S needs a slope S >= 0, got {text!r}") from None
+    if not (math.isfinite(slope) and slope >= 0):
+        raise ConfigError(f"init ramp:S needs a slope S >= 0, got {text!r}")
+    return slope
 # Where the file is written: auto (a background process when the run leaves a core
 # free, see runner.writer_mode), a process, or inline in the run's own process.
 WRITER_CHOICES = ("auto", "process", "inline")
@@ -305,7 +322,7 @@ class RunConfig:
 
     grains: int = 200_000
     transient: int | str = "auto"
-    init: str = "random"          # empty | random | ramp | PATH.h5 (final state of an earlier run)
+    init: str = "random"          # empty | random | ramp | ramp:S | PATH.h5 (final state of an earlier run)
     replicas: int = 2
     seed: int = 0
     threads: int | None = None    # None: all cores
@@ -322,7 +339,8 @@ class RunConfig:
         set_("grains", _in_range("grains", _integer("grains", self.grains), 0))
         set_("transient", parse_transient(self.transient))
         if not isinstance(self.init, str) or not self.init:
-            raise ConfigError(f"init must be empty, random, ramp or a path to an .h5 file, got {self.init!r}")
+            raise ConfigError(f"init must be empty, random, ramp, ramp:S or a path to an .h5 file, got {self.init!r}")
+        ramp_slope(self.init)  # a bad S is refused here
         for name in ("arch", "engine", "writer"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} must be a string, got {getattr(self, name)!r}")
@@ -363,7 +381,7 @@ class RunConfig:
 
     @property
     def init_is_file(self) -> bool:
-        return self.init not in INIT_CHOICES
+        return self.init not in INIT_CHOICES and ramp_slope(self.init) is None
 
     def to_dict(self) -> dict[str, Any]:
         """The stored run configuration.  Without `writer`: it is kept out of the file's

@@ -20,7 +20,7 @@ from typing import Any
 from . import memory
 from .config import (ARCH_CHOICES, BOUNDARIES, DEFAULT_HC, DEFAULT_P, DEFAULT_REDRAW, DEFAULT_RUN_BATCH,
                      DEFAULT_SIGMA_1, DEFAULT_SIGMA_2, DEFAULT_SIGMA_C, DISORDERS, ENGINE_CHOICES, MODEL_PARAMETERS,
-                     MODELS, REDRAWS, WRITER_CHOICES, ConfigError, ModelConfig, RunConfig)
+                     MODELS, REDRAWS, WRITER_CHOICES, ConfigError, ModelConfig, RunConfig, ramp_slope)
 from .recorder.recovery import recover_partial
 from .recorder.claim import check_output, claimed_by
 from .recorder.errors import RunFileError, RunWriteError, reason
@@ -30,6 +30,7 @@ from .replay import NothingToReplay, SearchInterrupted
 from .runner import Plan, execute, initial_state
 from .runtime import RuntimeSetupError
 from .scenes import DEFAULTS, SCENES, get_scene
+from .state import check_ramp_slope
 
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder", "model", "sigma_1",
               "sigma_2", "p", "redraw")
@@ -82,7 +83,8 @@ def add_start_flags(p: argparse.ArgumentParser):
     r.add_argument("--scene", help=f"named preset: {', '.join(SCENES)} (default: default)")
     r.add_argument("--config", help="TOML file of the same keys (flags override it)")
     r.add_argument("--transient", help="grains driven before recording, or auto")
-    r.add_argument("--init", help="empty, random, ramp, or PATH.h5 (the final state of an earlier run)")
+    r.add_argument("--init", help="empty, random, ramp, ramp:S (the ramp at slope S), or PATH.h5 (the final "
+                                  "state of an earlier run)")
     r.add_argument("--seed", type=int, help="seed of the counter-based random numbers")
     r.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
     r.add_argument("--arch", choices=ARCH_CHOICES, help=f"Taichi backend (default {RunConfig.arch}; gpu = CUDA)")
@@ -217,6 +219,8 @@ def plan_from_args(argv: list[str] | None = None):
         raise UsageError(f"out must be a file path, got {out!r}")
     out = check_output(out, force=force)
     init_state = initial_state(run, model) if run.init_is_file else None
+    if ramp_slope(run.init) is not None:
+        check_ramp_slope(model, ramp_slope(run.init))  # refused before any work
     memory.check(model, run)
     return Plan(model=model, run=run, out=out, scene=scene.name, force=force, quiet=quiet,
                 init_state=init_state, stop_after_batches=stop_after)

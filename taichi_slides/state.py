@@ -9,6 +9,8 @@ thresholds : ndarray (replicas, L, W) int32, each site's critical slope, sigma_1
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import rng
@@ -48,11 +50,29 @@ def random_heights(config: ModelConfig, replicas: int, seed: int) -> np.ndarray:
     return out.reshape(replicas, config.L, config.W)
 
 
-def ramp_heights(config: ModelConfig, replicas: int) -> np.ndarray:
+def check_ramp_slope(config: ModelConfig, slope: float) -> None:
+    """A ramp `ramp:S` must keep every slope (at most ceil(S)) below the stable slope."""
+    if math.ceil(slope) >= config.stable_slope:
+        name = "sigma_c" if config.model == "tadic" else "sigma_2"
+        raise ConfigError(f"init ramp:S needs S <= {config.stable_slope - 1} (every slope < {name} = "
+                          f"{config.stable_slope}), got {slope:g}")
+
+
+def ramp_heights(config: ModelConfig, replicas: int, slope: float | None = None) -> np.ndarray:
     """The stable pile h = (sigma - 1) d, d the fewest downward steps to a sink
     (`lattice.sink_distance`) and sigma the smallest critical slope (`loose_slope`: scsm's
-    sigma_1, near the loose angle; tadic's sigma_c): every slope is <= sigma - 1."""
-    h = (loose_slope(config) - 1) * sink_distance(config)
+    sigma_1, near the loose angle; tadic's sigma_c): every slope is <= sigma - 1.
+
+    slope: the ramp `ramp:S` instead, h = floor(S d): its larger downward slope is about S
+    (every slope <= ceil(S)), refused unless every slope stays below the stable slope
+    (sigma_c, scsm's sigma_2); where it is steeper than a site's threshold, held thresholds
+    relax it before the first grain (`relax_start`)."""
+    d = sink_distance(config)
+    if slope is None:
+        h = (loose_slope(config) - 1) * d
+    else:
+        check_ramp_slope(config, slope)
+        h = np.floor(slope * d).astype(np.int64)
     return np.broadcast_to(h.astype(np.int32), (replicas, config.L, config.W)).copy()
 
 

@@ -336,11 +336,17 @@ def parse_args(argv=None):
     p.add_argument("--oslo", action="store_true", help="instead of the paper: the 1D Oslo model, the control "
                    "of the critical-slope model's held thresholds (taichi_slides.paper.oslo; runs in REPO/runs/oslo, "
                    "REPO/runs/oslo-smoke with --smoke)")
+    p.add_argument("--scsm-held", dest="scsm_held", action="store_true", help="instead of the paper: the 2D "
+                   "critical-slope model with held thresholds, redraw = toppling (taichi_slides.paper.scsm_held; "
+                   "runs in REPO/runs/scsm-held, REPO/runs/scsm-held-smoke with --smoke)")
     a = p.parse_args(argv)
-    if sum(map(bool, (a.asymptotics, a.scsm, a.oslo))) > 1:
-        p.exit(2, "reproduce.py: error: --asymptotics, --scsm and --oslo are campaigns of their own: give one\n")
-    if a.oslo and a.mode not in (None, "smoke"):
-        p.exit(2, f"reproduce.py: error: --oslo runs its own plan: combine it with --smoke or nothing, got --{a.mode}\n")
+    own = [name for name in ("asymptotics", "scsm", "oslo", "scsm_held") if getattr(a, name)]
+    if len(own) > 1:
+        p.exit(2, "reproduce.py: error: --asymptotics, --scsm, --scsm-held and --oslo are campaigns of their own: "
+                  "give one\n")
+    if (a.oslo or a.scsm_held) and a.mode not in (None, "smoke"):
+        p.exit(2, f"reproduce.py: error: --{own[0].replace('_', '-')} runs its own plan: combine it with --smoke "
+                  f"or nothing, got --{a.mode}\n")
     if a.asymptotics:
         if a.mode not in (None, "smoke"):
             p.exit(2, f"reproduce.py: error: --asymptotics runs its own plan: combine it with --smoke or nothing, "
@@ -368,6 +374,8 @@ def parse_args(argv=None):
         folder = "scsm-smoke" if a.mode == "smoke" else "scsm"
     elif a.oslo:
         folder = "oslo-smoke" if a.mode == "smoke" else "oslo"
+    elif a.scsm_held:
+        folder = "scsm-held-smoke" if a.mode == "smoke" else "scsm-held"
     else:
         folder = a.mode
     a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / folder
@@ -387,6 +395,9 @@ def main(argv=None) -> int:
     if a.oslo:
         from taichi_slides.paper import oslo
         return oslo.main(a)
+    if a.scsm_held:
+        from taichi_slides.paper import scsm_held
+        return scsm_held.main(a)
     import matplotlib
     matplotlib.use("Agg")
     if a.asymptotics:
