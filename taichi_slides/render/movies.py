@@ -130,7 +130,7 @@ def avalanche_movie(frames, title: str, every: int = 1, max_frames: int = MAX_FR
     L, W = count_end.shape
     scale = movie_scale(L, W)
     steps, cut = shown_steps(duration, every, max_frames)
-    sub = f", every {every}th step" if every > 1 else ""
+    sub = f", every {_ordinal(every)} step" if every > 1 else ""
     images = []
     for t in steps:
         count, active = frames[t - 1]
@@ -258,6 +258,12 @@ def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str
         if progress is not None:
             progress(1)
     return frames
+
+
+def _ordinal(n: int) -> str:
+    """2nd, 3rd, 4th, 11th, 21st: a frame's caption reads as English."""
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
 
 
 def local_slope(heights: np.ndarray, model) -> np.ndarray:
