@@ -137,3 +137,29 @@ def test_smoke_campaign_writes_every_output_and_its_control_holds(tmp_path):
         assert e["error"] < 0.25, (obs, name, e)     # and the tolerance is not vacuous
     md = (media / "fss.md").read_text()
     assert "## The control" in md and "## The transition at mu0*" in md and "## The density profile" in md
+
+
+def test_the_full_plan_is_issue_29s_grid_with_sizes_from_the_measured_errors_and_times():
+    fss = plan.PLANS["full"]["fss"]
+    Ls = (32, 64, 128, 256, 512, 1024, 2048, 4096)
+    want = {(m, L) for m in (1.0, 0.85, 0.7, 0.55, 0.4) for L in Ls} | {(0.7, 8192), (0.4, 8192)}
+    assert set(fss) == want
+    for (mu0, L), s in fss.items():
+        target = 0.01 if L <= 4096 else 0.015
+        assert plan.q4_error(mu0, L, s.grains * s.replicas) <= target, (mu0, L, s)
+        assert s.grains >= 2_000_000 and s.replicas == 2
+        assert s.transient_l2 >= max(0.1, 10 * plan.tau_l2(mu0, L) - 1e-3), (mu0, L, s)
+    assert fss[(0.7, 8192)].transient_l2 == fss[(0.4, 4096)].transient_l2 == 0.1     # the floor decides at large L
+    assert fss[(1.0, 32)].transient_l2 > 10                                            # 10 tau, tau = 1.26 L^2
+    # the calibration reproduces its own measurement, and an unmeasured mu0 takes the worse neighbour
+    assert plan.q4_error(1.0, 1024, 8_000_000) == pytest.approx(0.0093)
+    assert plan.q4_error(0.85, 2048, 10 ** 7) == plan.q4_error(1.0, 2048, 10 ** 7)
+    assert plan.tau_l2(0.85, 2048) == plan.TAU_L2[1.0][1024]                           # held beyond the measured L
+    # the star group is issue 19's, unchanged
+    star = plan.PLANS["full"]["star"]
+    assert len(star) == 11 * 5 and set(star.values()) == {plan.Size(500_000, 2, 4.0)}
+    # the cost docs/reproducing.md quotes: 3.6 x 10^11 topplings (fss) + 1.2 x 10^10 (star)
+    cost = plan.topplings("full")
+    assert 3.5e11 < cost["fss"] < 3.7e11 and 1.1e10 < cost["star"] < 1.3e10
+    pts = plan.asymptotics_points("full")
+    assert len(pts) == len(fss) + len(star) and [p.grid["L"] for p in pts] == sorted(p.grid["L"] for p in pts)

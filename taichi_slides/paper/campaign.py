@@ -21,7 +21,7 @@ Default paths are resolved against the repository, not the current folder:
 RUNS = runs/MODE, MEDIA = media (runs/smoke/media for --smoke).
 
 --asymptotics: the finite-size campaign of issue 19 instead (`paper/asymptotics.py`,
-`paper/asym_run.py`): L = 32 .. 2048, the mu0* grid, the density profile; writes
+`paper/asym_run.py`): L = 32 .. 8192, the mu0* grid, the density profile; writes
 MEDIA/fss.md, fss.json and fss_local.png, fss_curvature.png, fss_collapse.png,
 mu0_star.png, profile.png.  RUNS = runs/asymptotics (runs/smoke-asymptotics with
 --smoke, L = 16 .. 64, whose MEDIA is RUNS/media).  docs/reproducing.md.
