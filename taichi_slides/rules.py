@@ -61,12 +61,14 @@ def kernel_rule(config, reference: bool = False) -> KernelRule:
     draws (no certain-outcome shortcut), so that it checks the fast engine's shortcut."""
     if config.model == "scsm":
         thr = config.p_threshold
+        if config.held_thresholds:
+            # every p: a given state may hold both thresholds even where p makes the next draw
+            # certain (an earlier run's final state), and each site keeps its own until it
+            # topples (the draw's outcome is then certain: u < 0 never, u < 2**32 always)
+            return KernelRule(RULE_SLOPE_HELD, thr, NO_HC, config.sigma_2, config.sigma_1)
         if reference or 0 < thr < 2**32:
-            mode = RULE_SLOPE_HELD if config.held_thresholds else RULE_SLOPE_DRAWN
-            return KernelRule(mode, thr, NO_HC, config.sigma_2, config.sigma_1)
-        # certain: the deterministic critical-slope model, i.e. tadic at mu0 = 0 (with held
-        # thresholds too: every threshold is then that slope, and from a stable start every
-        # avalanche is a single walker, one grain per toppling, whichever rule moves it)
+            return KernelRule(RULE_SLOPE_DRAWN, thr, NO_HC, config.sigma_2, config.sigma_1)
+        # certain: the deterministic critical-slope model, i.e. tadic at mu0 = 0
         sigma = config.sigma_1 if thr >= 2**32 else config.sigma_2
         return KernelRule(RULE_I_NEVER, thr, NO_HC, sigma, sigma)
     mode = RULE_I_DRAWN if reference else rule_i_mode(config.mu0_threshold)

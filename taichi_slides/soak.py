@@ -90,6 +90,7 @@ def compare(a: str, b: str) -> dict[str, bool]:
     out = {"records": same}
     out["state"] = (x.state["heights"].tobytes() == y.state["heights"].tobytes()
                     and x.state["grains"].tobytes() == y.state["grains"].tobytes()
+                    and np.array_equal(x.state.get("thresholds"), y.state.get("thresholds"))  # held thresholds
                     and all(x.state["totals"][k].tobytes() == y.state["totals"][k].tobytes()
                             for k in y.state["totals"]))
     out["summary"] = all(np.array_equal(x.summary.get(k), y.summary.get(k)) for k in COUNTS)

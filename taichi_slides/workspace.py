@@ -213,8 +213,7 @@ class Workspace:
     @ti.func
     def threshold(self, r, s, p: ti.template()):
         """The smallest critical slope site s can have now: its held threshold, else p.sigma_1
-        (the loose slope, or the one slope of the other rules).  (With held thresholds and a
-        certain p the kernel's sigma_1 = sigma_c, so the held flag changes nothing.)"""
+        (the loose slope, or the one slope of the other rules)."""
         sigma = p.sigma_1
         if ti.static(self.held):
             sigma = ti.select(self.loose[r, s] != 0, p.sigma_1, p.sigma_c)

@@ -290,6 +290,23 @@ def test_p_0_and_1_are_the_tadic_model_at_mu0_0(engine, p, which, boundary):
     assert out[0][0]["grains_moved"].sum() > grains
 
 
+@pytest.mark.parametrize("p", [0.0, 1.0])
+def test_p_0_and_1_keep_mixed_thresholds_until_their_sites_topple(p):
+    # a state may hold both thresholds where p makes every new draw certain (an earlier p = 0.5
+    # run's final state): each site keeps its own until it topples, in both engines and the oracle
+    cfg = held(L=6, W=5, p=p, sigma_1=2, sigma_2=4)
+    theta = np.where((np.arange(30).reshape(6, 5) % 2) == 0, 2, 4)
+    start = ramp_heights(cfg, 1)[0]
+    o = Oracle(cfg, 21, start, thresholds=theta)
+    expect = [o.drop() for _ in range(120)]
+    for engine in ENGINES:
+        with engine(cfg, seed=21, batch=32) as eng:
+            eng.set_state(start, thresholds=theta)
+            assert as_lists(eng.run(120)) == expect, engine.name
+            assert np.array_equal(eng.thresholds()[0], np.array(o.thresholds()))
+    assert len(set(np.array(o.thresholds()).ravel())) == 2  # some sites kept the other threshold
+
+
 # --- the one-dimensional Oslo model (W = 1, periodic) ------------------------------
 
 OSLO = dict(W=1, boundary="periodic", sigma_1=2, sigma_2=3, p=0.5)
@@ -373,7 +390,19 @@ def test_init_from_a_file_with_and_without_thresholds(tmp_path, run_cli, capsys)
     assert run_cli(*MODEL, "--init", step, "--transient", "0", "--grains", "50", "--replicas", "2",
                    "--seed", "5", "--quiet", "--out", out) == 0
     d = read_run(str(out))
-    assert set(np.unique(d.state["thresholds"])) <= {2, 3}
+    st = read_run(str(step)).state
+    # the run's start: thresholds drawn from its start key, the step file's heights relaxed by the rule
+    cfg = held(L=10, W=9, p=0.4, sigma_1=2, sigma_2=3)
+    h, theta, _ = relax_start(st["heights"], start_thresholds(cfg, 2, 5), cfg, 5)
+    again_start = tmp_path / "start.h5"
+    assert run_cli(*MODEL, "--init", step, "--transient", "0", "--grains", "0", "--replicas", "2",
+                   "--seed", "5", "--quiet", "--out", again_start) == 0
+    s0 = read_run(str(again_start)).state
+    assert np.array_equal(s0["heights"], h) and np.array_equal(s0["thresholds"], theta)
+    from taichi_slides.lattice import down_heights
+    for state in (s0, d.state):  # stable under its thresholds: every slope < theta
+        left, right = down_heights(state["heights"], cfg)
+        assert np.all(np.maximum(state["heights"] - left, state["heights"] - right) < state["thresholds"])
     capsys.readouterr()
     assert run_cli(*ARGS, "--memory", "3", "--grains", "10", "--out", tmp_path / "bad.h5") == 2
     err = capsys.readouterr().err.strip().splitlines()

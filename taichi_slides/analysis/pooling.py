@@ -335,15 +335,15 @@ def pool_runs(runs: Sequence[Any]) -> Pool:
 
 
 def group_runs(runs: Sequence[Any], pool: Callable[[Sequence[Any]], Any] | None = None) -> dict[int, Any]:
-    """Pools by lattice size L: runs may differ in L (and W with W/L fixed, or W the same for
-    all, as the one-dimensional chains of W = 1), nothing else.
+    """Pools by lattice size L: runs may differ in L (and W with W/L fixed, or W = 1 for all:
+    the one-dimensional chains), nothing else.
     `pool` makes a pool of runs (default `pool_runs`; `analyze` streams them into `PoolTallies`)."""
     runs = list(runs)
     if not runs:
         raise AnalysisError("no runs given")
     ref = _model_dict(runs[0].model)
     models = [_model_dict(r.model) for r in runs]
-    fixed_width = all(m["W"] == ref["W"] for m in models)
+    fixed_width = all(m["W"] == 1 for m in models)  # chains; a strip of fixed W > 1 is no FSS family
     aspect = ref["W"] / ref["L"]
     by_L: dict[int, list] = {}
     for r, m in zip(runs, models):
@@ -354,6 +354,6 @@ def group_runs(runs: Sequence[Any], pool: Callable[[Sequence[Any]], Any] | None 
             k = diff[0]
             raise AnalysisError(f"{r.path} and {runs[0].path} have different model parameters "
                                 f"({k} = {m.get(k)!r} and {ref.get(k)!r}); only L may differ between runs "
-                                f"given together (W with it, at a fixed W/L or a fixed W)")
+                                f"given together (W with it, at a fixed W/L, or W = 1 for all)")
         by_L.setdefault(int(m["L"]), []).append(r)
     return {L: (pool or pool_runs)(rs) for L, rs in sorted(by_L.items())}

@@ -16,7 +16,8 @@ from taichi_slides.analysis import Estimate
 # 1996 and Grassberger, Dhar and Mohanty 2016 for the Oslo model's avalanche size (our mass).
 PUBLISHED = {"slope": 1.733, "D_mass": 2.25, "tau_mass": 1.55}
 BATCHES = 8          # batch means per replica for the slope's error
-MASS_BATCHES = 20    # ... and for the mean mass per grain (10^5 grains each: about 100 L^2 at L = 32)
+MASS_BATCH_L2 = 10.0  # ... and the mean mass per grain's batches, in units of L^2 grains
+MIN_MASS_BATCHES = 5
 AGREE_SIGMAS = 2.0   # a measured value agrees with a published one within this many total errors
 
 
@@ -106,10 +107,16 @@ def analyse(files: Mapping[int, str], samples: Mapping[int, Mapping[str, Any]]) 
     for L, path in sorted(files.items()):
         d = read_run(path)
         mass = d.records["mass"].astype(np.float64)
-        n = (mass.shape[1] // MASS_BATCHES) * MASS_BATCHES  # batches per chain, each long against the memory
-        per = mass[:, :n].reshape(mass.shape[0], MASS_BATCHES, -1).mean(axis=2).reshape(-1)
+        # batches of MASS_BATCH_L2 L^2 grains, long against the chain's memory (its content, about
+        # 0.87 L^2 grains, turns over in about that many); at least MIN_MASS_BATCHES per chain, shorter
+        # where the record is not long enough (then flagged)
+        size = max(1, int(MASS_BATCH_L2 * L * L))
+        nb = max(MIN_MASS_BATCHES, mass.shape[1] // size)
+        n = (mass.shape[1] // nb) * nb
+        per = mass[:, :n].reshape(mass.shape[0], nb, -1).mean(axis=2).reshape(-1)
         m = Estimate(float(mass.mean()), float(per.std(ddof=1) / np.sqrt(per.size)), 0.0)
-        checks.append({"L": int(L), "mean_mass": m.to_dict(),
+        checks.append({"L": int(L), "mean_mass": m.to_dict(), "batch_grains": int(n // nb),
+                       "batches_long": bool(n // nb >= MASS_BATCH_L2 * L * L),
                        "mass_over_L_z": float((m.value - L) / max(m.stat, 1e-12)),
                        "side_outflow": int(d.records["outflow_side"].sum()),
                        "steady": cfg["per_L"][L]["steady"]})

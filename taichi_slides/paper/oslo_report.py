@@ -97,25 +97,38 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
                      f"{dist} | {agrees} |")
     lines += ["", f"Finite-size verdict of the mass (`analysis.fss`): {data['mass']['verdict'] or '-'}.", "",
               "## Exact checks, per L", "",
-              "| L | mean mass per grain | (mean - L) / stat | side outflow | steady (halves, <J>) |",
-              "|---|---|---|---|---|"]
+              "| L | mean mass per grain | (mean - L) / stat | batch (grains) | batches >= 10 L^2 | side outflow | "
+              "steady (halves, <J>) |", "|---|---|---|---|---|---|---|"]
     for r in data["checks"]:
         st = r["steady"]
-        lines.append(f"| {r['L']} | {_e(r['mean_mass'], 3)} | {r['mass_over_L_z']:+.2f} | {r['side_outflow']} | "
+        lines.append(f"| {r['L']} | {_e(r['mean_mass'], 3)} | {r['mass_over_L_z']:+.2f} | {r['batch_grains']:,} | "
+                     f"{'yes' if r['batches_long'] else 'no'} | {r['side_outflow']} | "
                      f"{'yes' if st['ok'] else 'no'} (drift {st['drift']:+.4f} ± {st['drift_se']:.4f}) |")
-    lines += ["", "The mean mass per grain is exactly L in the steady state (each grain crosses L rows, one "
-              "per toppling), and no grain leaves by a side: both hold above.", "",
+    mass_ok = all(abs(r["mass_over_L_z"]) <= 3 for r in data["checks"])
+    side_ok = all(r["side_outflow"] == 0 for r in data["checks"])
+    short = [r["L"] for r in data["checks"] if not r["batches_long"]]
+    lines += ["", "The mean mass per grain is exactly L in the steady state (each grain crosses L rows, one per "
+              "toppling), and no grain can leave by a side. Measured: the mean mass "
+              + ("is L within 3 errors at every L" if mass_ok else "misses L by more than 3 errors at some L") + "; "
+              + ("no grain left by a side." if side_ok else "SOME GRAINS LEFT BY A SIDE.")
+              + (f" At L = {short} the record holds fewer than 5 batches of 10 L^2 grains, so its error is "
+                 f"from shorter batches and may be too small." if short else ""), "",
               "## The mean slope", "",
-              "| L | <h(0)> / L | samples x replicas | grains between samples | tau_int (samples) | "
-              "potential identity: records checked, broken |", "|---|---|---|---|---|---|"]
+              "| L | <h(0)> / L | samples x replicas | grains between samples | tau_int (samples) | batches >= 10 tau | "
+              "potential identity: records checked, broken |", "|---|---|---|---|---|---|---|"]
     for r in data["slope"]:
         lines.append(f"| {r['L']} | {_e(r['slope'], 4)} | {r['samples']} x {r['replicas']} | {r['every']:,} | "
-                     f"{r['tau_int_samples']:.2f} | {r['identity_records']:,}, {r['identity_broken']} |")
+                     f"{r['tau_int_samples']:.2f} | {'yes' if r['batches_long'] else 'no'} | "
+                     f"{r['identity_records']:,}, {r['identity_broken']} |")
     if trend:
         lines += ["", f"Trend: {trend['how']}; z_inf = {_e(trend['z_inf'], 4)}, omega = "
                       f"{_e(trend['omega'], 2)}, chi^2 = {trend['chi2']:.1f} for {trend['dof']} dof."]
-    lines += ["", "The potential identity: mass = P_before + L - P_after with P = sum_i (L - i) h(i), on every "
-              "record checked (consecutive records after the transient).", "",
+    broken = sum(r["identity_broken"] for r in data["slope"])
+    checked = sum(r["identity_records"] for r in data["slope"])
+    lines += ["", f"The potential identity mass = P_before + L - P_after, P = sum_i (L - i) h(i), was checked on "
+              f"{checked:,} consecutive records (per L, each chain of the slope sampler's run right after its "
+              f"transient; the recorded runs keep no per-grain state): "
+              + ("it held on every one." if broken == 0 else f"it FAILED on {broken}."), "",
               "## Local exponents of the mass", "", "| L | D | tau |", "|---|---|---|"]
     fss = data["config"]["fss"].get("mass") or {}
     for loc in fss.get("local", []):

@@ -227,6 +227,15 @@ def _comparison(data, s) -> list[str]:
     return lines
 
 
+# The two rules, in reading order (issue 30): the held-threshold rule's control and its 2D
+# measurements come first, in pages of their own; this page is the first rule, the contrast.
+HELD_NOTE = ("**This page is the first rule, `redraw = step`** (a fresh critical slope every step), kept as "
+             "the contrast. The rule the rice-pile literature means, thresholds held until a site topples "
+             "(`redraw = toppling`, scsm's default since issue 30; docs/MODEL.md, \"When the critical slope is "
+             "redrawn\"), is measured in two pages: first its control, the one-dimensional Oslo model, "
+             "[oslo.md](oslo.md); then the two-dimensional model, [scsm_held.md](scsm_held.md).")
+
+
 def report(data: Mapping[str, Any], wall: float, load: str) -> str:
     """media/scsm.md."""
     s = summary(data)
@@ -240,6 +249,8 @@ def report(data: Mapping[str, Any], wall: float, load: str) -> str:
     f = C[ref]["fss"].get("size", {})
     lines = [
         "# The stochastic critical-slope model (scsm): first measurements",
+        "",
+        HELD_NOTE,
         "",
         f"Made by `python scripts/reproduce.py --scsm{' --smoke' if data['mode'] == 'smoke' else ''}` "
         f"({data['mode']} plan of `taichi_slides/paper/scsm.py`) on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: "

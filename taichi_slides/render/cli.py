@@ -144,8 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     m = p.add_argument_group("pile movie")
     m.add_argument("--pile", action="store_true", default=False, help="a movie of the pile")
     m.add_argument("--grains", type=int, default=None, help="grains to drive (after the transient)")
-    m.add_argument("--show", choices=["height", "slope"], default="height",
-                   help="heights, or the local slope max(h - h_down) over the two downward neighbours")
+    m.add_argument("--show", choices=["height", "slope", "threshold"], default="height",
+                   help="heights, the local slope max(h - h_down) over the two downward neighbours, or (scsm "
+                        "with --redraw toppling) each site's held critical slope")
     return p
 
 
@@ -189,6 +190,8 @@ def _plan(argv: list[str]):
             f"(--replica 0 .. {exc.held - 1}): {file_form_command(exc.path, a, 0)}") from None
     except (UsageError, ConfigError) as exc:
         raise RenderError(str(exc)) from None
+    if a.pile and a.show == "threshold" and not model.held_thresholds:
+        raise RenderError(f"--show threshold: only scsm with --redraw toppling holds thresholds, not {model.label}")
     return a, scene, model, run
 
 

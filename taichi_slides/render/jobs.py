@@ -154,13 +154,17 @@ def draw_pile(a, model, run) -> int:
                 rec = fast.run(a.every, progress=bar.update)
                 J.append(rec["outflow_bottom"][0] + rec["outflow_side"][0])
                 h = fast.heights()[0]
-                fields[k] = h if a.show == "height" else local_slope(h, model)
+                if a.show == "threshold":  # the held critical slopes (scsm, redraw = toppling)
+                    fields[k] = fast.thresholds()[0]
+                else:
+                    fields[k] = h if a.show == "height" else local_slope(h, model)
                 grains[k] = (k + 1) * a.every
     finally:
         fast.close()
     J = np.concatenate(J)
     vmax = pile_scale(fields)
-    label = "heights" if a.show == "height" else "local slope max(h - h_down)"
+    label = {"height": "heights", "slope": "local slope max(h - h_down)",
+             "threshold": "held critical slope"}[a.show]
     slope = f" sigma_c={model.sigma_c}" if model.model == "tadic" else ""  # scsm's label names its slopes
     title = f"pile: L={model.L} W={model.W} {model.label} {model.boundary}{slope} seed {run.seed}"
     with _bar(a.quiet, n, "frames", " frames") as bar:

@@ -245,7 +245,9 @@ def pile_movie(fields: np.ndarray, grains: np.ndarray, J: np.ndarray, label: str
         _text(img, (MARGIN_PX, 2), title, 1)
         _text(img, (MARGIN_PX, 15), f"grain {int(grains[k]):,}: {label}; mean {fields[k].mean():.3f}, "
                                     f"largest {fields[k].max():g}", 1)
-        _text(img, (width - MARGIN_PX - ImageDraw.Draw(img).textlength(TRANSPORT, font=_font()), 2),
+        # on the second line, as in the avalanche frames: a long title (scsm's parameters) reaches
+        # the right edge of the first
+        _text(img, (width - MARGIN_PX - ImageDraw.Draw(img).textlength(TRANSPORT, font=_font()), 15),
               TRANSPORT, 1)
         _colour_legend(img, MARGIN_PX, HEADER_PX + lat_h + 4, vmax, f"{label.split(' max')[0]}:")
         _text(img, (MARGIN_PX, top - 14), f"outflow J: largest single J of the {per_px:.0f} grains under "
