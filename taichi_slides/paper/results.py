@@ -401,6 +401,8 @@ def markdown(result) -> str:
     lines += beyond(result.get("asymptotics"))
     if result.get("scsm_section"):
         lines += ["", result["scsm_section"].rstrip("\n")]
+    if result.get("held_section"):
+        lines += ["", result["held_section"].rstrip("\n")]
     lines.append("")
     return "\n".join(lines)
 
@@ -408,10 +410,11 @@ def markdown(result) -> str:
 SCSM_SECTION = "## Section for media/results.md"
 
 
-def scsm_section(media_dir) -> str | None:
+def scsm_section(media_dir, name: str = "scsm.md") -> str | None:
     """The section on the second model that `--scsm` writes into media/scsm.md for this
-    table (paper/scsm_report.results_section), or None where that campaign has not run."""
-    path = media_dir / "scsm.md"
+    table (paper/scsm_report.results_section), or None where that campaign has not run;
+    name = "scsm_held.md": `--scsm-held`'s (paper/scsm_held_report.results_section)."""
+    path = media_dir / name
     if not path.exists():
         return None
     text = path.read_text()
@@ -486,7 +489,7 @@ def write(data, plan, media_dir, wall, load=None, figures=None):
               "machine": data["machine"], "wall_seconds": wall, "load": load, "rule": RULE, "rows": _jsonable(rows),
               "study": _jsonable(study), "figures": _jsonable(drawn),
               "convergence": _jsonable(conv or []), "asymptotics": _jsonable(asym),
-              "scsm_section": scsm_section(media_dir)}
+              "scsm_section": scsm_section(media_dir), "held_section": scsm_section(media_dir, "scsm_held.md")}
     tmp = path_json.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     tmp.replace(path_json)

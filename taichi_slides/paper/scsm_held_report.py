@@ -125,8 +125,43 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
     return "\n".join(lines) + "\n"
 
 
+RESULTS_HEADING = "## Section for media/results.md"
+
+
+def results_section(data: Mapping[str, Any], media_dir: Path) -> str:
+    """The short section "Beyond the paper: held thresholds" of media/results.md: the 1D control
+    (oslo.json, where it ran) and the 2D verdicts."""
+    s = summary(data)
+    cfgs = data["configs"]
+    lines = ["## Beyond the paper: the critical-slope model with held thresholds (Oslo type)", "",
+             "scsm with `redraw = toppling` (thresholds held until a site topples; docs/MODEL.md), issue 30. "
+             "Value ± stat ± sys."]
+    oslo = _json(media_dir / "oslo.json")
+    if oslo:
+        t = oslo.get("slope_trend") or {}
+        lines += ["", f"- The control, the 1D Oslo model ([oslo.md](oslo.md), L = "
+                      f"{min(r['L'] for r in oslo['checks'])} … {max(r['L'] for r in oslo['checks'])}): mean slope "
+                      f"z_inf = {_e(t.get('z_inf'), 4)} (published 1.733); D of mass {_e(oslo['mass']['D'])} (2.25), "
+                      f"tau of mass {_e(oslo['mass']['tau'])} (1.55)."]
+    verdicts = "; ".join(f"{_key(k)}: {v['verdict']}" for k, v in sorted(s["verdicts"].items()))
+    lines += ["", f"- The 2D model ([scsm_held.md](scsm_held.md)), criticality by the rule of scsm.md: {verdicts}."]
+    base = cfgs.get((0.5, 4, "open"))
+    if base:
+        f = base["fss"] or {}
+        lines += ["", "- Exponents at p = 0.5, sigma_2 = 4, open (L -> inf): " + "; ".join(
+            f"{obs}: D = {_e((f.get(obs) or {}).get('D'))}, tau = {_e((f.get(obs) or {}).get('tau'))}"
+            for obs in OBSERVABLES) + "."]
+    for name, what in (("p", "p"), ("gap", "the gap sigma_2 - sigma_1")):
+        if name in s and "mass" in s[name]:
+            same = all(c["all_same"] for c in s[name]["mass"].values())
+            lines.append(f"- Along {what}: the mass's D and tau {'agree within 2 total errors' if same else 'differ'}.")
+    return "\n".join(lines) + "\n"
+
+
 def write(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> None:
-    (media_dir / "scsm_held.md").write_text(report(data, media_dir, wall, load))
+    text = report(data, media_dir, wall, load)
+    text += f"\n{RESULTS_HEADING}\n\n```markdown\n{results_section(data, media_dir)}```\n"
+    (media_dir / "scsm_held.md").write_text(text)
     out = {"configs": {_key(k): v for k, v in data["configs"].items()}, "summary": {
         **{k: v for k, v in summary(data).items() if k != "verdicts"},
         "verdicts": {_key(k): v for k, v in summary(data)["verdicts"].items()}},
