@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .transition_scan import moment_ratio, peak_drift, survival_ratio, susceptibility, transition_verdict
+
 P_C = 0.705489          # site DP, square lattice (Jensen 1999)
 NU_PAR = 1.7338
 NU_PERP = 1.0969
@@ -151,3 +153,30 @@ def wet_row(L: int, p, samples: int, seed: int, W: int | None = None) -> RowRun:
             if rows[0] <= i < rows[1]:
                 bulk[start:start + n] += c
     return RowRun(L, W, p, bulk / (W * (rows[1] - rows[0])), rows, rho / (samples * W))
+
+
+SEED_GRID = tuple(np.round(np.arange(0.690, 0.72001, 0.0025), 4))    # the ratio's grid around p_c
+ROW_GRID = tuple(np.round(np.arange(0.60, 0.76001, 0.01), 3))         # the susceptibility's wider grid
+
+
+def control_study(Ls, samples, row_samples, seed: int = 1, p_seed=SEED_GRID, p_row=ROW_GRID) -> dict:
+    """The whole control: both starts at every L, then the estimators of `transition_scan`
+    exactly as the sandpile will use them.  samples, row_samples: per L (a mapping) or one
+    number.  Returns {"ratio": verdict of the survival ratio, "moment": verdict of the mass's
+    moment ratio k = 2, "susceptibility": its peaks and drift, "nu_par": E, "seconds": {...}}."""
+    import time
+    n = samples if isinstance(samples, dict) else {L: samples for L in Ls}
+    m = row_samples if isinstance(row_samples, dict) else {L: row_samples for L in Ls}
+    t0 = time.perf_counter()
+    runs = {L: single_seed(L, p_seed, n[L], seed=seed + L) for L in Ls}
+    t1 = time.perf_counter()
+    rows = {L: wet_row(L, p_row, m[L], seed=seed + 7919 + L) for L in Ls}
+    t2 = time.perf_counter()
+    ratio = survival_ratio({L: r.length for L, r in runs.items()}, p_seed)
+    out = {"ratio": transition_verdict(ratio),
+           "moment": transition_verdict(moment_ratio({L: r.mass for L, r in runs.items()}, p_seed)),
+           "susceptibility": peak_drift(susceptibility(
+               {L: r.bulk for L, r in rows.items()}, p_row, lambda L: rows[L].W * (rows[L].rows[1] - rows[L].rows[0])))}
+    out["curves"] = ratio
+    out["seconds"] = {"single_seed": t1 - t0, "wet_row": t2 - t1, "estimators": time.perf_counter() - t2}
+    return out

@@ -34,7 +34,8 @@ import numpy as np
 
 from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _std, bootstrap_weights, systematic
 
-Y_SCAN = np.linspace(0.1, 4.0, 79)    # drift exponents tried by `fit_drift`
+Y_SCAN = np.linspace(0.25, 4.0, 76)   # drift exponents tried by `fit_drift` (below 0.25, a L^-y over
+                                      # L = 16 .. 512 is a near-constant offset, degenerate with p_c)
 CROSS_SHARE = 0.84                   # a crossing must exist in this share of the replicates
 SLOPE_HALF = 4                       # slopes in p from the 2 x SLOPE_HALF nearest grid points
 SIGMA = 3.0                          # the decision rule's significance, in standard errors
@@ -194,16 +195,18 @@ def crossings(c: Curves) -> list[dict[str, Any]]:
     return out
 
 
-def _drift_fit(L: np.ndarray, x: np.ndarray, w: np.ndarray, ys: np.ndarray) -> tuple[float, float, float, float]:
-    """Weighted least squares of x = p_c + a L^-y over the y grid: (p_c, a, y, chi2) at the best y."""
-    best = (np.nan, np.nan, np.nan, np.inf)
+def _drift_fit(L: np.ndarray, x: np.ndarray, w: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Weighted least squares of x = p_c + a L^-y over the y grid, for every row of x (R, n) at
+    once (one design matrix per y): (R, 4) columns p_c, a, y, chi2 at each row's best y."""
+    sw = np.sqrt(w)
+    best = np.full((x.shape[0], 4), np.nan)
+    best[:, 3] = np.inf
     for y in ys:
         A = np.stack([np.ones_like(L), L ** -y], axis=1)
-        sw = np.sqrt(w)
-        coef = np.linalg.lstsq(A * sw[:, None], x * sw, rcond=None)[0]
-        chi = float(np.sum(w * (x - A @ coef) ** 2))
-        if chi < best[3]:
-            best = (float(coef[0]), float(coef[1]), float(y), chi)
+        coef = np.linalg.pinv(A * sw[:, None]) @ (x * sw).T           # (2, R)
+        chi = np.sum(w * (x - (A @ coef).T) ** 2, axis=1)
+        better = chi < best[:, 3]
+        best[better] = np.stack([coef[0], coef[1], np.full(x.shape[0], y), chi], axis=1)[better]
     return best
 
 
@@ -224,9 +227,10 @@ def fit_drift(cross: Sequence[dict[str, Any]], ys: np.ndarray = Y_SCAN) -> dict[
     w = 1 / np.maximum(err, 1e-12) ** 2
 
     def run(L, sel):
-        fits = [_drift_fit(L[sel], r[sel], w[sel], ys) if np.all(np.isfinite(r[sel])) else (np.nan,) * 4
-                for r in rows]
-        return np.array(fits)
+        out = np.full((rows.shape[0], 4), np.nan)
+        fin = np.all(np.isfinite(rows[:, sel]), axis=1)               # replicates with every crossing
+        out[fin] = _drift_fit(L[sel], rows[fin][:, sel], w[sel], ys)
+        return out
     Le = np.sqrt(L1 * L2)
     every = np.ones(len(ok), bool)
     main = run(Le, every)
