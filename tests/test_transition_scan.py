@@ -136,7 +136,7 @@ def test_dp_control_locates_p_c_and_nu_par():
     """The full control (L = 16 .. 512): p_c within 0.003 of 0.705489 and within 3 total errors,
     nu_par within 10 % of 1.7338, the drift exponent fitted inside its scan (not at an edge)."""
     Ls = [16, 32, 64, 128, 256, 512]
-    n = {L: int(min(64000, 64000 * 128 / L)) for L in Ls}
+    n = {L: 64000 if L <= 256 else 32000 for L in Ls}       # crossing errors 0.001 .. 0.002
     m = {L: int(min(8000, 8000 * 64 / L)) for L in Ls}
     out = dp.control_study(Ls, n, m, seed=1)
     r = out["ratio"]

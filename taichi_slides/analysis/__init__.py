@@ -27,6 +27,11 @@ of its job, which documents its conventions:
 `criticality`      mu0* from crossings of successive L, nu, beta/nu or a
                    crossover; the row profile <h>(i): constant or tail
 `pipeline`         the whole analysis of a pool and of pools across L
+`transition_scan`  a transition across L from ratios that can cross: crossings,
+                   their drift, 1/nu, susceptibility peaks, the decision rule
+`negative_control` a synthetic critical phase (validation: no transition)
+`dp_control`       directed site percolation on the brick lattice (validation:
+                   the known transition)
 =================  ==========================================================
 
 The table is the dependency order: each module imports only modules listed
