@@ -9,7 +9,7 @@ The modes, paths and outputs: --help, or `taichi_slides.paper.campaign`.
 """
 import sys
 
-from taichi_slides.paper.campaign import main
+from taichi_slides.paper.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

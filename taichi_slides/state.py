@@ -168,7 +168,6 @@ def relax_start(heights: np.ndarray, thresholds: np.ndarray, config: ModelConfig
     n = config.sites
     h_all = np.array(heights, np.int64).reshape(-1, n)
     t_all = np.array(thresholds, np.int64).reshape(-1, n)
-    sites = np.arange(n, dtype=np.int64)
     most = 0
     for r in range(h_all.shape[0]):
         h, theta = h_all[r], t_all[r]

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from taichi_slides.paper import campaign as reproduce
+from taichi_slides.paper import cli
 from taichi_slides.paper import numbers as paper
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -103,7 +104,7 @@ def test_bad_only_is_refused_in_one_line():
 
 def test_default_paths_are_the_repository_s_not_the_current_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    a = reproduce.parse_args(["--quick"])
+    a = cli.parse_args(["--quick"])
     assert a.runs_dir == reproduce.REPO / "runs" / "quick" and a.media_dir == reproduce.REPO / "media"
-    s = reproduce.parse_args(["--smoke"])
+    s = cli.parse_args(["--smoke"])
     assert s.media_dir == reproduce.REPO / "runs" / "smoke" / "media"   # never the committed media/

@@ -11,7 +11,7 @@ import pytest
 
 from taichi_slides import ModelConfig
 from taichi_slides.analysis import time_mean_height
-from taichi_slides.paper import campaign, scsm, scsm_draw, scsm_numbers, scsm_report
+from taichi_slides.paper import campaign, cli, scsm, scsm_draw, scsm_numbers, scsm_report
 from taichi_slides.state import ramp_heights
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -45,9 +45,9 @@ def test_smoke_plan_has_three_sizes_in_ratio_two_for_the_local_analysis():
 
 def test_scsm_flag_defaults_to_its_own_runs_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    a = campaign.parse_args(["--scsm"])
+    a = cli.parse_args(["--scsm"])
     assert a.scsm and a.runs_dir == campaign.REPO / "runs" / "scsm" and a.media_dir == campaign.REPO / "media"
-    s = campaign.parse_args(["--scsm", "--smoke"])
+    s = cli.parse_args(["--scsm", "--smoke"])
     assert s.runs_dir == campaign.REPO / "runs" / "scsm-smoke" and s.media_dir == s.runs_dir / "media"
 
 
