@@ -14,7 +14,7 @@ The start (`ramp:S`): the ramp at the pile's steady larger slope S, measured in 
 ramp at 2.5, last half; it moved by less than 0.02 over that half).  From the loose ramp
 (slope 1) the fill takes about 1.7 L^3 grains at L = 32 (p = 0.5, sigma_2 = 4: the mean height
 rose from 13.5 to 27.3 over 55 000 grains); from ramp:S the mean height stays within its
-fluctuations from the first L^2 grains.  The transient is TRANSIENT_L2 L^2 grains, and the
+fluctuations from the first L^2 grains.  The transient is TRANSIENT_L2 L^2 grains (8 L^2 at L = 512), and the
 analysis drops the first half of each record as well (`scsm_numbers.DISCARD`), then proves the
 steady state on the rest (`scsm_numbers.steady_state`).
 """
@@ -64,8 +64,13 @@ PLANS = {
 }
 
 
+# L = 512 (the one point there) costs 2.7 x 10^8 topplings per L^2 of transient: it takes 8 L^2,
+# still eight times the time in which the pilot's mean height settled from the ramp at S
+TRANSIENT_L2_AT = {512: 8.0}
+
+
 def transient_grains(L: int) -> int:
-    return int(round(TRANSIENT_L2 * L * L))
+    return int(round(TRANSIENT_L2_AT.get(L, TRANSIENT_L2) * L * L))
 
 
 def seed(p: float, sigma_2: int, boundary: str, L: int) -> int:
