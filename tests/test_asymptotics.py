@@ -121,7 +121,7 @@ def test_smoke_campaign_writes_every_output_and_its_control_holds(tmp_path):
                  "profile.png"):
         assert (media / name).stat().st_size > 1000, name
     res = json.loads((media / "fss.json").read_text())
-    assert set(res) == {"exponents", "points", "mu0_star", "profile"}
+    assert set(res) == {"exponents", "points", "mu0_star", "profile", "bounds", "c_paper"}
     assert len(res["points"]) >= len(plan.asymptotics_points("smoke"))
     assert all({"mu0", "L", "grains", "transient", "wall_seconds", "steady_state"} <= set(p) for p in res["points"])
     assert set(res["profile"]) == {str(m) for m in asym_run.PROFILE["smoke"]["mu0"]}

@@ -24,6 +24,8 @@ of its job, which documents its conventions:
 `transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
 `fss`              finite-size scaling local in L: pairs and triples of L,
                    extrapolation, the cutoff cross-check, the scaling verdict
+`bounds`           the exact bounds on the extrapolated exponents, each as a
+                   distance in total errors of the relation itself
 `criticality`      mu0* from crossings of successive L, nu, beta/nu or a
                    crossover; the row profile <h>(i): constant or tail
 `pipeline`         the whole analysis of a pool and of pools across L
@@ -56,9 +58,11 @@ from .scaling import (L0, LINEAR_Q_MIN, MOMENT_Q, X0, Collapse, MomentAnalysis, 
 from .pooling import (ANALYSED_FIELDS, Pool, PoolTallies, TallyBuilder, avalanches, group_runs, pool_fields,
                       pool_runs, tally_pool)
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
-from .fss import (COLLAPSED, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P, VERDICT_RULE,
-                  Extrapolation, Local, ObservableFSS, check_sizes, extrapolate, fss_observable, fss_pools,
-                  quantile_growth, scaled_quantile_growth, SCALED_P0)
+from .fss import (COLLAPSED, CONVERGE_RULE, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P,
+                  VERDICT_RULE, Convergence, Extrapolation, Local, ObservableFSS, check_sizes, convergence,
+                  extrapolate, fss_observable, fss_pools, mean_growth, paper_curvature, quantile_growth,
+                  scaled_quantile_growth, scaling_verdict, SCALED_P0)
+from .bounds import BOUND_SIGMAS, Bound, combine, exact_bounds
 from .criticality import (TAIL_CHI2, TAIL_SIGMA, Y_BRACKET, crossings, fit_profile, order_and_ratio, row_profile,
                           transition_finding)
 from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes, spanning_fraction
@@ -86,7 +90,9 @@ __all__ = [
     "MU0_CRITERIA", "ExponentialFit", "fit_exponential", "mu0_star",
     "COLLAPSED", "FSS_OBSERVABLES", "OMEGA_BRACKET", "OMEGA_SCAN", "Q_RANGES", "QUANTILE_P", "VERDICT_RULE",
     "Extrapolation", "Local", "ObservableFSS", "check_sizes", "extrapolate", "fss_observable", "fss_pools",
-    "quantile_growth", "scaled_quantile_growth", "SCALED_P0",
+    "quantile_growth", "scaled_quantile_growth", "SCALED_P0", "CONVERGE_RULE", "Convergence", "convergence",
+    "mean_growth", "paper_curvature", "scaling_verdict",
+    "BOUND_SIGMAS", "Bound", "combine", "exact_bounds",
     "TAIL_CHI2", "TAIL_SIGMA", "Y_BRACKET", "crossings", "fit_profile", "order_and_ratio", "row_profile",
     "transition_finding",
     "GEOMETRY", "OBSERVABLES", "PoolAnalysis", "analyze_pool", "analyze_sizes", "spanning_fraction",

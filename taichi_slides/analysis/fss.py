@@ -33,6 +33,7 @@ Method (docs/analysis.md, "Finite-size scaling"):
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -49,9 +50,12 @@ OMEGA_BRACKET = (0.5, 2.0)     # corrections L^-omega: 0.5 = D (tau - 1) of the 
 OMEGA_SCAN = np.round(np.arange(0.2, 4.001, 0.1), 2)
 QUANTILE_P = (1e-3, 10 ** -2.5, 10 ** -3.5)   # first: the quoted one
 QUANTILE_MIN_TAIL = 10                          # events above x_p needed to quote it
-VERDICT_RULE = ("simple FSS when c_inf is within 2 total errors of 0; multifractal when c_inf is more than "
-                "3 total errors from 0 and |c(L)| does not fall over the last three pairs (a fall: "
-                "|c| drops by more than 2 errors of the difference); otherwise undecided")
+VERDICT_RULE = ("an equivalence test against c_paper, the curvature the same estimator finds on the paper's "
+                "sizes (L = 12 .. 192 at mu0 = 0.7): simple FSS only when |c_inf| + 2 total errors < "
+                "|c_paper| / 2; multifractal when c_inf is more than 3 total errors from 0, has c_paper's sign "
+                "and |c(L)| does not fall over the last three pairs (a fall: |c| drops by more than 2 errors of "
+                "the difference); otherwise undecided, with the L that would decide it at the measured rate "
+                "of change of c(L)")
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,15 @@ class Extrapolation:
     omega: Estimate | None            # None: bracketed over OMEGA_BRACKET
     how: str
     rows: np.ndarray | None = field(default=None, repr=False, compare=False)   # X_inf: central, replicates
+    # What the sys was made of, kept so that a combination of exponents (`analysis.bounds`) can move
+    # every input by the same choice at once: family {name: (value, replicates)} of the alternative
+    # local sets (the quoted one under "quoted"); omega_curve: X_inf (central row) over the bracket's
+    # omegas (None where omega was fitted; then omega_width is the band's half width); extra_sys: sys
+    # carried in from outside (tau: D's sys), in quadrature.
+    family: dict | None = field(default=None, repr=False, compare=False)
+    omega_curve: np.ndarray | None = field(default=None, repr=False, compare=False)
+    omega_width: float = field(default=0.0, repr=False, compare=False)
+    extra_sys: float = field(default=0.0, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.value.to_dict(), "omega": None if self.omega is None else self.omega.to_dict(),
@@ -100,14 +113,29 @@ class ObservableFSS:
     cutoff: dict[str, Any] | None         # the D cross-check from the quantile
     collapse: dict[str, Any] | None = field(default=None)
     cutoff_scaled: dict[str, Any] | None = field(default=None)   # the consistent D cross-check
+    convergence: Mapping[str, "Convergence"] | None = field(default=None)   # "D", "tau" (`convergence`)
+    gamma: Extrapolation | None = field(default=None)     # growth of the mean per grain (`mean_growth`)
+    gamma_local: tuple[tuple[tuple[int, int], Estimate], ...] = ()
+    pair_rows: Mapping[str, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    c_paper: Estimate | None = field(default=None)        # the margin the verdict used
 
     def to_dict(self) -> dict[str, Any]:
-        out = {"D": self.D.value.to_dict(), "tau": self.tau.value.to_dict(),
+        def value(name):
+            d = getattr(self, name).value.to_dict()
+            if self.convergence is not None and name in self.convergence:
+                d.update(self.convergence[name].to_dict())
+            return d
+        out = {"D": value("D"), "tau": value("tau"),
                "curvature": self.curvature.value.to_dict(), "verdict": self.verdict, "reason": self.reason,
                "L": list(self.L), "local": [x.to_dict() for x in self.local],
                "extrapolation": {"D": self.D.to_dict(), "tau": self.tau.to_dict(),
                                  "curvature": self.curvature.to_dict()},
                "cutoff": self.cutoff, "cutoff_scaled": self.cutoff_scaled}
+        if self.gamma is not None:
+            out["gamma"] = {**self.gamma.to_dict(),
+                            "local": [{"L": list(L), "gamma": e.to_dict()} for L, e in self.gamma_local]}
+        if self.c_paper is not None:
+            out["c_paper"] = self.c_paper.to_dict()
         if self.collapse is not None:
             out["collapse"] = self.collapse
         return out
@@ -165,10 +193,12 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
         raise AnalysisError("an extrapolation in L needs local values at two or more L")
     w = 1.0 / np.maximum(err, 1e-12) ** 2
 
+    grid = np.linspace(*bracket, 16)
+
     def bracketed(x, r, ww):
-        Xo, _ = _fit_at(x, r, ww, np.linspace(*bracket, 16))
+        Xo, _ = _fit_at(x, r, ww, grid)
         lo, hi = np.nanmin(Xo, axis=1), np.nanmax(Xo, axis=1)
-        return 0.5 * (lo + hi), 0.5 * (hi - lo)
+        return 0.5 * (lo + hi), 0.5 * (hi - lo), Xo[0]
 
     omega = None
     if L_eff.size >= 4:
@@ -181,11 +211,15 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
             central = Xs[np.arange(rows.shape[0]), best]
             band = (OMEGA_SCAN >= om[0] - spread) & (OMEGA_SCAN <= om[0] + spread)
             width = 0.5 * float(np.ptp(Xs[0, band]))
+    curve = None
     if omega is None:
-        central, halves = bracketed(L_eff, rows, w)
+        central, halves, curve = bracketed(L_eff, rows, w)
         width = float(halves[0])
     values, boots = [central[0]], [central[1:]]
-    for x, r, e in alternatives:
+    family = {"quoted": (float(central[0]), np.asarray(central[1:], float))}
+    for k, alt_set in enumerate(alternatives):
+        x, r, e = alt_set[:3]
+        name = alt_set[3] if len(alt_set) > 3 else f"alternative {k + 1}"
         x = np.asarray(x, float)
         if x.size < 2:
             continue
@@ -196,12 +230,14 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
             alt = bracketed(x, r, ww)[0]
         values.append(alt[0])
         boots.append(alt[1:])
+        family[name] = (float(alt[0]), np.asarray(alt[1:], float))
     other = systematic(np.array(values), np.stack(boots, axis=1)) if len(values) > 1 else 0.0
     sys = float(np.hypot(width, other if np.isfinite(other) else 0.0))
     how = (f"omega fitted: {omega.value:.2f} +- {omega.stat:.2f}" if omega is not None else
-           f"omega bracketed over [{bracket[0]}, {bracket[1]}]: half the spread of X_inf in sys")
+           f"omega bracketed over [{bracket[0]:g}, {bracket[1]:g}]: half the spread of X_inf in sys")
     return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how,
-                         np.asarray(central, float))
+                         np.asarray(central, float), family, None if curve is None else np.asarray(curve, float),
+                         width)
 
 
 def _log_quantiles(chains_by_L: Mapping[int, Sequence[np.ndarray]], ps: np.ndarray, blocks: int,
@@ -302,25 +338,173 @@ def scaled_quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], kapp
             "how": ext.how, "local": [{"L": [Ls[i], Ls[i + 1]], "D": e.to_dict()} for e, i in locs]}
 
 
+def _decider(pairs: Sequence[Local], c_rows: np.ndarray | None, c_paper: Estimate | None) -> str:
+    """The L that would decide an undecided verdict, at the measured rate of change of c(L):
+    d c / d ln L from the last three pairs (two where there are two), its stat from the replicates.
+    Moving towards 0: the L where c(L) reaches |c_paper| / 4 (inside the simple-FSS margin
+    with room for 2 errors of |c_paper| / 8); moving away: the L where |c(L)| reaches |c_paper|
+    (the paper's own effect).  No measurable rate: statistics at the present L decide it."""
+    if c_paper is None or not np.isfinite(c_paper.value) or c_paper.value == 0:
+        return "no c_paper margin to decide against"
+    last = pairs[-3:] if len(pairs) >= 3 else pairs[-2:]
+    if len(last) < 2 or c_rows is None:
+        return "one pair: no rate of change"
+    x = np.log([np.sqrt(p.L[0] * p.L[-1]) for p in last])
+    y = c_rows[:, -len(last):]
+    r = np.polyfit(x, y.T, 1)[0]                                      # (R + 1,)
+    rate, sd = float(r[0]), float(_std(r[1:]))
+    c_last, m = float(y[0, -1]), abs(c_paper.value)
+    if not abs(rate) > 2 * sd:
+        return (f"c(L) does not move measurably (dc/dlnL = {rate:.2g} +- {sd:.2g}): smaller errors at the present "
+                f"L decide it, not a larger L")
+    towards = c_last * rate < 0
+    target = m / 4 if towards else m
+    if (abs(c_last) <= target) if towards else (abs(c_last) >= target):
+        return f"c(L) = {c_last:.3g} is already past {target:.3g}: smaller errors at the present L decide it"
+    L_star = float(np.exp(x[-1] + (abs(c_last) - target) / abs(rate))) if towards else \
+        float(np.exp(x[-1] + (target - abs(c_last)) / abs(rate)))
+    where = f"L ~ {L_star:.3g}" if L_star < 1e7 else "L beyond 10^7"
+    return (f"at dc/dlnL = {rate:.2g} +- {sd:.2g}, c(L) reaches {'|c_paper| / 4' if towards else '|c_paper|'} "
+            f"= {target:.3g} at {where}")
+
+
+def scaling_verdict(c_inf: Estimate, pairs: Sequence[Local], c_paper: Estimate | None = None,
+                    c_rows: np.ndarray | None = None) -> tuple[str, str]:
+    """VERDICT_RULE: an equivalence test against the paper's curvature c_paper (issue 29).
+
+    simple FSS only when |c_inf| + 2 total errors < |c_paper| / 2 (the curvature the paper
+    saw is shown to be at most half a finite-size effect); multifractal when c_inf is more
+    than 3 total errors from 0, has c_paper's sign and |c(L)| does not fall over the last
+    three pairs; otherwise undecided, with the L that would decide it (`_decider`).
+    Without c_paper (a family the paper never measured) simple FSS cannot be shown, and
+    multifractal drops the sign condition."""
+    if not np.isfinite(c_inf.value) or not np.isfinite(c_inf.error) or c_inf.error <= 0:
+        return "undecided", "the extrapolated curvature has no finite error"
+    z = abs(c_inf.value) / c_inf.error
+    upper = abs(c_inf.value) + 2 * c_inf.error
+    have = c_paper is not None and np.isfinite(c_paper.value)
+    if have and upper < abs(c_paper.value) / 2:
+        return "simple FSS", (f"|c_inf| + 2 errors = {upper:.3g} < |c_paper| / 2 = {abs(c_paper.value) / 2:.3g} "
+                              f"(c_inf = {c_inf.value:.3g} +- {c_inf.error:.2g})")
+    if z > 3:
+        same = (not have) or np.sign(c_inf.value) == np.sign(c_paper.value)
+        if len(pairs) < 3:
+            why = f"{len(pairs)} pairs cannot show whether |c(L)| falls over the last three"
+        elif not same:
+            why = f"c_inf has the sign opposite to c_paper = {c_paper.value:.3g}"
+        else:
+            a, b = pairs[-3].curvature, pairs[-1].curvature
+            drop = abs(a.value) - abs(b.value)
+            if drop > 2 * np.hypot(a.error, b.error):
+                why = f"|c(L)| falls over the last three pairs ({abs(a.value):.3g} -> {abs(b.value):.3g})"
+            else:
+                extra = "" if have else " (no c_paper: sign not checked)"
+                return "multifractal", (f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (> 3), "
+                                        f"|c(L)| does not fall over the last three pairs{extra}")
+        return "undecided", f"c_inf is {z:.1f} total errors from 0, but {why}; {_decider(pairs, c_rows, c_paper)}"
+    margin = f"|c_paper| / 2 = {abs(c_paper.value) / 2:.3g}" if have else "no c_paper margin"
+    return "undecided", (f"c_inf = {c_inf.value:.3g} +- {c_inf.error:.2g} ({z:.1f} errors from 0): |c_inf| + 2 "
+                         f"errors = {upper:.3g} against {margin}; {_decider(pairs, c_rows, c_paper)}")
+
+
 def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
-    """VERDICT_RULE applied to the extrapolated curvature and the pairs' c(L)."""
+    """Issue 19's rule (kept for the unconstrained comparison): simple FSS when c_inf is within
+    2 total errors of 0 -- a failure to reject, not a demonstration."""
     if not np.isfinite(c_inf.value) or not np.isfinite(c_inf.error) or c_inf.error <= 0:
         return "undecided", "the extrapolated curvature has no finite error"
     z = abs(c_inf.value) / c_inf.error
     if z <= 2:
         return "simple FSS", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (<= 2)"
-    if z <= 3:
-        return "undecided", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (between 2 and 3)"
-    if len(pairs) < 3:
-        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but {len(pairs)} pairs cannot show "
-                             f"whether |c(L)| falls over the last three")
-    a, b = pairs[-3].curvature, pairs[-1].curvature
-    drop = abs(a.value) - abs(b.value)
-    if drop > 2 * np.hypot(a.error, b.error):
-        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but |c(L)| falls over the last three pairs "
-                             f"({abs(a.value):.3g} -> {abs(b.value):.3g}): it may still fade")
-    return "multifractal", (f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (> 3) and |c(L)| does not "
-                            f"fall over the last three pairs")
+    return scaling_verdict(c_inf, pairs, None)
+
+
+CONVERGE_SIGMAS = 2.0    # a step, or an extrapolation against the trend, counts beyond this many stat errors
+CONVERGE_RULE = ("converged when three or more pairs show the last local values settle: the last two steps "
+                 "are either both within 2 stat errors of 0 (and the extrapolation within 2 errors of the last "
+                 "value), or of one sign and shrinking as the correction allows (|s2| <= 2^-omega_lo |s1| within "
+                 "2 errors, omega_lo the low end of the omega range), with the extrapolation on the side the "
+                 "trend points to (not against it by more than 2 stat errors of the difference). Otherwise not "
+                 "converged: quoted as a bound (the last local value, with its direction) where the values move "
+                 "one way, else as the range of the last local values")
+
+
+@dataclass(frozen=True)
+class Convergence:
+    """Whether an extrapolated exponent converged, and how to quote it (`convergence`)."""
+
+    converged: bool
+    last_local: Estimate
+    direction: int                        # +1 still rising, -1 still falling, 0 neither
+    report: str                           # "1.447 ± 0.005 ± 0.009", ">= 1.383 (still rising)", "in [a, b]"
+    reason: str
+    bound: float | None = None            # the last local value, where quoted as a bound
+    range: tuple[float, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"converged": bool(self.converged), "last_local": self.last_local.to_dict(),
+                "direction": int(self.direction), "report": self.report, "convergence": self.reason,
+                "bound": self.bound, "range": None if self.range is None else list(self.range)}
+
+
+def convergence(rows: np.ndarray, last_local: Estimate, ext: Extrapolation,
+                omega_lo: float = OMEGA_BRACKET[0], name: str = "X") -> Convergence:
+    """CONVERGE_RULE on the local values of the pairs (rows: (R + 1, n_pairs), central then
+    replicates, the same replicates as ext.rows) and their extrapolation ext."""
+    v, b = rows[0], rows[1:]
+    n = v.size
+    steps = np.diff(v)
+    sd = _std(np.diff(b, axis=1)) if n > 1 else np.zeros(0)
+    sig = np.abs(steps) > CONVERGE_SIGMAS * sd
+    tail = slice(max(0, n - 3), n)
+    lo, hi = float(np.min(v[tail])), float(np.max(v[tail]))
+    last = float(v[-1])
+    X = ext.value
+    dev = X.value - last
+    dev_sd = float(_std(ext.rows[1:] - b[:, -1])) if ext.rows is not None else X.stat
+    s_last = steps[-2:] if n >= 3 else steps
+    sig_last = sig[-2:] if n >= 3 else sig
+    signs = {int(np.sign(x)) for x, g in zip(s_last, sig_last) if g}
+    direction = signs.pop() if len(signs) == 1 else 0
+    fmt = f"{X.value:.3f} ± {X.stat:.3f} ± {X.sys:.3f}"
+
+    def verdict(ok, why):
+        if ok:
+            return Convergence(True, last_local, direction, fmt, why)
+        if direction:
+            word = "still rising" if direction > 0 else "still falling"
+            return Convergence(False, last_local, direction,
+                               f"{name} {'>=' if direction > 0 else '<='} {last:.3f} ({word})", why, bound=last)
+        return Convergence(False, last_local, 0, f"{name} in [{lo:.3f}, {hi:.3f}] (range of the last local values)",
+                           why, range=(lo, hi))
+
+    if n < 3:
+        return verdict(False, f"{n} pairs: one step cannot show that the local values settle")
+    steps_txt = ", ".join(f"{x:+.4f}" for x in s_last)
+    if len({int(np.sign(x)) for x, g in zip(s_last, sig_last) if g}) > 1:
+        return verdict(False, f"the values do not move one way (steps {steps_txt})")
+    span_sd = float(_std(b[:, -1] - b[:, max(0, n - 3)]))
+    if not sig_last.any() and abs(v[-1] - v[max(0, n - 3)]) > CONVERGE_SIGMAS * span_sd:
+        direction = int(np.sign(v[-1] - v[max(0, n - 3)]))   # each step within noise, their sum not
+        return verdict(False, f"each of the last steps ({steps_txt}) is within noise, but together they move "
+                              f"{v[-1] - v[max(0, n - 3)]:+.4f}, beyond {CONVERGE_SIGMAS:g} errors")
+    if not sig_last.any():
+        tol = CONVERGE_SIGMAS * float(np.hypot(dev_sd, X.sys))
+        if abs(dev) <= tol:
+            return verdict(True, f"the last steps ({steps_txt}) are within noise and the extrapolation within "
+                                 f"{CONVERGE_SIGMAS:g} errors of the last value")
+        return verdict(False, f"the last steps are within noise, but the extrapolation lies {dev:+.4f} from the "
+                              f"last value")
+    r = 2.0 ** -omega_lo
+    s1, s2 = np.abs(s_last)
+    e = float(np.hypot(sd[-1], r * sd[-2]))
+    if s2 - r * s1 > CONVERGE_SIGMAS * e:
+        grow = "grow" if s2 > s1 else "do not shrink as L^-omega with omega >= " + f"{omega_lo:g}"
+        return verdict(False, f"the steps {grow} (steps {steps_txt})")
+    if dev * direction < -CONVERGE_SIGMAS * dev_sd:
+        return verdict(False, f"the extrapolation {X.value:.4f} lands against the trend (last local {last:.4f}, "
+                              f"steps {steps_txt})")
+    return verdict(True, f"steps {steps_txt} shrink as the correction allows and the extrapolation lies on the "
+                         f"trend's side")
 
 
 def _tau_at_fixed_D(q: np.ndarray, fam: Mapping[tuple, np.ndarray], subsets: Sequence[tuple],
@@ -341,9 +525,14 @@ def _tau_at_fixed_D(q: np.ndarray, fam: Mapping[tuple, np.ndarray], subsets: Seq
 
 def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
-                   cutoff: bool = True) -> ObservableFSS:
-    """Local exponents, their extrapolation, the cutoff cross-check and the verdict of one
-    observable (events of each chain, per L; the L double from one to the next)."""
+                   cutoff: bool = True, c_paper: Estimate | None = None,
+                   bracket: tuple[float, float] = OMEGA_BRACKET,
+                   events_per_grain: Mapping[int, float] | None = None) -> ObservableFSS:
+    """Local exponents, their extrapolation, the cutoff cross-check, whether each converged
+    (`convergence`), the growth of the mean (`mean_growth`; per grain with events_per_grain,
+    the fraction of grains that made an event, per L) and the verdict of one observable
+    (events of each chain, per L; the L double from one to the next) against the paper's
+    curvature c_paper (`scaling_verdict`)."""
     Ls = check_sizes(chains_by_L)
     q = np.asarray(q, float)
     _, logm, boot = log_moments({L: chains_by_L[L] for L in Ls}, q, blocks, replicates, seed)
@@ -374,7 +563,7 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
     def spread(rows):
         return [float(_std(rows[1:, i])) for i in range(rows.shape[1])]
 
-    ext = []
+    ext, pair_rows = [], {}
     for j, attr in enumerate(("D", "tau", "curvature")):
         if attr == "tau":   # read at the extrapolated D (`_tau_at_fixed_D`); each pair's own tau is a sys source
             def local_rows(subsets, k=0):
@@ -383,23 +572,28 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
             def local_rows(subsets, k=0):
                 return np.stack([fam[t][k, :, j] for t in subsets], axis=1)   # (R+1, n_subsets)
         rows = local_rows(pairs)
+        pair_rows[attr] = rows
         err = spread(rows) if attr == "tau" else [getattr(x, attr).error for x in loc_pairs]
-        alts = [(eff(pairs), local_rows(pairs, k), err) for k in range(1, len(Q_RANGES))]
+        alts = [(eff(pairs), local_rows(pairs, k), err, f"q in [{Q_RANGES[k][0]:g}, {Q_RANGES[k][1]:g}]")
+                for k in range(1, len(Q_RANGES))]
         if len(triples) >= 2:
             tri = local_rows(triples)
             alts.append((eff(triples), tri, spread(tri) if attr == "tau"
-                         else [getattr(x, attr).error for x in loc_triples]))
+                         else [getattr(x, attr).error for x in loc_triples], "triples"))
         if len(pairs) >= 3:
-            alts.append((eff(pairs)[1:], rows[:, 1:], err[1:]))
+            alts.append((eff(pairs)[1:], rows[:, 1:], err[1:], "without the smallest pair"))
         if attr == "tau":
             alts.append((eff(pairs), np.stack([fam[p][0, :, 1] for p in pairs], axis=1),
-                         [x.tau.error for x in loc_pairs]))
-        e = extrapolate(eff(pairs), rows, err, alts)
+                         [x.tau.error for x in loc_pairs], "each pair's own tau"))
+        e = extrapolate(eff(pairs), rows, err, alts, bracket)
         if attr == "tau":   # D's stat reaches tau through the replicates; its sys is carried here
             D = ext[0].value
-            moved = extrapolate(eff(pairs), _tau_at_fixed_D(q, fam, pairs, ext[0].rows + D.sys), err).value.value
-            e = Extrapolation(Estimate(e.value.value, e.value.stat, float(np.hypot(e.value.sys, moved - e.value.value))),
-                              e.omega, e.how + "; D's sys carried into tau", e.rows)
+            moved = extrapolate(eff(pairs), _tau_at_fixed_D(q, fam, pairs, ext[0].rows + D.sys), err,
+                                bracket=bracket).value.value
+            carried = abs(moved - e.value.value)
+            e = Extrapolation(Estimate(e.value.value, e.value.stat, float(np.hypot(e.value.sys, carried))),
+                              e.omega, e.how + "; D's sys carried into tau", e.rows, e.family, e.omega_curve,
+                              e.omega_width, float(carried))
         ext.append(e)
     def at_D(subsets, locs):   # each subset's tau at D_inf, its sys from the other q ranges
         fams = [_tau_at_fixed_D(q, fam, subsets, ext[0].rows, k) for k in range(len(Q_RANGES))]
@@ -408,9 +602,48 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
             float(systematic(np.array([f[0, i] for f in fams]), np.stack([f[1:, i] for f in fams], axis=1)))))
             for i, x in enumerate(locs)]
     loc_pairs, loc_triples = at_D(pairs, loc_pairs), at_D(triples, loc_triples)
-    verdict, reason = _verdict(ext[2].value, loc_pairs)
+    pair_rows["tau"] = _tau_at_fixed_D(q, fam, pairs, ext[0].rows)
+    verdict, reason = scaling_verdict(ext[2].value, loc_pairs, c_paper, pair_rows["curvature"])
     cut = quantile_growth({L: chains_by_L[L] for L in Ls}, blocks, replicates, seed) if cutoff else None
-    return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut)
+    omega_lo = {a: (e.omega.value - 2 * e.omega.stat if e.omega is not None else bracket[0])
+                for a, e in zip(("D", "tau"), ext)}
+    conv = {"D": convergence(pair_rows["D"], loc_pairs[-1].D, ext[0], omega_lo["D"], "D"),
+            "tau": convergence(pair_rows["tau"], loc_pairs[-1].tau_at_D, ext[1], omega_lo["tau"], "tau")}
+    gamma, gamma_local = None, ()
+    k1 = np.flatnonzero(np.isclose(q, 1.0))
+    if k1.size:
+        gamma, gamma_local = mean_growth(Ls, lm[:, :, k1[0]], events_per_grain, bracket)
+    return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut,
+                         convergence=conv, gamma=gamma, gamma_local=gamma_local, pair_rows=pair_rows,
+                         c_paper=c_paper)
+
+
+def mean_growth(Ls: Sequence[int], log_mean: np.ndarray, events_per_grain: Mapping[int, float] | None = None,
+                bracket: tuple[float, float] = OMEGA_BRACKET) -> tuple[Extrapolation, tuple]:
+    """gamma of <X> ~ L^gamma, from ln <X>_L per L (log_mean: (R + 1, nL), central then the
+    replicates of `log_moments`, so they are those of every other exponent): local slopes on
+    the pairs, extrapolated like D (sys: the triples, without the smallest pair).  With
+    events_per_grain ({L: events / grains}) the mean is per grain, not per event; that
+    fraction's own noise (binomial over millions of grains) is left out."""
+    lL = np.log(np.asarray(Ls, float))
+    lm = np.array(log_mean, float)
+    if events_per_grain is not None:
+        lm = lm + np.log([events_per_grain[L] for L in Ls])[None]
+    n = len(Ls)
+    pr = np.stack([(lm[:, i + 1] - lm[:, i]) / (lL[i + 1] - lL[i]) for i in range(n - 1)], axis=1)
+    tr = np.stack([np.polyfit(lL[i:i + 3], lm[:, i:i + 3].T, 1)[0] for i in range(n - 2)], axis=1) \
+        if n >= 3 else None
+    err = [float(_std(pr[1:, i])) for i in range(n - 1)]
+    eff = np.exp(0.5 * (lL[:-1] + lL[1:]))
+    alts = []
+    if tr is not None and tr.shape[1] >= 2:
+        alts.append((np.exp([lL[i:i + 3].mean() for i in range(n - 2)]), tr,
+                     [float(_std(tr[1:, i])) for i in range(n - 2)], "triples"))
+    if n - 1 >= 3:
+        alts.append((eff[1:], pr[:, 1:], err[1:], "without the smallest pair"))
+    ext = extrapolate(eff, pr, err, alts, bracket)
+    local = tuple(((Ls[i], Ls[i + 1]), Estimate(float(pr[0, i]), err[i], 0.0)) for i in range(n - 1))
+    return ext, local
 
 
 FSS_OBSERVABLES = ("duration", "size", "mass", "outflow", "length")
@@ -418,7 +651,8 @@ COLLAPSED = ("duration", "size", "outflow")   # collapse scores kept as supporti
 
 
 def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVABLES,
-              replicates: int = BOOTSTRAP) -> dict[str, ObservableFSS]:
+              replicates: int = BOOTSTRAP, c_paper: Mapping[str, Estimate] | None = None,
+              bracket: tuple[float, float] = OMEGA_BRACKET) -> dict[str, ObservableFSS]:
     """`fss_observable` of every observable recorded at every L of `pools` ({L: Pool}, as
     `pooling.group_runs` gives), with the collapse at the fitted D (`scaling.collapse`) for
     COLLAPSED; observables recorded at some L only are skipped."""
@@ -430,7 +664,9 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
         per_L = {L: p.tally(k) for L, p in pools.items()}
         if any(t.n == 0 for t in per_L.values()):
             continue
-        r = fss_observable(per_L, replicates=replicates)
+        per_grain = {L: p.n_avalanches / p.grains for L, p in pools.items()} if k != "outflow" else None
+        r = fss_observable(per_L, replicates=replicates, c_paper=(c_paper or {}).get(k), bracket=bracket,
+                           events_per_grain=per_grain)
         c = None
         if k in COLLAPSED:
             c = collapse(per_L, beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value).to_dict()
@@ -438,8 +674,28 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
         kappa = Estimate(D.value * (tau.value - 1), float(np.hypot(D.stat * (tau.value - 1), D.value * tau.stat)),
                          float(np.hypot(D.sys * (tau.value - 1), D.value * tau.sys)))
         scaled = scaled_quantile_growth(per_L, kappa, replicates=replicates)
-        out[k] = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
-                                                          "reason", "cutoff")), c, scaled)
+        out[k] = dataclasses.replace(r, collapse=c, cutoff_scaled=scaled)
     if not out:
         raise AnalysisError("none of " + ", ".join(observables) + " was recorded at every L")
     return out
+
+
+def paper_curvature(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
+                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED) -> Estimate:
+    """c_paper: the curvature of sigma(q) that the paper's own analysis sees, i.e. one fit of
+    ln <X^q> against ln L over all the given sizes at once (the paper: L = 12 .. 192 at
+    mu0 = 0.7, Figs. 4, 5 and 7), then the q^2 coefficient on q >= LINEAR_Q_MIN, the same
+    estimator as every local c.  stat: the block bootstrap; sys: the other q ranges (Q_RANGES)
+    and the fit without the smallest L (Barlow, `systematic`).  It is the effect the paper
+    called multifractal: `scaling_verdict` asks whether c_inf is shown to be less than half of it."""
+    Ls = check_sizes(chains_by_L)
+    q = np.asarray(q, float)
+    _, logm, boot = log_moments({L: chains_by_L[L] for L in Ls}, q, blocks, replicates, seed)
+    lm = np.concatenate([logm[None], np.moveaxis(boot, 1, 0)], axis=0)    # (R+1, nL, nq)
+    lL = np.log(np.array(Ls, float))
+    fams = [linear_part(q, sigma_of(lL, lm), lo, hi)[2] for lo, hi in Q_RANGES]
+    fams.append(linear_part(q, sigma_of(lL[1:], lm[:, 1:]), *Q_RANGES[0])[2])
+    vals = np.array([f[0] for f in fams])
+    boots = np.stack([f[1:] for f in fams], axis=1)
+    s = systematic(vals, boots)
+    return Estimate(float(vals[0]), float(_std(boots[:, 0])), float(s if np.isfinite(s) else 0.0))

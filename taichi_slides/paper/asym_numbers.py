@@ -47,9 +47,58 @@ def _pools(points) -> dict:
     return A.group_runs([read_run(p.file) for p in points])
 
 
-def exponents(camp, progress=None) -> tuple[dict, dict, dict, dict]:
-    """Per mu0 of the fss group: fss_pools on the used L, the collapse curves and the q = 4 check."""
+# c_paper (issue 29, §4): the curvature the paper's own sizes show, measured by `analysis.paper_curvature`
+# on the runs behind Figs. 4, 5 and 7 (L = 12 .. 192 at mu0 = 0.7, open, the fss group of
+# `reproduce.py --quick` or `--full`).  Those runs are not part of this campaign: they are read from
+# PAPER_RUNS (the reproduction's own runs folder) where they exist.
+PAPER_MU0 = 0.7
+PAPER_OBS = ("duration", "size", "mass", "outflow", "length")
+
+
+def paper_runs(folder) -> list:
+    """The run files of the paper's FSS group in `folder` (mu0 = 0.7, open sides, sigma_c = 8, hc = 2,
+    L in numbers.FIG4_L): every *.h5 there whose model matches; [] where there are none."""
+    from pathlib import Path
+    from taichi_slides.paper.numbers import FIG4_L
+    out = []
+    if folder is None or not Path(folder).is_dir():
+        return out
+    for f in sorted(Path(folder).rglob("*.h5")):
+        try:
+            r = read_run(str(f))
+        except Exception:            # a partial or foreign file: not one of these runs
+            continue
+        m = r.model
+        if (m.model == "tadic" and abs(float(m.mu0) - PAPER_MU0) < 1e-9 and int(m.L) in FIG4_L
+                and m.boundary == "open" and int(m.sigma_c) == 8 and int(m.hc) == 2):
+            out.append(r)
+    return out
+
+
+def c_paper(folder) -> dict:
+    """{"c": {OBS: Estimate}, "L": [...], "source": ..., "note": ...}: `analysis.paper_curvature`
+    per observable on the paper's runs in `folder` (empty "c" and a note where they are missing)."""
+    runs = paper_runs(folder)
+    Ls = doubling_run({int(r.model.L) for r in runs})
+    if len(Ls) < 3:
+        return {"c": {}, "L": Ls, "source": str(folder),
+                "note": ("the paper's runs (L = 12 .. 192 at mu0 = 0.7, Figs. 4, 5, 7) are not in "
+                         f"{folder}: make them with `python scripts/reproduce.py --quick --only fig4 --runs DIR` "
+                         "(2 x 400 000 grains per L, about 2e8 topplings, minutes on 2 cores) or --full "
+                         "(4 x 4 000 000, about 3e9 topplings, under an hour) and pass --paper-runs DIR")}
+    pools = A.group_runs([r for r in runs if int(r.model.L) in Ls])
+    out = {}
+    for k in PAPER_OBS:
+        if all(p.has(k) for p in pools.values()):
+            out[k] = A.paper_curvature({L: p.tally(k) for L, p in pools.items()})
+    return {"c": out, "L": Ls, "source": str(folder), "note": ""}
+
+
+def exponents(camp, progress=None, cp: dict | None = None, bracket=None) -> tuple[dict, dict, dict, dict]:
+    """Per mu0 of the fss group: fss_pools on the used L (the verdict against c_paper `cp`), the
+    collapse curves and the q = 4 check."""
     out, objs, curves, stats = {}, {}, {}, {}
+    kw = {} if bracket is None else {"bracket": bracket}
     used = camp.used("fss")
     for mu0 in sorted({p.mu0 for p in used}, reverse=True):
         pts = [p for p in used if p.mu0 == mu0]
@@ -61,7 +110,7 @@ def exponents(camp, progress=None) -> tuple[dict, dict, dict, dict]:
             progress.note(f"fss mu0 = {mu0}")
         pools = _pools([p for p in pts if p.L in Ls])
         t0 = time.perf_counter()
-        res = A.fss_pools(pools)
+        res = A.fss_pools(pools, c_paper=(cp or {}).get("c"), **kw)
         seconds = time.perf_counter() - t0
         objs[str(mu0)] = res
         out[str(mu0)] = {k: v.to_dict() for k, v in res.items()}
@@ -167,8 +216,14 @@ def profile(camp) -> dict:
     return out
 
 
-def analyse(camp, progress=None) -> dict:
-    exps, objs, curves, stats = exponents(camp, progress)
+def bounds(objs: dict) -> dict:
+    """{mu0: [Bound.to_dict()]}: `analysis.exact_bounds` of every mu0's ObservableFSS."""
+    return {mu: [b.to_dict() for b in A.exact_bounds(res, float(mu))] for mu, res in objs.items()}
+
+
+def analyse(camp, progress=None, paper_runs_dir=None) -> dict:
+    cp = c_paper(paper_runs_dir)
+    exps, objs, curves, stats = exponents(camp, progress, cp)
     return {"mode": camp.mode, "points": [p.to_dict() for p in camp.points], "exponents": exps, "fss": objs,
             "collapse": curves, "stats": stats, "control": control(exps), "mu0_star": mu0_star(camp, progress),
-            "profile": profile(camp)}
+            "profile": profile(camp), "bounds": bounds(objs), "c_paper": cp}

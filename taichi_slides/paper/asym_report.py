@@ -1,6 +1,8 @@
 """MEDIA/fss.md and MEDIA/fss.json of the finite-size campaign (issue 19), from
-`asym_numbers.analyse`'s data.  fss.json has exactly the issue's four keys:
-`exponents` (as `analyze --fss --json`), `points`, `mu0_star`, `profile`.
+`asym_numbers.analyse`'s data.  fss.json has issue 19's four keys, `exponents` (as
+`analyze --fss --json`, with issue 29's `converged` and `last_local` on every D and tau),
+`points`, `mu0_star`, `profile`, and issue 29's `bounds` {MU0: [{relation, value, kind,
+limit, distance, holds, why}]} and `c_paper` {OBS: E}.
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import time
 
 import numpy as np
 
-from taichi_slides.analysis import OMEGA_BRACKET, VERDICT_RULE
+from taichi_slides.analysis import BOUND_SIGMAS, CONVERGE_RULE, OMEGA_BRACKET, VERDICT_RULE
 from taichi_slides.analysis.state import BLOCK_TAU, STEADY_SIGMA
 from taichi_slides.paper.asym_numbers import CONTROL_SIGMAS, DP, DP_SIGMAS
 from taichi_slides.paper.asym_run import EXTEND_SCALE
@@ -62,8 +64,68 @@ def _plain(x):
 
 
 def build_json(data) -> dict:
+    cp = data.get("c_paper") or {"c": {}}
     return _jsonable(_plain({"exponents": data["exponents"], "points": data["points"], "mu0_star": star_json(data["mu0_star"]),
-                      "profile": data["profile"]}))
+                      "profile": data["profile"], "bounds": data.get("bounds", {}),
+                      "c_paper": {k: _E(v) for k, v in cp["c"].items()}}))
+
+
+def _bounds_md(data) -> list:
+    L = ["", "## Exact bounds: checks of the error budget (issue 29)", "",
+         f"Each relation holds exactly for the L → ∞ values (docs/analysis.md, \"Exact bounds\"). Distance: "
+         f"(value - limit) / total error of the relation itself: stat from the bootstrap replicates of the "
+         f"combination (the observables share records), sys from the same alternative choice applied to every "
+         f"input at once and the inputs' omega brackets taken independently. Holds: within {BOUND_SIGMAS:g} total "
+         f"errors on the allowed side. These are the unconstrained values: nothing is imposed in any fit.", "",
+         "| mu0 | relation | value | limit | distance (total errors) | holds |", "|---|---|---|---|---|---|"]
+    for mu, rows in data.get("bounds", {}).items():
+        for b in rows:
+            d = b["distance"]
+            L.append(f"| {mu} | {b['relation']} | {_e(b['value'])} | {b['kind']} {b['limit']:.4g} | "
+                     f"{'-' if d is None else f'{d:+.1f}'} | {'yes' if b['holds'] else '**no**'} |")
+    fails = [(mu, b) for mu, rows in data.get("bounds", {}).items() for b in rows if not b["holds"]]
+    if fails:
+        L += ["", "Failing: " + "; ".join(f"mu0 = {mu}: {b['relation']} ({b['distance']:+.1f})" for mu, b in fails)
+              + ". See \"Convergence\" below: a bound that fails on an exponent whose local values have not "
+                "settled says the extrapolation's error does not cover the correction still to come."]
+    return L
+
+
+def _convergence_md(data) -> list:
+    L = ["", "## Convergence of every extrapolated exponent", "",
+         f"Rule: {CONVERGE_RULE}.", "",
+         "| mu0 | observable | exponent | L → ∞ | converged | quoted as | last local (pair) | why |",
+         "|---|---|---|---|---|---|---|---|"]
+    for mu, per in data["exponents"].items():
+        for o in OBS:
+            if o not in per:
+                continue
+            for name in ("D", "tau"):
+                e = per[o][name]
+                if "converged" not in e:
+                    continue
+                L.append(f"| {mu} | {o} | {name} | {_e(e)} | {'yes' if e['converged'] else '**no**'} | "
+                         f"{e['report']} | {_e(e['last_local'])} | {e['convergence']} |")
+    return L
+
+
+def _c_paper_md(data) -> list:
+    cp = data.get("c_paper") or {"c": {}, "note": "not measured"}
+    L = ["", "## c_paper: the curvature the paper's own sizes show", "",
+         "The margin of the scaling verdict: one fit of ln <X^q> against ln L over the paper's sizes "
+         "(L = 12 .. 192 at mu0 = 0.7, the runs of Figs. 4, 5 and 7), its q^2 coefficient on q >= 1.5 "
+         "(`analysis.paper_curvature`; sys: the other q ranges and without the smallest L). Every mu0's "
+         "verdict is measured against it.", ""]
+    if not cp["c"]:
+        L.append(f"**Not measured:** {cp.get('note', '')}. Without it no observable can be shown to be simple FSS: "
+                 "every verdict below is multifractal (sign unchecked) or undecided.")
+        return L
+    L += [f"From {cp['source']}, L = {', '.join(map(str, cp['L']))}.", "",
+          "| observable | c_paper | |c_paper| / 2 |", "|---|---|---|"]
+    for k, e in cp["c"].items():
+        d = _E(e)
+        L.append(f"| {k} | {_e(d, 4)} | {abs(d['value']) / 2:.4f} |")
+    return L
 
 
 def _cross_check(r) -> str:
@@ -120,6 +182,7 @@ def markdown(data, made: str, machine: str, partial: str) -> str:
           "(`analysis.scaled_quantile_growth`), sits at one point of the scaling function at every L, so its local "
           "slopes extrapolate to D. The fixed-p quantile (P = 10^-3 at every L) slides along the cutoff as L grows "
           "and reads low (in the limit it stops growing); it is listed, never counted as a confirmation.", ""]
+    L += _c_paper_md(data) + _bounds_md(data) + _convergence_md(data) + [""]
     L += ["### Local values (pairs, then triples)", "",
           "tau: each subset's own fit; tau at D_inf: its line read at the extrapolated D, the values that "
           "tau_inf extrapolates (docs/analysis.md).", "",

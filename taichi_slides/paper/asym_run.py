@@ -296,7 +296,7 @@ def main(a, Progress, load) -> int:
             camp = from_files(a.mode, a.runs_dir, progress)
         else:
             camp = run(a.mode, a.runs_dir, progress, a.workers, a.scheduler)
-        data = asym_numbers.analyse(camp, progress)
+        data = asym_numbers.analyse(camp, progress, getattr(a, "paper_runs", None))
         partial = partial_note(camp, data) if a.no_run else ""
         asym_draw.draw_all(data, a.media_dir, " (partial)" if partial else "")
         progress.step("figures")

@@ -323,6 +323,10 @@ def parse_args(argv=None):
     p.add_argument("--no-run", action="store_true",
                    help="with --asymptotics: start no run; outputs from the done points of RUNS/index.json "
                         "(read only), marked partial where points are missing")
+    p.add_argument("--paper-runs", dest="paper_runs", metavar="DIR",
+                   help="with --asymptotics: the folder of the paper-size runs (fss group of --quick or --full: "
+                        "L = 12 .. 192 at mu0 = 0.7) that c_paper, the margin of the scaling verdict, is measured "
+                        "on (default: REPO/runs/full if it holds them, else REPO/runs/quick)")
     p.add_argument("--only", help=f"comma-separated parts: {', '.join(PARTS)} (default: all)")
     p.add_argument("--runs", help="folder of the run files (default: REPO/runs/MODE)")
     p.add_argument("--media", help="folder of the outputs (default: REPO/media; REPO/runs/smoke/media "
@@ -379,6 +383,11 @@ def parse_args(argv=None):
     else:
         folder = a.mode
     a.runs_dir = Path(a.runs).resolve() if a.runs else REPO / "runs" / folder
+    if a.paper_runs:
+        a.paper_runs = Path(a.paper_runs).resolve()
+    else:   # the reproduction's own runs: --full's where it made the fss group, else --quick's
+        full = REPO / "runs" / "full"
+        a.paper_runs = full if full.is_dir() and any(full.rglob("*.h5")) else REPO / "runs" / "quick"
     a.media_dir = Path(a.media).resolve() if a.media else (
         a.runs_dir / "media" if a.mode == "smoke" else REPO / "media")
     for name, path in (("--runs", a.runs_dir), ("--media", a.media_dir)):
