@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from taichi_slides import analyze
-from taichi_slides.analysis import AnalysisError, crossings, fit_profile, fss_observable, transition_finding
+from taichi_slides.analysis import (AnalysisError, Estimate, Local, combine, convergence, crossings, exact_bounds,
+                                    extrapolate, fit_profile, fss_observable, paper_curvature, scaling_verdict,
+                                    transition_finding)
 from tests.test_analyze import write_run
 
 
@@ -50,8 +52,14 @@ def within(e, truth, k=2.0):
 
 
 def test_simple_fss_with_a_correction_is_simple_and_extrapolates_to_the_true_D_and_tau():
-    r = fss_observable(simple_fss(np.random.default_rng(5), [16, 32, 64, 128, 256], 200_000))
+    data = simple_fss(np.random.default_rng(5), [16, 32, 64, 128, 256], 200_000)
+    # the equivalence test (issue 29): simple FSS only where |c_inf| + 2 errors < |c_paper| / 2.  These
+    # 200 000 events per L resolve c to about 0.08, so a paper effect of 0.5 is shown absent ...
+    r = fss_observable(data, c_paper=Estimate(0.5, 0.01, 0.0))
     assert r.verdict == "simple FSS", r.reason
+    # ... and one of 0.05 (the multifractal family's below) is not: failing to reject is no verdict
+    small = fss_observable(data, c_paper=Estimate(0.05, 0.001, 0.0), cutoff=False)
+    assert small.verdict == "undecided" and "|c_paper| / 2 = 0.025" in small.reason, small.reason
     assert within(r.D.value, 1.6) and within(r.tau.value, 1.4), (r.D.value, r.tau.value)   # 2 sigma
     assert len(r.local) == 4 + 3 and [x.L for x in r.local][:2] == [(16, 32), (32, 64)]
     # the correction is visible: the smallest pair lies below the true D by more than its error
@@ -61,10 +69,17 @@ def test_simple_fss_with_a_correction_is_simple_and_extrapolates_to_the_true_D_a
 
 
 def test_a_multifractal_family_is_multifractal():
-    r = fss_observable(multifractal(np.random.default_rng(3), [16, 32, 64, 128, 256], 3_000_000),
-                       cutoff=False)
+    data = multifractal(np.random.default_rng(3), [16, 32, 64, 128, 256], 3_000_000)
+    r = fss_observable(data, cutoff=False, c_paper=Estimate(0.05, 0.005, 0.0))
     assert r.verdict == "multifractal", r.reason
     assert within(r.curvature.value, 0.05, 3)          # true curvature kappa / 2, 3 sigma
+    # the paper's curvature of this family, one fit over all its L, sees the effect (0.043: the floor of
+    # X at the small L pulls it below the true 0.05)
+    pc = paper_curvature(data)
+    assert pc.value > 5 * pc.error and abs(pc.value - 0.05) < 0.01, pc
+    # against a c_paper of the other sign it is not the paper's effect: undecided
+    assert scaling_verdict(r.curvature.value, [x for x in r.local if len(x.L) == 2],
+                           Estimate(-0.05, 0.005, 0.0))[0] == "undecided"
 
 
 def _coverage(samples, n, replicates):
@@ -164,10 +179,106 @@ def test_fss_refusals_are_one_line_and_exit_2(fss_files, capsys, which, extra, w
 def test_fss_json_has_the_exponents_shape(fss_files, capsys):
     assert analyze.main(["--fss", *[fss_files[L] for L in (16, 32, 64)], "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert list(out) == ["exponents"] and list(out["exponents"]) == ["0.7"]
+    assert set(out) <= {"exponents", "parameter"} and list(out["exponents"]) == ["0.7"]
     size = out["exponents"]["0.7"]["size"]
     assert size["L"] == [16, 32, 64] and size["verdict"] in ("simple FSS", "multifractal", "undecided")
-    for k in ("D", "tau", "curvature"):
-        assert set(size[k]) == {"value", "stat", "sys", "error"}
+    assert set(size["curvature"]) == {"value", "stat", "sys", "error"}
+    for k in ("D", "tau"):   # issue 29: every extrapolated D and tau says whether it converged
+        assert {"value", "stat", "sys", "error", "converged", "last_local", "report"} <= set(size[k])
+        assert isinstance(size[k]["converged"], bool) and set(size[k]["last_local"]) == {"value", "stat", "sys",
+                                                                                         "error"}
     assert [x["L"] for x in size["local"]] == [[16, 32], [32, 64], [16, 32, 64]]
     assert "collapse" in size and "collapse" not in out["exponents"]["0.7"]["mass"]
+
+
+# --- issue 29: convergence, the equivalence verdict, exact bounds -----------------------------------
+
+def crossover_fss(rng, Ls, n, tau=1.1, D1=1.2, D2=1.8, Lx=256, k=2.0):
+    """Two scaling regimes: s_L = L^D1 (1 + (L / Lx)^k)^((D2 - D1) / k), so the local D runs from D1
+    (L << Lx) to D2 (L >> Lx) with the crossover at the largest L: the steps grow to the end."""
+    out = {}
+    for L in Ls:
+        s = L ** D1 * (1 + (L / Lx) ** k) ** ((D2 - D1) / k)
+        got, need = [], n
+        while need > 0:
+            x = (1 - rng.random(int(need * 2.5) + 100)) ** (-1 / (tau - 1))
+            x = x[rng.random(x.size) < np.exp(-x / s)]
+            got.append(x[:need])
+            need -= got[-1].size
+        out[L] = [np.floor(np.concatenate(got))]
+    return out
+
+
+def test_a_slow_crossover_near_the_largest_L_is_not_converged_and_its_bound_is_true():
+    r = fss_observable(crossover_fss(np.random.default_rng(2), [16, 32, 64, 128, 256], 600_000), cutoff=False)
+    c = r.convergence["D"]
+    assert not c.converged, c
+    # quoted as a bound in the trend's direction, which the true D (1.8) respects
+    assert c.direction == +1 and c.bound is not None and c.bound <= 1.8 and "still rising" in c.report, c
+    assert c.last_local.value == r.local[3].D.value
+
+
+def _rows(values, noise, R=300, seed=0):
+    rng = np.random.default_rng(seed)
+    v = np.asarray(values, float)
+    return np.concatenate([v[None], v[None] + noise * rng.standard_normal((R, v.size))])
+
+
+def test_convergence_rule_on_local_values_with_known_trends():
+    L = np.array([32, 64, 128, 256, 512], float) * np.sqrt(2)
+    good = _rows(1.5 - 0.3 * L ** -1.0, 1e-4)                       # a correction L^-1: settles
+    ext = extrapolate(L, good, [1e-4] * 5)
+    c = convergence(good, Estimate(good[0, -1], 1e-4), ext, 0.5, "D")
+    assert c.converged and abs(ext.value.value - 1.5) < 3 * ext.value.error, (c, ext.value)
+    rising = _rows([1.294, 1.296, 1.315, 1.351, 1.383], 0.003)      # issue 29's D_s at mu0 = 0.4
+    ext = extrapolate(L, rising, [0.004] * 5)
+    c = convergence(rising, Estimate(1.383, 0.004), ext, 0.5, "D_s")
+    assert not c.converged and c.report.startswith("D_s >= 1.383") and "still rising" in c.report, c
+    zigzag = _rows([1.30, 1.40, 1.30, 1.40, 1.30], 0.003)
+    c = convergence(zigzag, Estimate(1.30, 0.003), extrapolate(L, zigzag, [0.003] * 5), 0.5, "D")
+    assert not c.converged and c.range == (1.3, 1.4) and c.direction == 0, c
+    two = _rows([1.0, 1.1], 0.001)
+    c = convergence(two, Estimate(1.1, 0.001), extrapolate(L[:2], two, [0.001] * 2), 0.5, "D")
+    assert not c.converged and c.bound == 1.1, c                      # one step shows no settling
+
+
+def _pairs(cs, err=0.001):
+    return [Local((16 * 2 ** i, 32 * 2 ** i), Estimate(1, 0), Estimate(1, 0), Estimate(c, err)) for i, c in
+            enumerate(cs)]
+
+
+def test_scaling_verdict_is_an_equivalence_test():
+    cp = Estimate(0.02, 0.001)
+    pairs = _pairs([0.004, 0.002, 0.001])
+    assert scaling_verdict(Estimate(0.001, 0.002), pairs, cp)[0] == "simple FSS"     # 0.005 < 0.01
+    v, why = scaling_verdict(Estimate(0.004, 0.004), pairs, cp)                       # 0.012 > 0.01
+    assert v == "undecided" and "0.012 against |c_paper| / 2 = 0.01" in why, why
+    assert scaling_verdict(Estimate(0.001, 0.002), pairs, None)[0] == "undecided"    # no margin, no claim
+    flat = _pairs([0.02, 0.02, 0.02])
+    assert scaling_verdict(Estimate(0.02, 0.002), flat, cp)[0] == "multifractal"
+    assert scaling_verdict(Estimate(-0.02, 0.002), _pairs([-0.02] * 3), cp)[0] == "undecided"   # wrong sign
+    falling = _pairs([0.05, 0.03, 0.02])
+    assert scaling_verdict(Estimate(0.02, 0.002), falling, cp)[0] == "undecided"
+    # the L that decides it, at the measured rate: c falls 0.01 per doubling from 0.012 to 0.005 (= |c_paper| / 4)
+    rows = _rows([0.03, 0.02, 0.012], 1e-4)
+    why = scaling_verdict(Estimate(0.01, 0.004), _pairs([0.03, 0.02, 0.012]), cp, rows)[1]
+    assert "L ~" in why, why
+
+
+def test_bounds_take_their_errors_from_the_combination():
+    data = simple_fss(np.random.default_rng(8), [16, 32, 64], 100_000)
+    r = fss_observable(data, cutoff=False)
+    # one exponent against itself: the difference of shared replicates is exactly 0, no error
+    zero = combine(lambda a, b: a - b, [r.D, r.D])
+    assert zero.value == 0 and zero.stat == 0 and zero.sys == 0
+    # the same records as size and mass: D_mass >= D_size holds at distance 0, not at the quadrature's
+    res = {"size": r, "mass": r, "duration": r}
+    rows = {b.relation: b for b in exact_bounds(res, 0.7)}
+    assert rows["D_mass - D_size >= 0"].distance == 0 and rows["D_mass - D_size >= 0"].holds
+    d2 = rows["D_mass (2 - tau_mass) = 1"]
+    assert d2.value.value == pytest.approx(r.D.value.value * (2 - r.tau.value.value))
+    assert d2.value.stat > 0 and d2.value.sys > 0
+    assert "gamma_mass = 1 (mean mass per grain)" in rows
+    # the mu0 = 1 rows appear at mu0 = 1 only
+    assert not any("exact" in k for k in rows)
+    assert any("exact" in b.relation for b in exact_bounds(res, 1.0))

@@ -57,15 +57,21 @@ def combine(f: Callable[..., np.ndarray], inputs: Sequence[Extrapolation]) -> Es
         boots.append(f(*[x[1] for x in v]))
     alt = systematic(np.array(vals), np.stack(boots, axis=1)) if len(names) > 1 else 0.0
     alt = alt if np.isfinite(alt) else 0.0
-    # omega: the bracketed inputs over the product of their grids, each fitted one by its band
-    curves = [(k, e.omega_curve) for k, e in enumerate(inputs) if e.omega_curve is not None]
+    # omega: the bracketed inputs over the product of their grids (one grid per distinct input: the
+    # same extrapolation given twice moves as one), each fitted one by its band
+    distinct = []
+    for k, e in enumerate(inputs):
+        if e.omega_curve is not None and not any(e is inputs[j] for j in distinct):
+            distinct.append(k)
     om = 0.0
-    if curves:
+    if distinct:
         outs = []
-        for combo in itertools.product(*[c for _, c in curves]):
+        for combo in itertools.product(*[inputs[k].omega_curve for k in distinct]):
             args = [r[0] for r in rows]
-            for (k, _), x in zip(curves, combo):
-                args[k] = x
+            for k, x in zip(distinct, combo):
+                for j, e in enumerate(inputs):
+                    if e is inputs[k]:
+                        args[j] = x
             outs.append(float(f(*args)))
         om = 0.5 * (max(outs) - min(outs))
     fitted = []

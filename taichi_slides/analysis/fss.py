@@ -347,7 +347,9 @@ def _decider(pairs: Sequence[Local], c_rows: np.ndarray | None, c_paper: Estimat
     if c_paper is None or not np.isfinite(c_paper.value) or c_paper.value == 0:
         return "no c_paper margin to decide against"
     last = pairs[-3:] if len(pairs) >= 3 else pairs[-2:]
-    if len(last) < 2 or c_rows is None:
+    if c_rows is None:
+        return "no replicates of c(L) given: no rate of change"
+    if len(last) < 2:
         return "one pair: no rate of change"
     x = np.log([np.sqrt(p.L[0] * p.L[-1]) for p in last])
     y = c_rows[:, -len(last):]
