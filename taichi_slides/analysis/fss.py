@@ -404,9 +404,12 @@ def scaling_verdict(c_inf: Estimate, pairs: Sequence[Local], c_paper: Estimate |
                 return "multifractal", (f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (> 3), "
                                         f"|c(L)| does not fall over the last three pairs{extra}")
         return "undecided", f"c_inf is {z:.1f} total errors from 0, but {why}; {_decider(pairs, c_rows, c_paper)}"
-    margin = f"|c_paper| / 2 = {abs(c_paper.value) / 2:.3g}" if have else "no c_paper margin"
+    if not have:
+        return "undecided", (f"c_inf = {c_inf.value:.3g} +- {c_inf.error:.2g} ({z:.1f} errors from 0), |c_inf| + 2 "
+                             f"errors = {upper:.3g}: no c_paper margin to show simple FSS against")
     return "undecided", (f"c_inf = {c_inf.value:.3g} +- {c_inf.error:.2g} ({z:.1f} errors from 0): |c_inf| + 2 "
-                         f"errors = {upper:.3g} against {margin}; {_decider(pairs, c_rows, c_paper)}")
+                         f"errors = {upper:.3g} against |c_paper| / 2 = {abs(c_paper.value) / 2:.3g}; "
+                         f"{_decider(pairs, c_rows, c_paper)}")
 
 
 def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
