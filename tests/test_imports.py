@@ -42,7 +42,7 @@ ALL_MODULES = _modules()
 ANALYSIS = [m for m in ALL_MODULES if m.startswith("taichi_slides.analysis.")]
 # the analysis' layers, lowest first: a module imports only modules before it (no cycles)
 ANALYSIS_ORDER = ["bootstrap", "tally", "histograms", "estimators", "windows", "distributions", "geometry", "outflow",
-                  "state", "scaling", "pooling", "transition", "fss", "bounds", "criticality", "pipeline"]
+                  "state", "scaling", "pooling", "transition", "convergence", "fss", "bounds", "criticality", "pipeline"]
 
 
 def run_python(code: str) -> subprocess.CompletedProcess:

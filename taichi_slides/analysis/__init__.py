@@ -22,6 +22,8 @@ of its job, which documents its conventions:
 `pooling`          runs pooled into chains (`Pool`), by configuration and by L;
                    the same pooled as tallies from streamed records (`PoolTallies`)
 `transition`       mu0* over a grid of mu0, the exponential fit of Fig. 6
+`convergence`      whether an extrapolation converged (a value, a bound or a
+                   range); the scaling verdict as an equivalence test
 `fss`              finite-size scaling local in L: pairs and triples of L,
                    extrapolation, the cutoff cross-check, the scaling verdict
 `bounds`           the exact bounds on the extrapolated exponents, each as a
@@ -60,9 +62,9 @@ from .pooling import (ANALYSED_FIELDS, Pool, PoolTallies, TallyBuilder, avalanch
 from .transition import MU0_CRITERIA, ExponentialFit, fit_exponential, mu0_star
 from .fss import (COLLAPSED, CONVERGE_RULE, FSS_OBSERVABLES, OMEGA_BRACKET, OMEGA_SCAN, Q_RANGES, QUANTILE_P,
                   VERDICT_RULE, Convergence, Extrapolation, Local, ObservableFSS, check_sizes, convergence,
-                  extrapolate, fss_observable, fss_pools, mean_growth, paper_curvature, quantile_growth,
+                  extrapolate, fss_observable, fss_pools, mean_growth, quantile_growth,
                   scaled_quantile_growth, scaling_verdict, SCALED_P0)
-from .bounds import BOUND_SIGMAS, Bound, combine, exact_bounds
+from .bounds import BOUND_SIGMAS, Bound, combine, exact_bounds, paper_curvature
 from .criticality import (TAIL_CHI2, TAIL_SIGMA, Y_BRACKET, crossings, fit_profile, order_and_ratio, row_profile,
                           transition_finding)
 from .pipeline import GEOMETRY, OBSERVABLES, PoolAnalysis, analyze_pool, analyze_sizes, spanning_fraction

@@ -28,8 +28,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .bootstrap import Estimate, _std, systematic
-from .fss import Extrapolation, ObservableFSS
+from .bootstrap import BLOCKS, BOOTSTRAP, SEED, Estimate, _std, systematic
+from .fss import Q_RANGES, Extrapolation, ObservableFSS, check_sizes
+from .scaling import MOMENT_Q, linear_part, log_moments, sigma_of
 
 BOUND_SIGMAS = 2.0
 EXACT_DR = {("duration", "D"): 1.0, ("duration", "tau"): 1.5, ("size", "D"): 1.5, ("size", "tau"): 4 / 3}
@@ -146,3 +147,23 @@ def exact_bounds(res: Mapping[str, ObservableFSS], mu0: float | None = None) -> 
                 out.append(bound(f"{name}_{obs} = {exact:.4g} (mu0 = 1, exact)",
                                  combine(lambda x: x, [getattr(res[obs], name)]), "=", exact, "Dhar-Ramaswamy"))
     return out
+
+def paper_curvature(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
+                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED) -> Estimate:
+    """c_paper: the curvature of sigma(q) that the paper's own analysis sees, i.e. one fit of
+    ln <X^q> against ln L over all the given sizes at once (the paper: L = 12 .. 192 at
+    mu0 = 0.7, Figs. 4, 5 and 7), then the q^2 coefficient on q >= LINEAR_Q_MIN, the same
+    estimator as every local c.  stat: the block bootstrap; sys: the other q ranges (Q_RANGES)
+    and the fit without the smallest L (Barlow, `systematic`).  It is the effect the paper
+    called multifractal: `scaling_verdict` asks whether c_inf is shown to be less than half of it."""
+    Ls = check_sizes(chains_by_L)
+    q = np.asarray(q, float)
+    _, logm, boot = log_moments({L: chains_by_L[L] for L in Ls}, q, blocks, replicates, seed)
+    lm = np.concatenate([logm[None], np.moveaxis(boot, 1, 0)], axis=0)    # (R+1, nL, nq)
+    lL = np.log(np.array(Ls, float))
+    fams = [linear_part(q, sigma_of(lL, lm), lo, hi)[2] for lo, hi in Q_RANGES]
+    fams.append(linear_part(q, sigma_of(lL[1:], lm[:, 1:]), *Q_RANGES[0])[2])
+    vals = np.array([f[0] for f in fams])
+    boots = np.stack([f[1:] for f in fams], axis=1)
+    s = systematic(vals, boots)
+    return Estimate(float(vals[0]), float(_std(boots[:, 0])), float(s if np.isfinite(s) else 0.0))
