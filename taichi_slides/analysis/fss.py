@@ -33,6 +33,7 @@ Method (docs/analysis.md, "Finite-size scaling"):
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -42,6 +43,7 @@ from .bootstrap import BLOCKS, BOOTSTRAP, SEED, AnalysisError, Estimate, _as_cha
     bootstrap_weights, systematic
 from .tally import Tally
 from .scaling import LINEAR_Q_MIN, MOMENT_Q, collapse, linear_part, log_moments, sigma_of
+from .convergence import CONVERGE_RULE, VERDICT_RULE, Convergence, convergence, scaling_verdict  # noqa: F401
 
 Q_RANGES = ((LINEAR_Q_MIN, 4.0), (LINEAR_Q_MIN + 0.5, 4.0), (LINEAR_Q_MIN, 3.0))   # first: the quoted one
 OMEGA_BRACKET = (0.5, 2.0)     # corrections L^-omega: 0.5 = D (tau - 1) of the normalisation of P
@@ -49,9 +51,6 @@ OMEGA_BRACKET = (0.5, 2.0)     # corrections L^-omega: 0.5 = D (tau - 1) of the 
 OMEGA_SCAN = np.round(np.arange(0.2, 4.001, 0.1), 2)
 QUANTILE_P = (1e-3, 10 ** -2.5, 10 ** -3.5)   # first: the quoted one
 QUANTILE_MIN_TAIL = 10                          # events above x_p needed to quote it
-VERDICT_RULE = ("simple FSS when c_inf is within 2 total errors of 0; multifractal when c_inf is more than "
-                "3 total errors from 0 and |c(L)| does not fall over the last three pairs (a fall: "
-                "|c| drops by more than 2 errors of the difference); otherwise undecided")
 
 
 @dataclass(frozen=True)
@@ -80,6 +79,12 @@ class Extrapolation:
     omega: Estimate | None            # None: bracketed over OMEGA_BRACKET
     how: str
     rows: np.ndarray | None = field(default=None, repr=False, compare=False)   # X_inf: central, replicates
+    # the sys's parts, for `bounds.combine`: family {name: (value, replicates)}, omega_curve (X_inf over
+    # the bracket; None where fitted, then omega_width), extra_sys (carried in, e.g. D's into tau)
+    family: dict | None = field(default=None, repr=False, compare=False)
+    omega_curve: np.ndarray | None = field(default=None, repr=False, compare=False)
+    omega_width: float = field(default=0.0, repr=False, compare=False)
+    extra_sys: float = field(default=0.0, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {**self.value.to_dict(), "omega": None if self.omega is None else self.omega.to_dict(),
@@ -100,14 +105,29 @@ class ObservableFSS:
     cutoff: dict[str, Any] | None         # the D cross-check from the quantile
     collapse: dict[str, Any] | None = field(default=None)
     cutoff_scaled: dict[str, Any] | None = field(default=None)   # the consistent D cross-check
+    convergence: Mapping[str, "Convergence"] | None = field(default=None)   # "D", "tau" (`convergence`)
+    gamma: Extrapolation | None = field(default=None)     # growth of the mean per grain (`mean_growth`)
+    gamma_local: tuple[tuple[tuple[int, int], Estimate], ...] = ()
+    pair_rows: Mapping[str, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    c_paper: Estimate | None = field(default=None)        # the margin the verdict used
 
     def to_dict(self) -> dict[str, Any]:
-        out = {"D": self.D.value.to_dict(), "tau": self.tau.value.to_dict(),
+        def value(name):
+            d = getattr(self, name).value.to_dict()
+            if self.convergence is not None and name in self.convergence:
+                d.update(self.convergence[name].to_dict())
+            return d
+        out = {"D": value("D"), "tau": value("tau"),
                "curvature": self.curvature.value.to_dict(), "verdict": self.verdict, "reason": self.reason,
                "L": list(self.L), "local": [x.to_dict() for x in self.local],
                "extrapolation": {"D": self.D.to_dict(), "tau": self.tau.to_dict(),
                                  "curvature": self.curvature.to_dict()},
                "cutoff": self.cutoff, "cutoff_scaled": self.cutoff_scaled}
+        if self.gamma is not None:
+            out["gamma"] = {**self.gamma.to_dict(),
+                            "local": [{"L": list(L), "gamma": e.to_dict()} for L, e in self.gamma_local]}
+        if self.c_paper is not None:
+            out["c_paper"] = self.c_paper.to_dict()
         if self.collapse is not None:
             out["collapse"] = self.collapse
         return out
@@ -165,10 +185,12 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
         raise AnalysisError("an extrapolation in L needs local values at two or more L")
     w = 1.0 / np.maximum(err, 1e-12) ** 2
 
+    grid = np.linspace(*bracket, 16)
+
     def bracketed(x, r, ww):
-        Xo, _ = _fit_at(x, r, ww, np.linspace(*bracket, 16))
+        Xo, _ = _fit_at(x, r, ww, grid)
         lo, hi = np.nanmin(Xo, axis=1), np.nanmax(Xo, axis=1)
-        return 0.5 * (lo + hi), 0.5 * (hi - lo)
+        return 0.5 * (lo + hi), 0.5 * (hi - lo), Xo[0]
 
     omega = None
     if L_eff.size >= 4:
@@ -181,11 +203,15 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
             central = Xs[np.arange(rows.shape[0]), best]
             band = (OMEGA_SCAN >= om[0] - spread) & (OMEGA_SCAN <= om[0] + spread)
             width = 0.5 * float(np.ptp(Xs[0, band]))
+    curve = None
     if omega is None:
-        central, halves = bracketed(L_eff, rows, w)
+        central, halves, curve = bracketed(L_eff, rows, w)
         width = float(halves[0])
     values, boots = [central[0]], [central[1:]]
-    for x, r, e in alternatives:
+    family = {"quoted": (float(central[0]), np.asarray(central[1:], float))}
+    for k, alt_set in enumerate(alternatives):
+        x, r, e = alt_set[:3]
+        name = alt_set[3] if len(alt_set) > 3 else f"alternative {k + 1}"
         x = np.asarray(x, float)
         if x.size < 2:
             continue
@@ -196,12 +222,14 @@ def extrapolate(L_eff: Sequence[float], rows: np.ndarray, err: Sequence[float],
             alt = bracketed(x, r, ww)[0]
         values.append(alt[0])
         boots.append(alt[1:])
+        family[name] = (float(alt[0]), np.asarray(alt[1:], float))
     other = systematic(np.array(values), np.stack(boots, axis=1)) if len(values) > 1 else 0.0
     sys = float(np.hypot(width, other if np.isfinite(other) else 0.0))
     how = (f"omega fitted: {omega.value:.2f} +- {omega.stat:.2f}" if omega is not None else
-           f"omega bracketed over [{bracket[0]}, {bracket[1]}]: half the spread of X_inf in sys")
+           f"omega bracketed over [{bracket[0]:g}, {bracket[1]:g}]: half the spread of X_inf in sys")
     return Extrapolation(Estimate(float(central[0]), float(_std(central[1:])), sys), omega, how,
-                         np.asarray(central, float))
+                         np.asarray(central, float), family, None if curve is None else np.asarray(curve, float),
+                         width)
 
 
 def _log_quantiles(chains_by_L: Mapping[int, Sequence[np.ndarray]], ps: np.ndarray, blocks: int,
@@ -302,27 +330,6 @@ def scaled_quantile_growth(chains_by_L: Mapping[int, Sequence[np.ndarray]], kapp
             "how": ext.how, "local": [{"L": [Ls[i], Ls[i + 1]], "D": e.to_dict()} for e, i in locs]}
 
 
-def _verdict(c_inf: Estimate, pairs: Sequence[Local]) -> tuple[str, str]:
-    """VERDICT_RULE applied to the extrapolated curvature and the pairs' c(L)."""
-    if not np.isfinite(c_inf.value) or not np.isfinite(c_inf.error) or c_inf.error <= 0:
-        return "undecided", "the extrapolated curvature has no finite error"
-    z = abs(c_inf.value) / c_inf.error
-    if z <= 2:
-        return "simple FSS", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (<= 2)"
-    if z <= 3:
-        return "undecided", f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (between 2 and 3)"
-    if len(pairs) < 3:
-        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but {len(pairs)} pairs cannot show "
-                             f"whether |c(L)| falls over the last three")
-    a, b = pairs[-3].curvature, pairs[-1].curvature
-    drop = abs(a.value) - abs(b.value)
-    if drop > 2 * np.hypot(a.error, b.error):
-        return "undecided", (f"c_inf is {z:.1f} total errors from 0, but |c(L)| falls over the last three pairs "
-                             f"({abs(a.value):.3g} -> {abs(b.value):.3g}): it may still fade")
-    return "multifractal", (f"c_inf = {c_inf.value:.3g} is {z:.1f} total errors from 0 (> 3) and |c(L)| does not "
-                            f"fall over the last three pairs")
-
-
 def _tau_at_fixed_D(q: np.ndarray, fam: Mapping[tuple, np.ndarray], subsets: Sequence[tuple],
                     D_inf: np.ndarray, k: int = 0) -> np.ndarray:
     """Local tau read at the extrapolated D, (R + 1, n_subsets): tau(L) = 1 + q* - sigma_L(q*) / D_inf,
@@ -341,9 +348,11 @@ def _tau_at_fixed_D(q: np.ndarray, fam: Mapping[tuple, np.ndarray], subsets: Seq
 
 def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[float] = MOMENT_Q,
                    blocks: int = BLOCKS, replicates: int = BOOTSTRAP, seed: int = SEED,
-                   cutoff: bool = True) -> ObservableFSS:
-    """Local exponents, their extrapolation, the cutoff cross-check and the verdict of one
-    observable (events of each chain, per L; the L double from one to the next)."""
+                   cutoff: bool = True, c_paper: Estimate | None = None,
+                   bracket: tuple[float, float] = OMEGA_BRACKET,
+                   events_per_grain: Mapping[int, float] | None = None) -> ObservableFSS:
+    """Local exponents, extrapolation, cutoff cross-check, convergence, the growth of the mean (per grain
+    with events_per_grain {L: events / grains}) and the verdict against c_paper of one observable."""
     Ls = check_sizes(chains_by_L)
     q = np.asarray(q, float)
     _, logm, boot = log_moments({L: chains_by_L[L] for L in Ls}, q, blocks, replicates, seed)
@@ -374,7 +383,7 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
     def spread(rows):
         return [float(_std(rows[1:, i])) for i in range(rows.shape[1])]
 
-    ext = []
+    ext, pair_rows = [], {}
     for j, attr in enumerate(("D", "tau", "curvature")):
         if attr == "tau":   # read at the extrapolated D (`_tau_at_fixed_D`); each pair's own tau is a sys source
             def local_rows(subsets, k=0):
@@ -383,23 +392,28 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
             def local_rows(subsets, k=0):
                 return np.stack([fam[t][k, :, j] for t in subsets], axis=1)   # (R+1, n_subsets)
         rows = local_rows(pairs)
+        pair_rows[attr] = rows
         err = spread(rows) if attr == "tau" else [getattr(x, attr).error for x in loc_pairs]
-        alts = [(eff(pairs), local_rows(pairs, k), err) for k in range(1, len(Q_RANGES))]
+        alts = [(eff(pairs), local_rows(pairs, k), err, f"q in [{Q_RANGES[k][0]:g}, {Q_RANGES[k][1]:g}]")
+                for k in range(1, len(Q_RANGES))]
         if len(triples) >= 2:
             tri = local_rows(triples)
             alts.append((eff(triples), tri, spread(tri) if attr == "tau"
-                         else [getattr(x, attr).error for x in loc_triples]))
+                         else [getattr(x, attr).error for x in loc_triples], "triples"))
         if len(pairs) >= 3:
-            alts.append((eff(pairs)[1:], rows[:, 1:], err[1:]))
+            alts.append((eff(pairs)[1:], rows[:, 1:], err[1:], "without the smallest pair"))
         if attr == "tau":
             alts.append((eff(pairs), np.stack([fam[p][0, :, 1] for p in pairs], axis=1),
-                         [x.tau.error for x in loc_pairs]))
-        e = extrapolate(eff(pairs), rows, err, alts)
+                         [x.tau.error for x in loc_pairs], "each pair's own tau"))
+        e = extrapolate(eff(pairs), rows, err, alts, bracket)
         if attr == "tau":   # D's stat reaches tau through the replicates; its sys is carried here
             D = ext[0].value
-            moved = extrapolate(eff(pairs), _tau_at_fixed_D(q, fam, pairs, ext[0].rows + D.sys), err).value.value
-            e = Extrapolation(Estimate(e.value.value, e.value.stat, float(np.hypot(e.value.sys, moved - e.value.value))),
-                              e.omega, e.how + "; D's sys carried into tau", e.rows)
+            moved = extrapolate(eff(pairs), _tau_at_fixed_D(q, fam, pairs, ext[0].rows + D.sys), err,
+                                bracket=bracket).value.value
+            carried = abs(moved - e.value.value)
+            e = Extrapolation(Estimate(e.value.value, e.value.stat, float(np.hypot(e.value.sys, carried))),
+                              e.omega, e.how + "; D's sys carried into tau", e.rows, e.family, e.omega_curve,
+                              e.omega_width, float(carried))
         ext.append(e)
     def at_D(subsets, locs):   # each subset's tau at D_inf, its sys from the other q ranges
         fams = [_tau_at_fixed_D(q, fam, subsets, ext[0].rows, k) for k in range(len(Q_RANGES))]
@@ -408,9 +422,47 @@ def fss_observable(chains_by_L: Mapping[int, Sequence[np.ndarray]], q: Sequence[
             float(systematic(np.array([f[0, i] for f in fams]), np.stack([f[1:, i] for f in fams], axis=1)))))
             for i, x in enumerate(locs)]
     loc_pairs, loc_triples = at_D(pairs, loc_pairs), at_D(triples, loc_triples)
-    verdict, reason = _verdict(ext[2].value, loc_pairs)
+    pair_rows["tau"] = _tau_at_fixed_D(q, fam, pairs, ext[0].rows)
+    verdict, reason = scaling_verdict(ext[2].value, loc_pairs, c_paper, pair_rows["curvature"])
     cut = quantile_growth({L: chains_by_L[L] for L in Ls}, blocks, replicates, seed) if cutoff else None
-    return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut)
+    omega_lo = {a: (e.omega.value - 2 * e.omega.stat if e.omega is not None else bracket[0])
+                for a, e in zip(("D", "tau"), ext)}
+    conv = {"D": convergence(pair_rows["D"], loc_pairs[-1].D, ext[0], omega_lo["D"], "D"),
+            "tau": convergence(pair_rows["tau"], loc_pairs[-1].tau_at_D, ext[1], omega_lo["tau"], "tau")}
+    gamma, gamma_local = None, ()
+    k1 = np.flatnonzero(np.isclose(q, 1.0))
+    if k1.size:
+        gamma, gamma_local = mean_growth(Ls, lm[:, :, k1[0]], events_per_grain, bracket)
+    return ObservableFSS(tuple(Ls), tuple(loc_pairs + loc_triples), ext[0], ext[1], ext[2], verdict, reason, cut,
+                         convergence=conv, gamma=gamma, gamma_local=gamma_local, pair_rows=pair_rows,
+                         c_paper=c_paper)
+
+
+def mean_growth(Ls: Sequence[int], log_mean: np.ndarray, events_per_grain: Mapping[int, float] | None = None,
+                bracket: tuple[float, float] = OMEGA_BRACKET) -> tuple[Extrapolation, tuple]:
+    """gamma of <X> ~ L^gamma, from ln <X>_L per L (log_mean: (R + 1, nL), central then the
+    replicates of `log_moments`, so they are those of every other exponent): local slopes on
+    the pairs, extrapolated like D (sys: the triples, without the smallest pair); per grain with
+    events_per_grain (that fraction's binomial noise, over millions of grains, left out)."""
+    lL = np.log(np.asarray(Ls, float))
+    lm = np.array(log_mean, float)
+    if events_per_grain is not None:
+        lm = lm + np.log([events_per_grain[L] for L in Ls])[None]
+    n = len(Ls)
+    pr = np.stack([(lm[:, i + 1] - lm[:, i]) / (lL[i + 1] - lL[i]) for i in range(n - 1)], axis=1)
+    tr = np.stack([np.polyfit(lL[i:i + 3], lm[:, i:i + 3].T, 1)[0] for i in range(n - 2)], axis=1) \
+        if n >= 3 else None
+    err = [float(_std(pr[1:, i])) for i in range(n - 1)]
+    eff = np.exp(0.5 * (lL[:-1] + lL[1:]))
+    alts = []
+    if tr is not None and tr.shape[1] >= 2:
+        alts.append((np.exp([lL[i:i + 3].mean() for i in range(n - 2)]), tr,
+                     [float(_std(tr[1:, i])) for i in range(n - 2)], "triples"))
+    if n - 1 >= 3:
+        alts.append((eff[1:], pr[:, 1:], err[1:], "without the smallest pair"))
+    ext = extrapolate(eff, pr, err, alts, bracket)
+    local = tuple(((Ls[i], Ls[i + 1]), Estimate(float(pr[0, i]), err[i], 0.0)) for i in range(n - 1))
+    return ext, local
 
 
 FSS_OBSERVABLES = ("duration", "size", "mass", "outflow", "length")
@@ -418,7 +470,8 @@ COLLAPSED = ("duration", "size", "outflow")   # collapse scores kept as supporti
 
 
 def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVABLES,
-              replicates: int = BOOTSTRAP) -> dict[str, ObservableFSS]:
+              replicates: int = BOOTSTRAP, c_paper: Mapping[str, Estimate] | None = None,
+              bracket: tuple[float, float] = OMEGA_BRACKET) -> dict[str, ObservableFSS]:
     """`fss_observable` of every observable recorded at every L of `pools` ({L: Pool}, as
     `pooling.group_runs` gives), with the collapse at the fitted D (`scaling.collapse`) for
     COLLAPSED; observables recorded at some L only are skipped."""
@@ -430,7 +483,9 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
         per_L = {L: p.tally(k) for L, p in pools.items()}
         if any(t.n == 0 for t in per_L.values()):
             continue
-        r = fss_observable(per_L, replicates=replicates)
+        per_grain = {L: p.n_avalanches / p.grains for L, p in pools.items()} if k != "outflow" else None
+        r = fss_observable(per_L, replicates=replicates, c_paper=(c_paper or {}).get(k), bracket=bracket,
+                           events_per_grain=per_grain)
         c = None
         if k in COLLAPSED:
             c = collapse(per_L, beta0=r.tau.value.value * r.D.value.value, D0=r.D.value.value).to_dict()
@@ -438,8 +493,8 @@ def fss_pools(pools: Mapping[int, Any], observables: Sequence[str] = FSS_OBSERVA
         kappa = Estimate(D.value * (tau.value - 1), float(np.hypot(D.stat * (tau.value - 1), D.value * tau.stat)),
                          float(np.hypot(D.sys * (tau.value - 1), D.value * tau.sys)))
         scaled = scaled_quantile_growth(per_L, kappa, replicates=replicates)
-        out[k] = ObservableFSS(*(getattr(r, f) for f in ("L", "local", "D", "tau", "curvature", "verdict",
-                                                          "reason", "cutoff")), c, scaled)
+        out[k] = dataclasses.replace(r, collapse=c, cutoff_scaled=scaled)
     if not out:
         raise AnalysisError("none of " + ", ".join(observables) + " was recorded at every L")
     return out
+
