@@ -109,3 +109,14 @@ def test_a_held_smoke_campaign_end_to_end(tmp_path, mode):
     # a second call reuses every run (the sweep's cache) and only analyses
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
+
+
+def test_moment_error_of_iid_samples_is_the_standard_error():
+    # exponential(1): <x^4> = 24, <x^8> = 8! = 40320, so the relative standard error of the mean of
+    # x^4 over n samples is sqrt(40320 - 576) / 24 / sqrt(n).  Tolerance 35 %: 40 batch means of a
+    # heavy-tailed x^4 estimate their spread to about 15-25 %.
+    from taichi_slides.paper.scsm_numbers import moment_error
+    rng = np.random.default_rng(3)
+    chains = [rng.exponential(size=200_000) for _ in range(2)]
+    want = np.sqrt(40320 - 576) / 24 / np.sqrt(400_000)
+    assert abs(moment_error(chains) / want - 1) < 0.35

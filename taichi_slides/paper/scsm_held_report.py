@@ -108,13 +108,15 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
     for label, D, tau in neighbours(media_dir):
         lines.append(f"| {label} | {_e(D)} | {_e(tau)} |")
     lines += ["", "## The stationary slope profile and the steady state", "",
-              "| configuration | L | bulk mean slope | bulk larger slope | steady (halves, <J>) |", "|---|---|---|---|---|"]
+              "| configuration | L | bulk mean slope | bulk larger slope | steady (halves, <J>) | rel. stat error of <mass^4> |",
+              "|---|---|---|---|---|---|"]
     for k in sorted(cfgs):
         for L, d in sorted(cfgs[k]["per_L"].items(), key=lambda kv: int(kv[0])):
             st = d["steady"]
             lines.append(f"| {_key(k)} | {L} | {_e(d['profile']['bulk_slope'])} | {_e(d['profile']['bulk_larger'])} | "
                          f"{'yes' if st['ok'] else 'NO'} (drift {st['drift']:+.4f} ± {st['drift_se']:.4f}; "
-                         f"<J> {st['J']['value']:.4f} ± {st['J']['error']:.4f}) |")
+                         f"<J> {st['J']['value']:.4f} ± {st['J']['error']:.4f}) | "
+                         f"{100 * (d.get('q4_error') or {}).get('mass', float('nan')):.2f} % |")
     lines += ["", "![distributions](scsm_held_distributions.png)", "", "![tau_eff](scsm_held_tau_eff.png)", "",
               "![exponents](scsm_held_exponents.png)", "", "![profile](scsm_held_profile.png)", "",
               "![outflow](scsm_held_outflow.png)", "", "## Cost", "",

@@ -69,6 +69,20 @@ def steady_state(current_chains: Sequence[np.ndarray], final_heights: np.ndarray
                     f"and |<J> - 1| <= {sigmas:g} errors"}
 
 
+def moment_error(chains: Sequence[np.ndarray], q: float = 4.0, batches: int = STEADY_BLOCKS * 2) -> float:
+    """The relative stat error of <X^q> pooled over chains: the spread of `batches` consecutive
+    batch means per chain (each chain's record cut into equal batches)."""
+    means = []
+    for c in chains:
+        x = np.asarray(c, np.float64) ** q
+        n = (x.size // batches) * batches
+        if n == 0:
+            raise AnalysisError(f"a chain of {x.size} records is too short for {batches} batches")
+        means.extend(x[:n].reshape(batches, -1).mean(axis=1))
+    m = np.asarray(means)
+    return float(m.std(ddof=1) / np.sqrt(m.size) / m.mean()) if m.mean() > 0 else float("nan")
+
+
 def row_slopes(heights: np.ndarray, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per chain and row: the mean slope h - h_nb over the row's sites and both downward
     neighbours (sinks read 0, MODEL.md), and the mean of the larger of the two (what the
@@ -170,6 +184,7 @@ def analyse_config(paths: Mapping[int, str], discard: float = DISCARD) -> dict[s
         d["tau_eff_min"] = {k: tau_eff_minimum((d["exponents"].get(k) or {}).get("effective"))
                             for k in OBSERVABLES}
         d["steady"] = steady_state(pool.current(), pool.heights)
+        d["q4_error"] = {k: moment_error(pool.values(k)) for k in OBSERVABLES}  # relative, of <X^4>
         d["profile"] = profile(pool.heights)
         d["grains"] = pool.grains
         d["chains"] = len(pool.chains)
