@@ -345,13 +345,13 @@ def test_a_config_file_value_of_the_other_model_is_refused(tmp_path, capsys, run
 def test_a_scsm_run_file_names_its_model_and_resume_keeps_it(tmp_path, capsys, run_cli):
     out = tmp_path / "s.h5"
     assert run_cli("--model", "scsm", "--L", "10", "--sigma-1", "2", "--sigma-2", "5", "--p", "0.25",
-                   "--init", "ramp", "--transient", "100", "--grains", "300", "--replicas", "1",
+                   "--redraw", "step", "--init", "ramp", "--transient", "100", "--grains", "300", "--replicas", "1",
                    "--out", out, "--quiet") == 0  # the default scene's mu0 = 0.7 is simply not used
     with h5py.File(out) as f:
         assert f.attrs["model"] == MODEL_NAMES["scsm"] == "scsm-landslide"
         model = json.loads(f.attrs["config"])["model"]
     assert model["model"] == "scsm" and (model["sigma_1"], model["sigma_2"], model["p"]) == (2, 5, 0.25)
-    assert not {"mu0", "hc", "sigma_c"} & set(model)
+    assert not {"mu0", "hc", "sigma_c", "redraw"} & set(model)  # step is stored as files before the key
     d = read_run(str(out))
     assert d.model == scsm(L=10, sigma_1=2, sigma_2=5, p=0.25)
     assert np.all(d.records["size"] <= d.records["mass"])
