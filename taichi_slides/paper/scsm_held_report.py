@@ -75,6 +75,9 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
              "`redraw = step`, is [scsm.md](scsm.md). Made by `python scripts/reproduce.py --scsm-held` "
              f"({data['mode']} plan; {wall:.0f} s wall, load {load}). Errors: value ± stat ± sys (L -> inf "
              "from the local-in-L exponents, docs/analysis.md).", "",
+             "**Statistics:** the relative stat error of <mass^4> at each configuration's largest L is "
+             f"{statistics(data) or '-'}, against a target of 2 %: the rare system-wide avalanches dominate the "
+             "high moments (see the steady-state table below), so the exponents carry large errors.", "",
              "## Is it critical?", "", f"Rule: {CRITICAL_RULE}.", "",
              "| configuration | L | verdict | why |", "|---|---|---|---|"]
     for k in sorted(cfgs):
@@ -130,6 +133,18 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
 RESULTS_HEADING = "## Section for media/results.md"
 
 
+def statistics(data: Mapping[str, Any]) -> str:
+    """The relative stat error of <mass^4> at each configuration's largest L, as text."""
+    parts = []
+    for k in sorted(data["configs"]):
+        per_L = data["configs"][k]["per_L"]
+        L = max(per_L, key=int)
+        e = (per_L[L].get("q4_error") or {}).get("mass")
+        if e is not None:
+            parts.append(f"{100 * e:.0f} % ({_key(k)}, L = {L})")
+    return ", ".join(parts)
+
+
 def results_section(data: Mapping[str, Any], media_dir: Path) -> str:
     """The short section "Beyond the paper: held thresholds" of media/results.md: the 1D control
     (oslo.json, where it ran) and the 2D verdicts."""
@@ -153,6 +168,12 @@ def results_section(data: Mapping[str, Any], media_dir: Path) -> str:
         lines += ["", "- Exponents at p = 0.5, sigma_2 = 4, open (L -> inf): " + "; ".join(
             f"{obs}: D = {_e((f.get(obs) or {}).get('D'))}, tau = {_e((f.get(obs) or {}).get('tau'))}"
             for obs in OBSERVABLES) + "."]
+    worst = statistics(data)
+    if worst:
+        lines.append(f"- Statistics are short of the target: the relative stat error of <mass^4> at each "
+                     f"configuration's largest L is {worst} (target <= 2 %): the rare system-wide avalanches "
+                     f"dominate the high moments, so every exponent above carries large errors and the scaling "
+                     f"verdicts stay undecided.")
     for name, what in (("p", "p"), ("gap", "the gap sigma_2 - sigma_1")):
         if name in s and "mass" in s[name]:
             same = all(c["all_same"] for c in s[name]["mass"].values())
