@@ -76,14 +76,20 @@ def ramp_heights(config: ModelConfig, replicas: int, slope: float | None = None)
     return np.broadcast_to(h.astype(np.int32), (replicas, config.L, config.W)).copy()
 
 
+def per_replica(name: str, values, config: ModelConfig, replicas: int) -> np.ndarray:
+    """A per-site array of every replica, (replicas, L, W); one lattice (L, W) is given to all."""
+    a = np.asarray(values)
+    if a.shape == (config.L, config.W):
+        a = np.broadcast_to(a, (replicas, config.L, config.W))
+    if a.shape != (replicas, config.L, config.W):
+        raise ConfigError(f"{name} must be shaped ({replicas}, {config.L}, {config.W}) or "
+                          f"({config.L}, {config.W}), got {a.shape}")
+    return a
+
+
 def check_heights(heights: np.ndarray, config: ModelConfig, replicas: int) -> np.ndarray:
     """Validate a given initial state; returns it shaped (replicas, L, W) int32."""
-    h = np.asarray(heights)
-    if h.shape == (config.L, config.W):
-        h = np.broadcast_to(h, (replicas, config.L, config.W))
-    if h.shape != (replicas, config.L, config.W):
-        raise ConfigError(f"heights must be shaped ({replicas}, {config.L}, {config.W}) or "
-                          f"({config.L}, {config.W}), got {h.shape}")
+    h = per_replica("heights", heights, config, replicas)
     if not np.issubdtype(h.dtype, np.integer):
         raise ConfigError(f"heights must be integers, got dtype {h.dtype}")
     if h.size and h.min() < 0:
@@ -139,12 +145,7 @@ def start_thresholds(config: ModelConfig, replicas: int, seed: int) -> np.ndarra
 
 def check_thresholds(thresholds, config: ModelConfig, replicas: int) -> np.ndarray:
     """Validate given thresholds; returns them shaped (replicas, L, W) int32."""
-    t = np.asarray(thresholds)
-    if t.shape == (config.L, config.W):
-        t = np.broadcast_to(t, (replicas, config.L, config.W))
-    if t.shape != (replicas, config.L, config.W):
-        raise ConfigError(f"thresholds must be shaped ({replicas}, {config.L}, {config.W}) or "
-                          f"({config.L}, {config.W}), got {t.shape}")
+    t = per_replica("thresholds", thresholds, config, replicas)
     if not np.issubdtype(t.dtype, np.integer) or not np.isin(t, (config.sigma_1, config.sigma_2)).all():
         raise ConfigError(f"thresholds must each be sigma_1 = {config.sigma_1} or sigma_2 = {config.sigma_2}")
     return np.ascontiguousarray(t, dtype=np.int32)
