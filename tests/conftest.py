@@ -199,6 +199,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         where = (f" ({shared} by the test processes into their shared cache, "
                  f"{total['compiles']} by command-line children into their workers' own)")
         total["compiles"] += shared
+    if not (total["compiles"] or total["built"]):
+        return  # nothing of Taichi's ran (a collection, or tests without engines)
     terminalreporter.write_line(
         f"taichi: {total['compiles']} kernels compiled{where}, {total['seconds']:.1f} s of Taichi "
         f"compile time in the test processes, {total['built']} workspaces built, {total['reused']} reused")

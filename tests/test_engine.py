@@ -210,8 +210,17 @@ def test_fast_equals_dense_on_bigger_lattices_and_many_replicas(params):
 
 # --- conservation for every record --------------------------------------------------
 
-@pytest.mark.parametrize("params", PARAMS + [(0.3, 4, 1, "open", 1, "site")], ids=str)
-@pytest.mark.parametrize("shape", [(1, 1), (2, 5), (7, 4), (16, 16)])
+CONSERVATION_SHAPES = [(1, 1), (2, 5), (7, 4), (16, 16)]
+CONSERVATION_PARAMS = PARAMS + [(0.3, 4, 1, "open", 1, "site")]
+# every parameter set on one shape in turn (each shape twice) in the fast tier; the rest of
+# the product, each case a kernel compile of its own, in the slow tier
+CONSERVATION_CASES = [
+    pytest.param(shape, params, id=f"shape{j}-{params}",
+                 marks=() if j == i % len(CONSERVATION_SHAPES) else pytest.mark.slow)
+    for i, params in enumerate(CONSERVATION_PARAMS) for j, shape in enumerate(CONSERVATION_SHAPES)]
+
+
+@pytest.mark.parametrize("shape,params", CONSERVATION_CASES)
 def test_grains_are_conserved_in_every_record(shape, params):
     L, W = shape
     mu0, hc, sigma_c, boundary, memory, disorder = params
