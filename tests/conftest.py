@@ -101,11 +101,16 @@ class _CompileCount:
         def counted_init(*args, **kwargs):
             self.seconds()  # bank the program that this init ends
             lock = _shared_cache_lock()
+            # the children's cache stays in the environment, but out of ti.init's sight: it
+            # warns when its argument (the shared cache) overrides the variable
+            children = os.environ.pop("TI_OFFLINE_CACHE_FILE_PATH", None) if lock is not None else None
             try:
                 init(*args, **kwargs)  # writes the last program's kernels to the cache
                 if lock is not None:
                     _read_cache_index()
             finally:
+                if children is not None:
+                    os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = children
                 if lock is not None:
                     lock.close()
 
