@@ -42,6 +42,9 @@ def _writable_folder(path: str) -> str | None:
         return exc.strerror or exc.__class__.__name__
 
 
+CACHE_MAX_BYTES = 1 << 30   # Taichi's kernel cache may grow to this (1 GiB; its setting is a 32-bit int) before it is pruned
+
+
 def offline_cache_folder() -> str | None:
     """A writable folder for Taichi's offline cache, or None to run without one.
 
@@ -95,6 +98,11 @@ def init(arch: str = "cpu", threads: int | None = None, debug: bool = False) -> 
     elif folder != os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
         # Taichi reads that variable itself, and warns when an argument repeats it
         kwargs["offline_cache_file_path"] = folder
+    if folder is not None:
+        # Taichi's default bound (100 MB; at exit, over it, the least recently used quarter is
+        # deleted) is below what one test run or a campaign of many shapes compiles (90 MB,
+        # ~2,500 kernels): the cache then deleted kernels every next run needed again
+        kwargs["offline_cache_max_size_of_files"] = CACHE_MAX_BYTES
     if arch in ("gpu", "cuda") and ctypes.util.find_library("cuda") is None:
         raise RuntimeSetupError(f"arch {arch!r} needs an NVIDIA driver (libcuda), and none is installed here")
     start = time.perf_counter()
