@@ -126,22 +126,45 @@ def encode_all(chunks: list[np.ndarray], level: int, threads: int = 1) -> list[b
     return [_sealed(f.result()) for f in futures]
 
 
-def verify_stored(ds, end: int) -> None:
+def verify_stored(ds, end: int, should_stop=None) -> None:
     """Check every chunk of a /records dataset that holds grains [0, end) against its stored
     Fletcher-32, on the stored bytes (`read_direct_chunk`): no inflating, so a resume of a
     4 GB file checks it in seconds rather than minutes.  Chunks of another pipeline, or
     stored with a filter skipped, are read through HDF5's filters instead.  OSError (or
-    ValueError) on the first chunk that fails, as HDF5's own read would raise."""
+    ValueError) on the first chunk that fails, as HDF5's own read would raise.  `should_stop`,
+    when given, is asked before each chunk: KeyboardInterrupt if it says stop (a resume's check
+    of a large file is abandoned within a chunk's time of a signal)."""
     if end <= 0:
         return
     if pipeline_of(ds) != PIPELINE or ds.chunks is None or ds.chunks[0] != ds.shape[0]:
         for start in range(0, end, 1 << 20):
+            _stop(should_stop)
             ds[:, start:start + (1 << 20)]
         return
     width = ds.chunks[1]
     for start in range(0, end, width):
+        _stop(should_stop)
         mask, data = ds.id.read_direct_chunk((0, start))
         if mask:
             ds[:, start:start + width]   # a filter was skipped for this chunk: let HDF5 decode it
         elif len(data) < 4 or fletcher32(data[:-4]) != int.from_bytes(data[-4:], "little"):
             raise OSError(f"record chunk at grain {start} of {ds.name} fails its Fletcher-32 checksum")
+
+
+def decode(stored: bytes, dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """The chunk that `encode` stored: its Fletcher-32 checked (OSError if it fails), inflated
+    and unshuffled, as a `shape` array of `dtype` (a run journal's chunks, read live)."""
+    if len(stored) < 4 or fletcher32(stored[:-4]) != int.from_bytes(stored[-4:], "little"):
+        raise OSError("a record chunk fails its Fletcher-32 checksum")
+    dtype = np.dtype(dtype)
+    raw = np.frombuffer(zlib.decompress(stored[:-4]), np.uint8)
+    count = int(np.prod(shape, dtype=np.int64))
+    if raw.size != count * dtype.itemsize:
+        raise OSError(f"a record chunk holds {raw.size} bytes, not {count * dtype.itemsize}")
+    planes = raw.reshape(dtype.itemsize, count)
+    return np.ascontiguousarray(planes.T).reshape(-1).view(dtype).reshape(shape)
+
+
+def _stop(should_stop) -> None:
+    if should_stop is not None and should_stop():
+        raise KeyboardInterrupt

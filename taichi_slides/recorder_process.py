@@ -55,6 +55,7 @@ _CHILD_CODE = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
                "from taichi_slides.recorder_process import serve; serve()")
 PIPE_BYTES = 1 << 21  # a request pipe this large takes a whole append (runner.FLUSH_BYTES) at once
 REAP_SECONDS = 60.0   # a child that has not exited this long after its input ended is killed
+WAIT_POLL = 0.1       # seconds between looks at the stop while the child checks or folds
 
 
 def _send_frame(fd: int, obj: Any) -> None:
@@ -161,12 +162,8 @@ class _Child:
     def close_as_is(self) -> None:
         """The parent is gone without commit or abandon: close the file where it stands and
         leave it under its temporary name, as a killed run does."""
-        h5 = self.writer.h5 if self.writer is not None else None
-        if h5 is not None and h5.id.valid:
-            try:
-                h5.close()
-            except Exception:  # noqa: BLE001 (a failed write left data HDF5 cannot flush)
-                pass
+        if self.writer is not None:
+            self.writer.close_as_is()
 
 
 def _portable(exc: BaseException) -> BaseException:
@@ -236,15 +233,17 @@ class BackgroundWriter:
         """RunWriter.create in the child."""
         self._open("create", self.final_path, model, run, scene, record_fields, maps)
 
-    def open_copy(self, run: dict[str, Any], recorded: int) -> None:
-        """RunWriter.reopen in the child."""
-        self._open("reopen", self.final_path, run, recorded)
+    def open_copy(self, run: dict[str, Any], recorded: int, should_stop=None) -> None:
+        """RunWriter.reopen in the child; `should_stop` is asked while the child checks the file
+        (KeyboardInterrupt, the child stopped and the journal removed, if it says stop)."""
+        self._open("reopen", self.final_path, run, recorded, should_stop=should_stop)
 
-    def _open(self, method: str, *args) -> None:
+    def _open(self, method: str, *args, should_stop=None) -> None:
         try:
-            self._call(method, *args, temp_path=self.temp_path, via="process")
+            self._send(method, *args, temp_path=self.temp_path, via="process")
+            self._wait(method, should_stop)
         except BaseException:
-            self.abandon()
+            self.abandon(kill=should_stop is not None and should_stop())
             raise
 
     # --- writing ------------------------------------------------------------------
@@ -270,13 +269,37 @@ class BackgroundWriter:
         self._call("write_frames", frames, record, replica, grain)
 
     # --- finishing ----------------------------------------------------------------
-    def commit(self, status: str) -> None:
-        self._call("commit", status)
+    def commit(self, status: str, should_stop=None) -> str | None:
+        """RunWriter.commit in the child.  A stop during the fold (`should_stop`) kills the
+        child: its fold's file is removed, the journal holds the last checkpoint."""
+        self._send("commit", status)
+        try:
+            note = self._wait("commit", should_stop)
+        except KeyboardInterrupt:
+            self._kill()
+            from .recorder.fold import fold_name
+            _remove(fold_name(self.temp_path))
+            self.temp_path = None   # kept: abandon must not remove it
+            return (f"its last checkpoint is in the journal beside {os.path.basename(self.final_path)}, "
+                    "which the next --resume folds in")
+        self._reap()
+        return note
+
+    def _kill(self) -> None:
+        try:
+            self._proc.kill()
+        except OSError:
+            pass
         self._reap()
 
-    def abandon(self) -> None:
-        """Drop the copy, whatever state the child is in: the file at the final path is
-        untouched, the temporary file removed, the child reaped."""
+    def abandon(self, kill: bool = False) -> None:
+        """Drop the journal, whatever state the child is in: the file at the final path is
+        untouched, the journal removed, the child reaped (`kill`: at once, without asking it)."""
+        if self.temp_path is None:
+            self._reap()
+            return
+        if kill:
+            self._kill()
         try:
             if self._proc.poll() is None:
                 self._send_raw(("abandon", (self.temp_path,), {}))
@@ -310,11 +333,16 @@ class BackgroundWriter:
         while select.select([self._from], [], [], 0)[0]:
             self._take(self._next())
 
-    def _wait(self, method: str) -> Any:
-        """Block until `method` is answered; raise the child's failure if it reports one."""
+    def _wait(self, method: str, should_stop=None) -> Any:
+        """Block until `method` is answered; raise the child's failure if it reports one.
+        With `should_stop`, it is asked every WAIT_POLL seconds: KeyboardInterrupt if it says stop."""
         if self._error is not None:
             self._raise(self._error)
         while True:
+            if should_stop is not None:
+                while not select.select([self._from], [], [], WAIT_POLL)[0]:
+                    if should_stop():
+                        raise KeyboardInterrupt
             answer = self._next()
             result = self._take(answer)
             if answer[1] == method:

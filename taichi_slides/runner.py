@@ -122,6 +122,15 @@ class Progress:
                 "transient_done": self.transient_done, "start_totals": self.start_totals}
 
 
+class RunStopped(Exception):
+    """A signal arrived before the run's first checkpoint (or during a resume's check): the
+    run ends with nothing written, its file as it was."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
 class _Stop:
     """Asks the run to stop: a signal arrived, or (tests) `limit` batches were recorded."""
 
@@ -133,6 +142,15 @@ class _Stop:
 
     def __call__(self) -> bool:
         return self.signal is not None or (self.limit is not None and self.batches >= self.limit)
+
+    def check(self) -> None:
+        """Before the first checkpoint nothing can be lost: a signal ends the run at once."""
+        if self.signal is not None:
+            raise RunStopped(self.signal)
+
+    def signalled(self) -> bool:
+        """A signal arrived (what abandons a copy, a check or a fold in progress)."""
+        return self.signal is not None
 
 
 @contextmanager
@@ -190,12 +208,12 @@ def writer_mode(run: RunConfig) -> str:
     return "process" if (run.threads or cores) < cores else "inline"
 
 
-def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None):
+def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None, stop=None):
     """The run's writer: a RunWriter, or the started writer process `child` (see execute)."""
     run = plan.run.to_dict()
     if child is None:
         if plan.resume:
-            writer = RunWriter.reopen(plan.out, run, recorded)
+            writer = RunWriter.reopen(plan.out, run, recorded, should_stop=stop)
         else:
             writer = RunWriter.create(plan.out, plan.model, run, plan.scene, plan.run.recorded_fields,
                                       plan.run.maps)
@@ -204,7 +222,7 @@ def _open_writer(plan: Plan, recorded: int, child: BackgroundWriter | None):
         writer.encode_threads = min(ENCODE_THREADS, plan.run.threads or os.cpu_count() or 1)
         return writer
     if plan.resume:
-        child.open_copy(run, recorded)
+        child.open_copy(run, recorded, should_stop=stop)
     else:
         child.open_new(plan.model, run, plan.scene, plan.run.recorded_fields, plan.run.maps)
     return child
@@ -232,15 +250,24 @@ def execute(plan: Plan) -> dict[str, Any]:
         # Taichi's; it keeps the claim until it exits.  It is committed or abandoned, always.
         child = BackgroundWriter(plan.out, claim.fd) if writer_mode(plan.run) == "process" else None
         try:
+            stop.check()
             runtime.init(plan.run.arch, plan.run.threads)
+            stop.check()
             eng = _engine_for(plan)
             try:
+                stop.check()
                 if plan.resume:
                     st = old.state
                     eng.set_state(st["heights"], st["grains"], st["totals"], thresholds=st.get("thresholds"))
                 else:
                     start_engine(eng, plan.run, plan.init_state)
-                writer = _open_writer(plan, progress.recorded, child)
+                stop.check()
+                try:
+                    writer = _open_writer(plan, progress.recorded, child, stop.signalled)
+                except KeyboardInterrupt:   # a signal abandoned the resume's check
+                    if stop.signal is None:
+                        raise
+                    raise RunStopped(stop.signal) from None
                 return _Run(plan, eng, writer, progress, stop).go()
             finally:
                 eng.close()
@@ -333,12 +360,15 @@ class _Run:
                     self.record()
             finished = p.transient_done and p.recorded >= p.target
             summary = self.checkpoint()
-            self.writer.commit("complete" if finished else "interrupted")
+            note = self.writer.commit("complete" if finished else "interrupted", self.stop.signalled)
         except BaseException:
             self.writer.abandon()
             raise
+        if note:   # a stop left the fold to the next --resume (or cut it off): the journal holds it all
+            finished = False
+            print(f"simulate: interrupted; {note}", file=sys.stderr)
         summary.update(status="complete" if finished else "interrupted", out=self.plan.out,
-                       signal=self.stop.signal)
+                       signal=self.stop.signal, note=note)
         return summary
 
     def checkpoint(self, transient: bool = False) -> dict[str, Any]:

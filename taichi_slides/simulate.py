@@ -27,7 +27,7 @@ from .recorder.errors import RunFileError, RunWriteError, reason
 from .recorder.failures import unclosed_files
 from .recorder.reader import read_run
 from .replay import NothingToReplay, SearchInterrupted
-from .runner import Plan, execute, initial_state
+from .runner import Plan, RunStopped, execute, initial_state
 from .runtime import RuntimeSetupError
 from .scenes import DEFAULTS, SCENES, get_scene
 from .state import check_ramp_slope
@@ -310,6 +310,10 @@ def main(argv: list[str] | None = None) -> int:
     except SearchInterrupted as exc:  # movies are made in one go: nothing was written
         print(f"simulate: interrupted: the movie search {exc}; no file written", file=sys.stderr)
         return 130
+    except RunStopped as exc:  # a signal before the first checkpoint: nothing to save
+        print(f"simulate: interrupted ({exc}) before the run's first checkpoint; "
+              f"{'its file is unchanged' if plan.resume else 'no file written'}", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:  # Ctrl-C while planning: the run takes signals itself once it starts
         print("simulate: interrupted before the run started; no file written", file=sys.stderr)
         return 130

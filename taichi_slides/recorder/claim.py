@@ -12,6 +12,7 @@ import errno as errno_codes
 import fcntl
 import os
 import platform
+import re
 import stat
 
 from .errors import RunFileError, RunWriteError, reason
@@ -129,11 +130,26 @@ def claimed_by(path: str) -> str | None:
         os.close(fd)
 
 
+def host_name() -> str:
+    """This host's name as partials carry it: no '/' and no whitespace."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", platform.node()) or "host"
+
+
+# NAME.partial-HOST-PID[.K] (format 3: a journal), NAME.partial-PID[.K] (before: HDF5)
+PARTIAL_RE = r"\.partial-(?:(?P<host>.+)-)?(?P<pid>\d+)(?:\.\d+)?"
+
+
+def parse_partial(base: str, name: str) -> tuple[str | None, int] | None:
+    """(host or None, pid) of `name` if it is a partial of the file named `base`, else None."""
+    m = re.fullmatch(re.escape(base) + PARTIAL_RE, name)
+    return None if m is None else (m.group("host"), int(m.group("pid")))
+
+
 def new_temp(path: str) -> str:
-    """A fresh sibling `NAME.partial-PID`, created exclusively: the file of a killed run
-    that had the same pid is never overwritten."""
+    """A fresh sibling `NAME.partial-HOST-PID`, created exclusively: the file of a killed run
+    that had the same pid is never overwritten, on this host or another sharing the folder."""
     for k in range(1000):
-        temp = f"{path}.partial-{os.getpid()}" + (f".{k}" if k else "")
+        temp = f"{path}.partial-{host_name()}-{os.getpid()}" + (f".{k}" if k else "")
         try:
             os.close(os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
             return temp

@@ -1,6 +1,6 @@
 """The layout of a run file: its names, format version, chunking and the state's checksum.
 
-Layout (format 2; also in README.md, "The HDF5 file"):
+Layout (format 3; also in README.md, "The HDF5 file"):
 
     /                attrs: model="tadic-landslide", format, taichi_slides_version,
                      config (resolved configuration of the first leg, JSON), scene,
@@ -51,7 +51,10 @@ MODEL_NAME = "tadic-landslide"
 # The root `model` attribute names the model of the file (a file without `model` in its
 # config is tadic): ModelConfig.model -> attribute.
 MODEL_NAMES = {"tadic": MODEL_NAME, "scsm": "scsm-landslide"}
-FORMAT = 2  # 2: checksums, start totals as datasets, target; format 1 files are still read
+# 2: checksums, start totals as datasets, target; 3: the file is folded from a run's journal
+# (`journal`) and never written in place, so it holds no records past its state and its
+# partials are journals.  Files of formats 1 and 2 (and their HDF5 partials) are still read.
+FORMAT = 3
 LIBVER = ("v110", "v110")  # checksummed metadata, no 64 KiB limit on attributes; HDF5 >= 1.10 reads it
 # Records: gzip level 1 with shuffle, chosen by measurement (docs/PERFORMANCE.md):
 # about 40 % cheaper to write than level 4, files about 15 % larger, and any HDF5

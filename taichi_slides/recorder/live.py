@@ -1,12 +1,12 @@
 """Reading a run while it is written: the newest consistent data of RUN.h5.
 
-A live run writes `RUN.h5.partial-PID` and holds the claim `RUN.h5.lock` (its pid).
-Readers open the partial without HDF5's file lock (h5py `locking=False`), so they
-never block the writer (whose own lock would refuse a locking reader) and never
-write to either file.  What makes a read consistent is verification, not locks:
-the state must match its SHA-256 and every record chunk its Fletcher-32, which a
-checkpoint half written or a chunk being rewritten fails; such a torn read is
-retried, and after `TRIES` failures the reader falls back to RUN.h5.
+A live run writes its journal `RUN.h5.partial-HOST-PID` (`journal`; HDF5 in the formats
+before 3) and holds the claim `RUN.h5.lock` (its pid).  Readers never lock and never write
+either file.  The journal's records are never rewritten and its checkpoint alternates
+between two slots, so a reader takes the newest slot that matches its SHA-256 and the log
+it names: no torn read, unless the reader is slower than two checkpoints (then a retry).
+Before the first checkpoint the reader says so in one line.  The HDF5 partials of older
+versions are read as before: verified, retried, and after `TRIES` failures RUN.h5 instead.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import re
 import time
 from typing import Callable, TypeVar
 
-from .claim import claimed_by
+from .claim import claimed_by, host_name, parse_partial
 from .errors import RunFileError
 
 TRIES = 5            # torn reads of a live partial retried before falling back to RUN.h5
@@ -25,21 +25,61 @@ RETRY_SECONDS = 0.2
 T = TypeVar("T")
 
 
+def partials(path: str) -> list[tuple[str, str | None, int]]:
+    """(path, host or None, pid) of every `path.partial-...` beside `path`."""
+    folder, base = os.path.split(os.path.abspath(path))
+    out = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return []
+    for name in names:
+        parsed = parse_partial(base, name)
+        if parsed is not None:
+            out.append((os.path.join(os.path.dirname(path), name), *parsed))
+    return out
+
+
+def partial_alive(host: str | None, pid: int, claimed: bool) -> bool:
+    """Is the writer of a partial alive?  On this host (or a partial without a host, before
+    format 3) its pid says; on another host only the claim can, and a claim that nobody
+    holds (`claimed` False) means its writer is gone (docs/sweeps.md, "On a SLURM cluster":
+    this relies on flock working across the hosts that share the folder)."""
+    if host is None or host == host_name():
+        return pid_alive(pid)
+    return claimed
+
+
 def live_partial(path: str) -> str | None:
     """The file the live run on `path` writes, or None: while the run holds its claim, the
-    newest `path.partial-PID` of a live process (the PID is that of the process that writes
-    it: the run's, or its background writer's)."""
+    newest `path.partial-HOST-PID` of a live process (the PID is that of the process that
+    writes it: the run's, or its background writer's)."""
     if claimed_by(path) is None:
         return None
-    folder, base = os.path.split(os.path.abspath(path))
-    mine = []
-    for name in os.listdir(folder):
-        m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)(\.\d+)?", name)
-        if m and pid_alive(int(m.group(1))):
-            mine.append(os.path.join(os.path.dirname(path), name))
+    mine = [p for p, host, pid in partials(path) if partial_alive(host, pid, True)]
     try:
         return max(mine, key=os.path.getmtime) if mine else None
     except OSError:   # renamed into place meanwhile
+        return None
+
+
+def stopped_journal(path: str) -> str | None:
+    """The newest journal of a run on `path` that is gone (stopped with a fold left to do, or
+    killed) and has a complete checkpoint, when no run holds the claim; else None."""
+    if claimed_by(path) is not None:
+        return None
+    from .journal import NoCheckpoint, is_journal, open_checkpoint
+    found = []
+    for p, host, pid in partials(path):
+        if is_journal(p) and not partial_alive(host, pid, False):
+            try:
+                open_checkpoint(p, scan=False).close()
+            except (NoCheckpoint, RunFileError):
+                continue
+            found.append(p)
+    try:
+        return max(found, key=os.path.getmtime) if found else None
+    except OSError:
         return None
 
 
@@ -61,14 +101,28 @@ def read_newest(path: str, read: Callable[[str, bool], T], tries: int = TRIES,
     (what read returned, a one-line note saying which file was read, or None when no run
     is live).  `read` raises RunFileError on a torn or damaged read (and on a partial
     with nothing recorded yet, where RUN.h5 may hold more)."""
+    from .journal import NoCheckpoint
     part = live_partial(path)
     if part is None:
+        stopped = stopped_journal(path)
+        if stopped is not None and (not os.path.exists(path) or os.path.getmtime(stopped) > os.path.getmtime(path)):
+            try:
+                return read(stopped, True), (f"{path}: read the last checkpoint of the run that stopped "
+                                             f"writing it, {os.path.basename(stopped)} (--resume folds it in)")
+            except RunFileError:
+                pass
         return read(path, False), None
     why = None
     for k in range(tries):
         try:
             out = read(part, True)
             return out, f"{path}: a run is writing it; read its last checkpoint, {os.path.basename(part)}"
+        except NoCheckpoint:
+            if not os.path.exists(path):
+                raise RunFileError(f"{path}: a run is writing it and has not completed its first "
+                                   "checkpoint yet; try again in a few seconds") from None
+            return read(path, False), (f"{path}: a run is writing it and has not checkpointed yet; "
+                                       f"read {os.path.basename(path)}")
         except RunFileError as exc:
             why = str(exc)
             if not os.path.exists(part):  # the run ended (renamed it into place): read that

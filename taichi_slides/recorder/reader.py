@@ -1,7 +1,8 @@
 """The one reader of run files: `read_run` returns a `RunData`, or refuses the file in one line.
 
 Every dataset's Fletcher-32 checksum is verified by HDF5 on read, and the state
-against its SHA-256 (`layout.state_digest`); format 1 files are still read.
+against its SHA-256 (`layout.state_digest`); format 1 and 2 files are still read, and a run's
+journal (`journal`, `NAME.partial-HOST-PID`) reads as its last complete checkpoint.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from ..config import ModelConfig
 from ..schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
 from .errors import RunFileError, reason
 from .layout import FORMAT, MODEL_NAME, MODEL_NAMES, state_digest
+from .fold import iter_journal, read_journal
+from .journal import is_journal
 from .live import ClosedView
 
 
@@ -66,6 +69,8 @@ def read_run(path: str, records: bool = True, live: bool = False) -> RunData:
         raise RunFileError(f"run file {path} cannot be read ({reason(exc)})") from None
     if not stat.S_ISREG(mode):  # h5py would block on a FIFO
         raise RunFileError(f"run file {path} is not a regular file")
+    if is_journal(path):   # a run's journal (NAME.partial-HOST-PID): its last complete checkpoint
+        return _guarded(path, lambda: read_journal(path, records))
     try:
         f = _open(path, live)
     except MemoryError:
@@ -78,6 +83,15 @@ def read_run(path: str, records: bool = True, live: bool = False) -> RunData:
     except (RunFileError, MemoryError):
         raise
     except Exception as exc:  # noqa: BLE001 (damage shows as OSError, KeyError, RuntimeError, ...)
+        raise RunFileError(f"{path} is damaged or of another format ({reason(exc)})") from None
+
+
+def _guarded(path: str, read):
+    try:
+        return read()
+    except (RunFileError, MemoryError, KeyboardInterrupt, GeneratorExit):
+        raise
+    except Exception as exc:  # noqa: BLE001 (a journal cut short shows as OSError, KeyError, ...)
         raise RunFileError(f"{path} is damaged or of another format ({reason(exc)})") from None
 
 
@@ -167,6 +181,14 @@ def iter_records(path: str, fields: Sequence[str], chunk_values: int = CHUNK_VAL
     length streams in bounded memory.  `grains` (default: the state's `recorded`) is where
     the records end.  Damage shows as RunFileError in one line, as in `read_run`; `live` as there.
     """
+    if is_journal(path):
+        try:
+            yield from iter_journal(path, fields, chunk_values, grains)
+        except (RunFileError, MemoryError, GeneratorExit):
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise RunFileError(f"{path} is damaged or of another format ({reason(exc)})") from None
+        return
     try:
         with _open(path, live) as f:
             recs = f["records"]

@@ -1,14 +1,15 @@
-"""The one writer of run files: `RunWriter` writes through a private sibling and renames it
-into place; a failed write raises RunWriteError and leaves the old file as it was."""
+"""The one writer of run files: `RunWriter` writes a run's journal (`journal`: records never
+rewritten, checkpoints in two alternating slots) and folds it into the run file when the run
+ends (`fold`: a new file, renamed into place); a failed write raises RunWriteError and leaves
+the old file as it was."""
 from __future__ import annotations
 
 import datetime
-import errno
 import json
 import os
 import platform
-import shutil
-from typing import Any
+import shutil  # noqa: F401 (tests replace its copyfileobj)
+from typing import Any, Callable
 
 import h5py
 import numpy as np
@@ -19,8 +20,14 @@ from ..schema import RECORD_DTYPES, TOTAL_FIELDS
 from .claim import new_temp
 from .errors import RunFileError, reason
 from .failures import UNCLOSED, writing
-from .layout import (FORMAT, LIBVER, MODEL_NAMES, RECORD_GZIP_LEVEL, STATE_CHUNK_BYTES, library_versions,
-                     record_chunk, state_digest)
+from .fold import copy_file, fold, fold_bytes  # noqa: F401 (copy_file: its old home)
+from .journal import META_RESERVE, JournalWriter
+from .layout import FORMAT, MODEL_NAMES, RECORD_GZIP_LEVEL, library_versions, record_chunk, state_digest
+
+# A stop (SIGINT, SIGTERM) folds the journal into the run file only when that writes at most
+# this many bytes (about 0.3 s at 760 MB/s): a larger fold would not end within the 2 s a
+# stop is given, so the journal stays, and the next --resume (or sweep) folds it in.
+FOLD_ON_STOP_BYTES = 256 << 20
 
 
 def _leg(run: dict[str, Any], resume: bool, via: str) -> dict[str, Any]:
@@ -48,47 +55,30 @@ class _Columns:
         return out if out.dtype == self.dtype else out.astype(self.dtype)
 
 
-def _dataset(group, name: str, **kwargs):
-    """Every dataset carries HDF5's Fletcher-32 checksum, verified on every read."""
-    return group.create_dataset(name, fletcher32=True, **kwargs)
 
-
-def copy_file(src_path: str, dst_path: str) -> None:
-    """Copy a run file for a resume: in the kernel (os.copy_file_range: no trip through user
-    memory, and a reflink, O(1), on file systems that share extents, XFS and Btrfs), else
-    through a buffer.  Measured on ext4 here: 760 MB/s against 236 MB/s (docs/reliability.md)."""
-    with open(src_path, "rb") as src, open(dst_path, "wb") as dst:
-        left = os.fstat(src.fileno()).st_size
-        try:
-            while left > 0:
-                n = os.copy_file_range(src.fileno(), dst.fileno(), min(left, 1 << 30))
-                if n == 0:
-                    break
-                left -= n
-            if left == 0:
-                return
-        except OSError as exc:   # no such call here, or not between these files: the portable way
-            if exc.errno not in (errno.EXDEV, errno.ENOSYS, errno.EOPNOTSUPP, errno.EINVAL, errno.EBADF):
-                raise   # a real failure (no space, I/O error): the resume fails in one line
-        src.seek(0)
-        dst.seek(0)
-        dst.truncate()
-        shutil.copyfileobj(src, dst, 16 << 20)
+def _json_safe(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in d.items()}
 
 
 class RunWriter:
-    """Writes one run file through a private sibling, renamed into place by `commit`.
+    """Writes one run's journal, `temp_path` (`NAME.partial-HOST-PID`), folded into the run
+    file at `final_path` by `commit`.
 
     Every method that writes raises RunWriteError on failure; the caller then
-    calls `abandon`, which removes the sibling and leaves the old file alone.
+    calls `abandon`, which removes the journal and leaves the old file alone.
     """
 
-    def __init__(self, final_path: str, temp_path: str, h5: h5py.File | None = None):
-        self.final_path, self.temp_path, self.h5 = final_path, temp_path, h5
-        # /records, looked up once (h5py's lookups cost about 10 ns per recorded grain):
-        # (name, dataset, grains per chunk, dtype, whole chunks written as stored?)
-        self._record_sets: list[tuple] | None = None
+    def __init__(self, final_path: str, temp_path: str):
+        self.final_path, self.temp_path = final_path, temp_path
+        self.journal: JournalWriter | None = None
+        self.h5: h5py.File | None = None   # only while a fold writes the run file
+        self.fields: list[tuple[str, np.dtype]] = []
+        self.replicas, self.step, self.end = 0, 1, 0
         self._open_chunk: dict[str, np.ndarray] = {}  # name -> records of the partial chunk at the end
+        self._tail_cache: dict[str, tuple[int, bytes]] = {}
+        self.maps: dict[str, np.ndarray] | None = None
+        self.trace_at: int | None = None      # the log's newest transient trace frame
+        self.frames_at: int | None = None     # a movie's frames
         # Threads that encode record chunks side by side (`h5chunk.encode_all`): the run's
         # CPU threads, which idle while the records are written (runner sets it).
         self.encode_threads = 1
@@ -98,245 +88,239 @@ class RunWriter:
     def create(cls, path: str, model: ModelConfig, run: dict[str, Any], scene: str,
                record_fields: tuple[str, ...], maps: bool, *, temp_path: str | None = None,
                via: str = "inline") -> "RunWriter":
-        """A new run file.  `temp_path`: the sibling to write, already made by `new_temp`
-        (a background writer's parent makes it, so that it is named by the run's pid);
-        `via` ("inline" or "process") is noted in the leg's provenance."""
+        """A new run.  `temp_path`: its journal, already made by `new_temp` (a background
+        writer's parent makes it, so that it is named by the run's pid); `via` ("inline" or
+        "process") is noted in the leg's provenance."""
         writer = cls(path, temp_path or new_temp(path))
-        writer._create(model, run, scene, record_fields, maps, via)
+        try:
+            writer._create(model, run, scene, record_fields, maps, via)
+        except BaseException:
+            writer.abandon()
+            raise
         return writer
 
     @writing
     def _create(self, model: ModelConfig, run: dict[str, Any], scene: str,
                 record_fields: tuple[str, ...], maps: bool, via: str) -> None:
-        self.h5 = h5 = h5py.File(self.temp_path, "w", libver=LIBVER)
-        h5.attrs["model"] = MODEL_NAMES[model.model]
-        h5.attrs["format"] = FORMAT
-        h5.attrs["taichi_slides_version"] = __version__
-        h5.attrs["config"] = json.dumps({"model": model.to_dict(), "run": run, "scene": scene})
-        h5.attrs["scene"] = scene
-        h5.attrs["seed"] = str(run["seed"])  # may exceed int64
-        h5.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-        h5.attrs["versions"] = json.dumps(library_versions())
-        h5.attrs["status"] = "running"
-        h5.attrs["legs"] = json.dumps([_leg(run, resume=False, via=via)])
-        R = run["replicas"]
-        rec = h5.create_group("records")
-        for name in record_fields:
-            _dataset(rec, name, shape=(R, 0), maxshape=(R, None), dtype=RECORD_DTYPES[name],
-                     chunks=(R, record_chunk(R)),
-                     compression="gzip", compression_opts=RECORD_GZIP_LEVEL, shuffle=True)
-        st = h5.create_group("state")
-        if 4 * model.sites <= STATE_CHUNK_BYTES:
-            rows = max(1, min(R, STATE_CHUNK_BYTES // (4 * model.sites)))
-            chunks = (rows, model.L, model.W)
-        else:  # a large lattice: chunks of lattice rows, so that HDF5 stages (and checksums) a
-            # chunk at a time, not a whole replica (8 bytes per site of buffers at L = 8192)
-            chunks = (1, max(1, min(model.L, STATE_CHUNK_BYTES // (4 * model.W))), model.W)
-        _dataset(st, "height", shape=(R, model.L, model.W), dtype=np.int32, chunks=chunks)
-        if model.held_thresholds:  # scsm, redraw = toppling: each site's critical slope is state
-            _dataset(st, "threshold", shape=(R, model.L, model.W), dtype=np.int32, chunks=chunks)
-        _dataset(st, "grains", shape=(R,), dtype=np.int64)
-        tot = st.create_group("totals")
-        for name in TOTAL_FIELDS:
-            _dataset(tot, name, shape=(R,), dtype=np.int64)
-        h5.create_group("summary")
+        attrs = {"model": MODEL_NAMES[model.model], "format": FORMAT, "taichi_slides_version": __version__,
+                 "config": json.dumps({"model": model.to_dict(), "run": run, "scene": scene}),
+                 "scene": scene, "seed": str(run["seed"]),  # may exceed int64
+                 "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                 "versions": json.dumps(library_versions()), "status": "running",
+                 "legs": json.dumps([_leg(run, resume=False, via=via)])}
+        R = int(run["replicas"])
         if maps:
-            g = h5.create_group("maps")
-            _dataset(g, "count", shape=(R, model.L, model.W), dtype=np.int32,
-                     chunks=(rows, model.L, model.W), compression="gzip", compression_opts=4)
-            _dataset(g, "size", data=np.zeros(R, np.int64))
-            _dataset(g, "grain", data=np.full(R, -1, np.int64))
+            self.maps = {"count": np.zeros((R, model.L, model.W), np.int32), "size": np.zeros(R, np.int64),
+                         "grain": np.full(R, -1, np.int64)}
+        self._start(attrs, model, R, record_fields, record_chunk(R), None, 0, {})
+
+    def _start(self, attrs: dict[str, Any], model: ModelConfig, R: int, record_fields, step: int,
+               base: dict[str, Any] | None, recorded: int, held: dict[str, np.ndarray]) -> None:
+        self.replicas, self.step, self.end = R, step, recorded
+        self.fields = [(n, np.dtype(RECORD_DTYPES[n])) for n in record_fields]
+        c0 = recorded // step * step
+        self._open_chunk = {n: held.get(n, np.zeros((R, 0), dt)) for n, dt in self.fields}
+        sites = model.L * model.W
+        capacity = (R * sites * 4 * (2 if model.held_thresholds else 1) + R * 8 * (1 + 2 * len(TOTAL_FIELDS))
+                    + (R * sites * 4 + R * 16 if self.maps is not None else 0)
+                    + sum(R * step * dt.itemsize * 1.01 + 4096 for _, dt in self.fields) + META_RESERVE)
+        header = {"journal": 1, "attrs": _json_safe(attrs), "base": base, "c0": c0, "step": step, "R": R,
+                  "fields": [n for n, _ in self.fields], "maps": self.maps is not None}
+        self.journal = JournalWriter(self.temp_path, header, int(capacity))
 
     @classmethod
     def reopen(cls, path: str, run: dict[str, Any], recorded: int, *, temp_path: str | None = None,
-               via: str = "inline") -> "RunWriter":
-        """Continue an existing run file (for --resume), through a copy.
+               via: str = "inline", should_stop: Callable[[], bool] | None = None) -> "RunWriter":
+        """Continue an existing run file (for --resume) in a journal beside it: the file itself
+        is only read, and replaced when the journal is folded (`commit`).
 
-        Records beyond the saved state (a run killed between writing a batch's
-        records and its state) are dropped, so the file continues exactly.
-        Every recorded chunk is read once, so damage is found before any work.
-        `temp_path` and `via` as for `create`.
-        """
+        Records beyond the saved state (a run killed between writing a batch's records and
+        its state, in the formats before 3) are left out, so the file continues exactly.
+        Every recorded chunk is checked once, so damage is found before any work; the check
+        asks `should_stop` between chunks (KeyboardInterrupt)."""
         writer = cls(path, temp_path or new_temp(path))
         try:
-            writer._copy_and_open(run, via)
-            damage = writer._verify_records(recorded)
+            damage = writer._open_base(run, recorded, via, should_stop)
         except BaseException:
             writer.abandon()
             raise
         if damage:
             writer.abandon()
             raise RunFileError(f"{path} is damaged (cut off while writing?): {damage}")
-        try:
-            writer._trim_records(recorded)
-        except BaseException:
-            writer.abandon()
-            raise
         return writer
 
-    @writing
-    def _copy_and_open(self, run: dict[str, Any], via: str) -> None:
-        copy_file(self.final_path, self.temp_path)
-        self.h5 = h5 = h5py.File(self.temp_path, "r+", libver=LIBVER)
-        h5.attrs["status"] = "running"
-        h5.attrs["format"] = FORMAT  # the first checkpoint writes what format 2 adds
-        for k in [k for k in h5["summary"].attrs if k.startswith("start_")]:
-            del h5["summary"].attrs[k]  # format 1 kept the start totals there
-        legs = json.loads(h5.attrs.get("legs", "[]"))
-        h5.attrs["legs"] = json.dumps(legs + [_leg(run, resume=True, via=via)])
-
-    def _verify_records(self, recorded: int) -> str | None:
+    def _open_base(self, run: dict[str, Any], recorded: int, via: str, should_stop) -> str | None:
+        from .reader import read_run
         try:
-            for ds in self.h5["records"].values():   # every chunk must check out (h5chunk.verify_stored)
-                h5chunk.verify_stored(ds, recorded)
+            d = read_run(self.final_path, records=False)
+            with h5py.File(self.final_path, "r") as f:
+                for ds in f["records"].values():   # every chunk must check out (h5chunk.verify_stored)
+                    h5chunk.verify_stored(ds, recorded, should_stop)
+                first = next(iter(f["records"].values()), None)
+                step = first.chunks[1] if first is not None and first.chunks else record_chunk(d.run["replicas"])
+                c0 = recorded // step * step
+                held = {n: f["records"][n][:, c0:recorded] for n in f["records"]}
+        except KeyboardInterrupt:
+            raise
+        except RunFileError as exc:
+            return str(exc)
         except Exception as exc:  # noqa: BLE001
             return reason(exc)
-        return None
+        return self._open_journal(d, run, recorded, via, step, held)
 
     @writing
-    def _trim_records(self, recorded: int) -> None:
-        for ds in self.h5["records"].values():
-            if ds.shape[1] > recorded:
-                ds.resize(recorded, axis=1)
+    def _open_journal(self, d, run, recorded, via, step, held) -> None:
+        attrs = {k: v for k, v in d.attrs.items() if isinstance(v, (str, int, float, bool))}
+        attrs.update(status="running", format=FORMAT,
+                     legs=json.dumps(json.loads(d.attrs.get("legs", "[]")) + [_leg(run, resume=True, via=via)]))
+        if d.maps:
+            self.maps = {k: np.array(v) for k, v in d.maps.items()}
+        base = {"name": os.path.basename(self.final_path), "recorded": int(recorded),
+                "sha256": state_digest(d.state)}
+        self._start(attrs, d.model, int(d.run["replicas"]), d.fields, step, base, recorded, held)
 
     # --- writing --------------------------------------------------------------
     @writing
     def append_records(self, records: dict[str, np.ndarray] | list[dict[str, np.ndarray]]) -> None:
         """Append (R, n) blocks, or consecutive parts of them (a list, in driving order).
 
-        Every chunk an append touches is encoded here and written as stored (`h5chunk`:
-        the same bytes HDF5's filters would decode, made about 4x faster), all fields'
-        chunks at once on `encode_threads` threads.  The chunk at the end, if partial,
-        is stored padded with zeros (HDF5 stores an edge chunk whole, and reads only the
-        part inside the extent); its records are kept, so that the next append rewrites
-        it whole without reading it back.  Only a chunk that spans two parts is copied.
-        Datasets of other pipelines (files of other versions) go through HDF5's filters."""
+        Every chunk an append completes is encoded here (`h5chunk`: the bytes HDF5's filters
+        would store, made about 4x faster), all fields' chunks at once on `encode_threads`
+        threads, and appended to the journal's log, never to be written again.  The records
+        of the partial chunk at the end are kept, and saved (encoded, padded) by each
+        checkpoint in its slot.  Only a chunk that spans two parts is copied."""
         parts = [records] if isinstance(records, dict) else list(records)
-        if self._record_sets is None:
-            self._record_sets = [(name, ds, ds.chunks[1] if ds.chunks else 0, ds.dtype, self._direct_ok(ds))
-                                 for name, ds in self.h5["records"].items()]
+        step = self.step
         plans, chunks = [], []
-        for name, ds, step, dtype, direct in self._record_sets:
+        end = self.end
+        for name, dtype in self.fields:
             blocks = [p[name] for p in parts if p[name].shape[1]]
             if not blocks:
                 continue
-            start = ds.shape[1]
-            if not direct:
-                plans.append((ds, _Columns(blocks, start, dtype), None))
-                continue
-            c0 = start // step * step  # the chunk the append begins in, from its start
-            if start > c0:
-                held = self._open_chunk.get(name)
-                if held is None or held.shape[1] != start - c0:  # e.g. after a resume: read it once
-                    held = ds[:, c0:start]
+            c0 = self.end // step * step  # the chunk the append begins in, from its start
+            held = self._open_chunk[name]
+            if held.shape[1]:
                 blocks.insert(0, held)
             cols = _Columns(blocks, c0, dtype)
-            offsets = list(range(c0, cols.end, step))
-            for c in offsets:
-                piece = cols.get(c, min(c + step, cols.end))
-                if piece.shape[1] < step:  # the partial chunk at the end: stored padded, its records kept
-                    padded = np.zeros((piece.shape[0], step), dtype)
-                    padded[:, :piece.shape[1]] = piece
-                    self._open_chunk[name], piece = padded[:, :piece.shape[1]], padded
-                elif c + step == cols.end:
-                    self._open_chunk.pop(name, None)
-                chunks.append(piece)  # views, mostly: the shuffle gathers
-            plans.append((ds, cols, offsets))
+            end = cols.end
+            full = list(range(c0, cols.end - step + 1, step))
+            for c in full:
+                chunks.append(cols.get(c, c + step))  # views, mostly: the shuffle gathers
+            tail = cols.end // step * step
+            self._open_chunk[name] = np.ascontiguousarray(cols.get(tail, cols.end)) if cols.end > tail \
+                else np.zeros((self.replicas, 0), dtype)
+            plans.append((name, full))
         encoded = iter(h5chunk.encode_all(chunks, RECORD_GZIP_LEVEL, self.encode_threads))
-        for ds, cols, offsets in plans:
-            start = ds.shape[1]
-            ds.resize(cols.end, axis=1)
-            if offsets is None:  # through HDF5's filters
-                ds[:, start:] = cols.get(start, cols.end)
-                continue
-            for c in offsets:
-                ds.id.write_direct_chunk((0, c), next(encoded))
+        for name, full in plans:
+            for c in full:
+                self.journal.append({"k": "chunk", "f": name, "c": c}, {"data": next(encoded)})
+        self.end = end
 
-    @staticmethod
-    def _direct_ok(ds) -> bool:
-        """Whole chunks may be written as stored only under the pipeline `h5chunk`
-        encodes, with all replicas in one chunk (files of other versions fall back)."""
-        return (h5chunk.pipeline_of(ds) == h5chunk.PIPELINE
-                and ds.chunks is not None and ds.chunks[0] == ds.shape[0])
+    def _tail(self, name: str, dtype) -> bytes | None:
+        held = self._open_chunk[name]
+        n = held.shape[1]
+        if n == 0:
+            return None
+        cached = self._tail_cache.get(name)
+        if cached is not None and cached[0] == n:
+            return cached[1]
+        padded = np.zeros((self.replicas, self.step), dtype)
+        padded[:, :n] = held
+        data = h5chunk.encode(padded, RECORD_GZIP_LEVEL)
+        self._tail_cache[name] = (n, data)
+        return data
 
     @writing
     def checkpoint(self, state: dict[str, Any], summary: dict[str, Any],
                    transient: dict[str, Any] | None = None) -> None:
-        """Save where the run stands, in one go, and flush: the state (heights, grains,
-        totals, start_totals, recorded, target, transient_done) with its checksum, the
-        summary and, when given, the transient trace.  A file cut off after this is
-        consistent up to here."""
+        """Save where the run stands, in one go, into the slot not holding the last checkpoint:
+        the state (heights, thresholds where held, grains, totals, start_totals, recorded,
+        target, transient_done) with its checksum, the records of the partial chunk at the
+        end, the maps, the summary and, when given, the transient trace (appended to the
+        log).  A journal cut off after this reads back to here, whatever came after."""
         if transient is not None:
-            self._write_transient(transient)
-        st = self.h5["state"]
-        st["height"][...] = state["heights"]
+            arrays = {k: np.asarray(v, np.float64) for k, v in transient.items() if isinstance(v, (list, np.ndarray))}
+            attrs = _json_safe({k: v for k, v in transient.items() if k not in arrays})
+            self.trace_at, _ = self.journal.append({"k": "trace", "attrs": attrs}, arrays)
+        arrays: dict[str, Any] = {"state/height": np.asarray(state["heights"], np.int32)}
         if state.get("thresholds") is not None:
-            st["threshold"][...] = state["thresholds"]
-        st["grains"][...] = state["grains"]
+            arrays["state/threshold"] = np.asarray(state["thresholds"], np.int32)
+        arrays["state/grains"] = np.asarray(state["grains"], np.int64)
         for name in TOTAL_FIELDS:
-            st["totals"][name][...] = state["totals"][name]
+            arrays[f"state/totals/{name}"] = np.asarray(state["totals"][name], np.int64)
         if state["start_totals"] is not None:
-            if "start_totals" not in st:
-                g = st.create_group("start_totals")
-                for name in TOTAL_FIELDS:
-                    _dataset(g, name, data=np.asarray(state["start_totals"][name], np.int64))
-        elif "start_totals" in st:
-            del st["start_totals"]
-        st.attrs["recorded"] = int(state["recorded"])
-        st.attrs["target"] = int(state["target"])
-        st.attrs["transient_done"] = bool(state["transient_done"])
-        st.attrs["sha256"] = state_digest(state)
-        g = self.h5["summary"]
-        for k, v in summary.items():
-            g.attrs[k] = v
-        self.h5.flush()
-
-    def _write_transient(self, info: dict[str, Any]) -> None:
-        if "transient" in self.h5:
-            del self.h5["transient"]
-        g = self.h5.create_group("transient")
-        for k, v in info.items():
-            if isinstance(v, (list, np.ndarray)):
-                _dataset(g, k, data=np.asarray(v, np.float64), maxshape=(None,))
-            else:
-                g.attrs[k] = v
+            for name in TOTAL_FIELDS:
+                arrays[f"state/start_totals/{name}"] = np.asarray(state["start_totals"][name], np.int64)
+        tail = {}
+        for name, dtype in self.fields:
+            data = self._tail(name, dtype)
+            if data is not None:
+                arrays[f"tail/{name}"], tail[name] = data, self._open_chunk[name].shape[1]
+        if self.maps is not None:
+            arrays.update({f"maps/{k}": v for k, v in self.maps.items()})
+        meta = {"state": {"recorded": int(state["recorded"]), "target": int(state["target"]),
+                          "transient_done": bool(state["transient_done"]), "sha256": state_digest(state)},
+                "summary": _json_safe(summary), "tail": tail, "tail_column": self.end // self.step * self.step,
+                "trace": self.trace_at, "frames": self.frames_at}
+        self.journal.checkpoint(meta, arrays)
 
     @writing
     def update_maps(self, maps: np.ndarray, sizes: np.ndarray, grains: np.ndarray) -> None:
-        """Keep, per replica, the larger of the stored and the new largest avalanche."""
-        g = self.h5["maps"]
-        better = sizes > g["size"][()]
+        """Keep, per replica, the larger of the kept and the new largest avalanche."""
+        better = sizes > self.maps["size"]
         if better.any():
-            count = g["count"][()]
-            count[better] = maps[better]
-            g["count"][...] = count
-            g["size"][...] = np.where(better, sizes, g["size"][()])
-            g["grain"][...] = np.where(better, grains, g["grain"][()])
+            self.maps["count"][better] = maps[better]
+            self.maps["size"] = np.where(better, sizes, self.maps["size"])
+            self.maps["grain"] = np.where(better, grains, self.maps["grain"])
 
     @writing
     def write_frames(self, frames, record: dict[str, int], replica: int, grain: int) -> None:
         """One avalanche, step by step: counts so far and the sites toppling in each step."""
-        g = self.h5.create_group("frames")
         count = np.stack([c for c, _ in frames]).astype(np.int32)
         toppling = np.stack([a for _, a in frames]).astype(np.uint8)
-        _dataset(g, "count", data=count, compression="gzip", compression_opts=4)
-        _dataset(g, "toppling", data=toppling, compression="gzip", compression_opts=4)
-        g.attrs.update(replica=replica, grain=grain, record=json.dumps(record))
+        self.frames_at, _ = self.journal.append(
+            {"k": "frames", "attrs": {"replica": int(replica), "grain": int(grain), "record": json.dumps(record)}},
+            {"count": count, "toppling": toppling})
 
     # --- finishing ------------------------------------------------------------
+    def commit(self, status: str, should_stop: Callable[[], bool] | None = None) -> str | None:
+        """Fold the journal's last checkpoint into the run file (`fold`: a new file renamed into
+        place) with `status`, and remove the journal; None.  After a stop (status
+        "interrupted") a fold of more than FOLD_ON_STOP_BYTES is not made: the journal is
+        closed as it is, for the next --resume to fold, and a line saying so is returned.
+        A stop during the fold (`should_stop`) abandons the fold the same way."""
+        self.journal.close()
+        if status == "interrupted" and fold_bytes(self.temp_path) > FOLD_ON_STOP_BYTES:
+            return self._left()
+        try:
+            self._fold(status, should_stop)
+        except KeyboardInterrupt:
+            return self._left()
+        try:
+            os.remove(self.temp_path)
+        except OSError:
+            pass
+        return None
+
+    def _left(self) -> str:
+        return (f"its last checkpoint is in {os.path.basename(self.temp_path)}, which the next --resume "
+                f"folds into {os.path.basename(self.final_path)}")
+
     @writing
-    def commit(self, status: str) -> None:
-        """Close the file with `status` and move it into place (atomic rename)."""
-        self.h5.attrs["status"] = status
-        self.h5.close()
-        os.replace(self.temp_path, self.final_path)
+    def _fold(self, status: str, should_stop) -> None:
+        def opened(h5):
+            self.h5 = h5
+        try:
+            fold(self.temp_path, self.final_path, status, should_stop, on_open=opened)
+        finally:
+            self.h5 = None
 
     def _detach(self) -> None:
-        """Point the failed file's descriptor at a scratch file in memory.
+        """Point a failed fold's descriptor at a scratch file in memory.
 
         After a failed write HDF5 still has data to flush: each later flush
         fails again (on closing, on freeing an object), and a file it cannot
-        close crashes the interpreter at exit.  The copy is dropped anyway, so
+        close crashes the interpreter at exit.  The fold is dropped anyway, so
         its last writes go to memory, where they succeed unless a file size
         limit (`ulimit -f`) refuses them too; then `unclosed_files` says so.
         """
@@ -349,8 +333,13 @@ class RunWriter:
         except Exception:  # noqa: BLE001 (no descriptor to redirect: close as it is)
             pass
 
+    def close_as_is(self) -> None:
+        """The run is gone without commit or abandon: leave the journal as it stands."""
+        if self.journal is not None:
+            self.journal.close()
+
     def abandon(self) -> None:
-        """Drop the private copy; the file at the final path is untouched."""
+        """Drop the journal; the file at the final path is untouched."""
         self._detach()
         h5, self.h5 = self.h5, None
         try:
@@ -359,6 +348,8 @@ class RunWriter:
                     h5.close()
                 except Exception:  # noqa: BLE001
                     UNCLOSED.append(self.temp_path)
+            if self.journal is not None:
+                self.journal.close()
         finally:
             try:
                 os.remove(self.temp_path)
