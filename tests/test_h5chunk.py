@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from taichi_slides import ModelConfig, RunConfig, h5chunk, schema
-from taichi_slides.recorder.layout import record_chunk
+from taichi_slides.recorder.layout import record_chunk, state_digest
 from taichi_slides.recorder.reader import read_run
 from taichi_slides.recorder.writer import RunWriter
 from taichi_slides.schema import RECORD_DTYPES, RECORD_FIELDS, TOTAL_FIELDS
@@ -119,35 +119,40 @@ def test_appends_of_any_alignment_store_exactly_the_records(tmp_path, compressor
         want = np.concatenate([b[k] for b in blocks], axis=1)
         assert data.records[k].dtype == RECORD_DTYPES[k]
         assert np.array_equal(data.records[k], want), k
-    # chunks touched by the appends, which end at 100, step, 4 step + 17, 4 step + 22,
-    # 5 step + 22, 7 step and 7 step + 1: 1 + 1 + 4 + 1 + 2 + 2 + 1
-    assert len(encoded) == 12 * len(RECORD_FIELDS)
+    # format 3: every chunk is encoded once, when it is whole (7 of them), and the partial one
+    # at the end once more by the checkpoint (into the journal's slot), padded: 8 per field
+    assert len(encoded) == 8 * len(RECORD_FIELDS)
     assert all(shape == (2, step) for shape in encoded)
     assert filtered == []
 
 
 def test_other_pipelines_fall_back_to_hdf5s_filters(tmp_path, monkeypatch):
-    """A records dataset made without shuffle (as by another version) is written by HDF5."""
+    """A records dataset made without shuffle (as by another version) is continued by HDF5's
+    filters when the journal of a resume is folded into it."""
     step = record_chunk(1)
-    w = new_writer(tmp_path / "run.h5", replicas=1)
-    del w.h5["records"]["mass"]
-    w.h5["records"].create_dataset("mass", shape=(1, 0), maxshape=(1, None), dtype=np.int64,
-                                   chunks=(1, step), compression="gzip", fletcher32=True)
-    calls = []
-    real_encode = h5chunk.encode
-    monkeypatch.setattr(h5chunk, "encode", lambda chunk, level: calls.append(1) or real_encode(chunk, level))
-    recs = random_records(np.random.default_rng(7), 1, 2 * step)
-    w.append_records(recs)
-    finish(w, 1, 2 * step)
-    assert len(calls) == 2 * (len(RECORD_FIELDS) - 1)  # every dataset but mass
-    data = read_run(str(tmp_path / "run.h5"))
-    assert all(np.array_equal(data.records[k], recs[k]) for k in RECORD_FIELDS)
+    path = tmp_path / "run.h5"
+    first = random_records(np.random.default_rng(7), 1, step + 5)
+    w = new_writer(path, replicas=1)
+    w.append_records(first)
+    finish(w, 1, step + 5)
+    with h5py.File(path, "r+") as f:
+        del f["records"]["mass"]
+        f["records"].create_dataset("mass", data=first["mass"], maxshape=(1, None), chunks=(1, step),
+                                    compression="gzip", fletcher32=True)
+    run = RunConfig(grains=1, replicas=1, seed=1).to_dict()
+    w = RunWriter.reopen(str(path), run, step + 5)
+    more = random_records(np.random.default_rng(8), 1, 2 * step)
+    w.append_records(more)
+    finish(w, 1, 3 * step + 5)
+    data = read_run(str(path))
+    assert all(np.array_equal(data.records[k], np.concatenate([first[k], more[k]], axis=1)) for k in RECORD_FIELDS)
+    with h5py.File(path, "r") as f:
+        assert h5chunk.pipeline_of(f["records"]["mass"]) != h5chunk.PIPELINE
 
 
 def test_resume_that_trims_records_then_appends_whole_chunks(tmp_path):
-    """A resume reads every chunk (into HDF5's chunk cache) and drops records beyond the
-    saved state; whole chunks written as stored over the dropped ones must win over any
-    cached copy, in this session and in the file."""
+    """Records beyond the saved state (files before format 3) are dropped by a resume; the
+    chunks of the journal replace them in the folded file."""
     step = record_chunk(2)
     rng = np.random.default_rng(8)
     first = random_records(rng, 2, 3 * step + 5)
@@ -156,13 +161,15 @@ def test_resume_that_trims_records_then_appends_whole_chunks(tmp_path):
     w.append_records(first)
     finish(w, 2, 3 * step + 5)
     kept = step + 7  # the saved state says this many: the rest is dropped on resume
+    d = read_run(str(path), records=False)
+    with h5py.File(path, "r+") as f:   # as a format 2 file cut off between records and state
+        f["state"].attrs["recorded"] = kept
+        f["state"].attrs["sha256"] = state_digest({**d.state, "recorded": kept})
     run = RunConfig(grains=1, replicas=2, seed=1).to_dict()
     w = RunWriter.reopen(str(path), run, kept)
     more = random_records(rng, 2, 3 * step)
     w.append_records(more)
     want = {k: np.concatenate([first[k][:, :kept], more[k]], axis=1) for k in RECORD_FIELDS}
-    for k in RECORD_FIELDS:  # read back through the open file's cache
-        assert np.array_equal(w.h5["records"][k][()], want[k]), k
     finish(w, 2, kept + 3 * step)
     data = read_run(str(path))
     assert all(np.array_equal(data.records[k], want[k]) for k in RECORD_FIELDS)

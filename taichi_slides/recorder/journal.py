@@ -59,11 +59,15 @@ class NoCheckpoint(RunFileError):
 
 
 def is_journal(path: str) -> bool:
+    """Does the file at `path` start as a journal?  A partial (`.partial-` in its name) cut off
+    before its magic was whole (an empty file: its run was killed at once) counts as one."""
     try:
         with open(path, "rb") as fh:
-            return fh.read(len(MAGIC)) == MAGIC
+            head = fh.read(len(MAGIC))
     except OSError:
         return False
+    return head == MAGIC or (len(head) < len(MAGIC) and MAGIC.startswith(head)
+                             and ".partial-" in os.path.basename(path))
 
 
 # --- frames ----------------------------------------------------------------------------------
@@ -225,7 +229,9 @@ class Checkpoint:
 
 def read_header(fd: int, path: str) -> dict[str, Any]:
     pre = os.pread(fd, _PRE.size, 0)
-    if len(pre) < _PRE.size or pre[:len(MAGIC)] != MAGIC:
+    if len(pre) < _PRE.size and MAGIC.startswith(pre[:len(MAGIC)]):
+        raise NoCheckpoint(f"{path}: its run was cut off before its journal's header was written")
+    if pre[:len(MAGIC)] != MAGIC:
         raise RunFileError(f"{path} is not a run journal")
     _, n, digest = _PRE.unpack(pre)
     raw = os.pread(fd, n, _PRE.size)
