@@ -121,7 +121,8 @@ class _Pools:
         d = read_run(path, records=self.in_memory, live=True)
         d.live = True
         if int(d.state.get("recorded", 0)) == 0:   # nothing recorded yet: RUN.h5 may hold more
-            raise RunFileError(f"{path} has no recorded grains yet")
+            from .recorder.journal import NoCheckpoint
+            raise NoCheckpoint(f"{path} has no recorded grains yet")
         return d
 
     def __call__(self, runs):

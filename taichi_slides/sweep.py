@@ -45,9 +45,9 @@ import time
 from typing import Any
 
 from .config import ConfigError
-from .recorder.live import pid_alive
+from .recorder.claim import claimed_by
 from .recorder.reader import read_run
-from .recorder.recovery import clear_open_for_write
+from .recorder.recovery import recover_partial
 from .scenes import SCENES
 
 try:
@@ -284,22 +284,14 @@ def resolve(point: Point, directory: str) -> None:
 
 
 def adopt_partial(point: Point) -> str | None:
-    """A point killed without a chance to clean up (SIGKILL, power loss) leaves
-    FILE.partial-PID; when its process is gone, rename the newest such file to FILE
-    so that it is continued (docs/reliability.md's manual recipe).  Only for runs on this
-    host: a PID says nothing about another machine's processes."""
-    folder, base = os.path.split(point.file)
-    found = []
-    for name in os.listdir(folder or "."):
-        m = re.fullmatch(re.escape(base) + r"\.partial-(\d+)", name)
-        if m and not pid_alive(int(m.group(1))):
-            found.append(os.path.join(folder, name))
-    if not found or os.path.lexists(point.file):
+    """A point killed without a chance to clean up (SIGKILL, power loss, a node lost) leaves
+    FILE.partial-HOST-PID; when its writer is gone (this host: its pid; another host: nobody
+    holds FILE's claim), its last checkpoint becomes FILE (`recorder.recovery.recover_partial`:
+    a journal is folded, an HDF5 partial of an older version renamed) so that it is continued.
+    Returns the line saying what was done, or None."""
+    if claimed_by(point.file) is not None:
         return None
-    newest = max(found, key=os.path.getmtime)
-    clear_open_for_write(newest)   # a writer killed outright leaves it marked open (recorder.recovery)
-    os.rename(newest, point.file)
-    return newest
+    return recover_partial(point.file)
 
 
 def probe(point: Point) -> None:
@@ -470,8 +462,8 @@ def _run_points(points: list[Point], directory: str, header: dict, client, worke
         if p.config is not None:
             adopted = adopt_partial(p) if not scheduler else None
             probe(p)
-            if adopted and p.status == "pending":
-                p.note = f"continued from {os.path.basename(adopted)}, left by a killed run"
+            if adopted and adopted.startswith("adopted ") and p.status == "pending":
+                p.note = f"continued from {adopted.split()[1].rstrip(',')}, left by a killed run"
     index = _Index(directory, header, points)
     todo = [p for p in points if p.status == "pending"]
     index.write()

@@ -100,3 +100,37 @@ def test_analyze_of_a_file_nobody_writes_says_nothing_extra(tmp_path, capsys):
 def test_watch_must_be_positive(tmp_path, capsys):
     assert analyze.main([str(tmp_path / "x.h5"), "--watch", "0"]) == 2
     assert capsys.readouterr().err.strip() == "error: --watch must be a number of seconds > 0, got 0"
+
+
+@pytest.mark.slow
+def test_live_reads_of_a_first_leg_at_default_settings(tmp_path):
+    """A first leg at L = 128 with the default checkpoint interval, read as a user reads it
+    (`analyze RUN.h5` while RUN.h5 does not exist yet): before anything is recorded the reader
+    says so in one line, and once it has, at least 19 reads in 20 get numbers (issue 33)."""
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    out = tmp_path / "live.h5"
+    w = subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", "--L", "128", "--mu0", "0.7",
+                          "--grains", "100000000", "--replicas", "2", "--seed", "5", "--init", "random",
+                          "--quiet", "--out", str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        early, reads, deadline = [], [], time.time() + 600
+        while len(reads) < 20 and time.time() < deadline and w.poll() is None:
+            o, e = io.StringIO(), io.StringIO()
+            with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+                rc = analyze.main([str(out), "--json"])
+            if rc == 0:
+                assert "read its last checkpoint" in e.getvalue() and json.loads(o.getvalue())["L"] == 128
+                reads.append(True)
+            elif reads:
+                reads.append(False)
+            else:   # nothing recorded yet (its transient): one line that says so
+                early.append(e.getvalue().strip())
+            time.sleep(0.5)
+        assert w.poll() is None and not out.exists()
+        assert sum(reads) >= 19 and len(reads) == 20, (reads, early)
+        assert all(len(x.splitlines()) == 1 and ("not checkpointed any records yet" in x or "no run file yet" in x
+                                                 or "does not exist" in x) for x in early), early
+    finally:
+        w.terminate()
+        w.wait(timeout=120)

@@ -119,8 +119,8 @@ def read_newest(path: str, read: Callable[[str, bool], T], tries: int = TRIES,
             return out, f"{path}: a run is writing it; read its last checkpoint, {os.path.basename(part)}"
         except NoCheckpoint:
             if not os.path.exists(path):
-                raise RunFileError(f"{path}: a run is writing it and has not completed its first "
-                                   "checkpoint yet; try again in a few seconds") from None
+                raise RunFileError(f"{path}: a run is writing it and has not checkpointed any records "
+                                   "yet; try again in a few seconds") from None
             return read(path, False), (f"{path}: a run is writing it and has not checkpointed yet; "
                                        f"read {os.path.basename(path)}")
         except RunFileError as exc:
