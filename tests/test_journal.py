@@ -23,8 +23,9 @@ STEP = 64   # grains per record chunk here (small files: every cut is read back)
 
 @pytest.fixture(autouse=True)
 def small_chunks(monkeypatch):
-    from taichi_slides.recorder import writer
+    from taichi_slides.recorder import fold, writer
     monkeypatch.setattr(writer, "record_chunk", lambda replicas: STEP)
+    monkeypatch.setattr(fold, "record_chunk", lambda replicas: STEP)
 
 
 def dead_pid() -> int:
@@ -176,3 +177,46 @@ def test_a_fold_stopped_midway_leaves_file_and_journal_whole(tmp_path):
     assert sorted(os.listdir(tmp_path)) == [os.path.basename(w.temp_path)]   # no half-made file
     fold(w.temp_path, str(out), "complete")
     assert read_run(str(out)).state["recorded"] == 3 * STEP
+
+
+def test_a_stop_abandons_a_resumes_check_and_a_fold_within_a_chunk(tmp_path):
+    """SIGINT/SIGTERM during a resume's check of its file, or during the fold at its end: the
+    check asks the stop before every chunk and the fold between chunks and 64 MiB pieces of its
+    copy, so either is abandoned at once (well within 2 s), the file untouched, nothing half-made
+    left beside it (a fold's journal stays, for the next --resume)."""
+    import hashlib
+    import time
+    rng = np.random.default_rng(5)
+    out = tmp_path / "big.h5"
+    w = new_writer(out)
+    n = 400 * STEP
+    for _ in range(4):
+        w.append_records(records(rng, n // 4))
+    w.checkpoint(state(rng, n), {})
+    w.commit("interrupted")
+    before = hashlib.sha256(out.read_bytes()).hexdigest()
+    run = RunConfig(grains=10 ** 6, replicas=R, seed=1, record=FIELDS).to_dict()
+    for when in (1, 50, 700):   # the stop comes at the check's 1st, 50th or 700th look
+        looks, stopped = [], []
+
+        def should_stop():
+            looks.append(1)
+            if len(looks) >= when and not stopped:
+                stopped.append(time.perf_counter())
+            return bool(stopped)
+        with pytest.raises(KeyboardInterrupt):
+            RunWriter.reopen(str(out), run, n, should_stop=should_stop)
+        assert time.perf_counter() - stopped[0] < 2.0
+        assert os.listdir(tmp_path) == ["big.h5"]
+    w = RunWriter.reopen(str(out), run, n)
+    w.append_records(records(rng, 10))
+    w.checkpoint(state(rng, n + 10), {})
+    looks = []
+    note = w.commit("complete", should_stop=lambda: looks.append(1) or len(looks) > 1)
+    assert "which the next --resume folds into big.h5" in note
+    assert sorted(os.listdir(tmp_path)) == sorted(["big.h5", os.path.basename(w.temp_path)])
+    assert hashlib.sha256(out.read_bytes()).hexdigest() == before
+    from taichi_slides.recorder.claim import host_name
+    os.rename(w.temp_path, f"{out}.partial-{host_name()}-{dead_pid()}")   # the run has exited since
+    assert recover_partial(str(out)).startswith("adopted ")   # the next resume folds it
+    assert read_run(str(out)).state["recorded"] == n + 10 and os.listdir(tmp_path) == ["big.h5"]
