@@ -135,10 +135,17 @@ class _Stop:
     """Asks the run to stop: a signal arrived, or (tests) `limit` batches were recorded."""
 
     def __init__(self, limit: int | None):
-        self.signal, self.batches, self.limit = None, 0, limit
+        self.signal, self.batches, self.limit, self.count = None, 0, limit, 0
 
     def handler(self, signum, frame):
         self.signal = signum
+        self.count += 1
+
+    def since(self):
+        """A callable that says whether a signal arrived after this call (what abandons the fold
+        of the end: the signal that stopped the run does not)."""
+        seen = self.count
+        return lambda: self.count > seen
 
     def __call__(self) -> bool:
         return self.signal is not None or (self.limit is not None and self.batches >= self.limit)
@@ -360,7 +367,7 @@ class _Run:
                     self.record()
             finished = p.transient_done and p.recorded >= p.target
             summary = self.checkpoint()
-            note = self.writer.commit("complete" if finished else "interrupted", self.stop.signalled)
+            note = self.writer.commit("complete" if finished else "interrupted", self.stop.since())
         except BaseException:
             self.writer.abandon()
             raise
