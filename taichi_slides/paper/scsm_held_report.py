@@ -75,6 +75,9 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
              "`redraw = step`, is [scsm.md](scsm.md). Made by `python scripts/reproduce.py --scsm-held` "
              f"({data['mode']} plan; {wall:.0f} s wall, load {load}). Errors: value ± stat ± sys (L -> inf "
              "from the local-in-L exponents, docs/analysis.md).", "",
+             "**Statistics:** the relative stat error of <mass^4> at each configuration's largest L is "
+             f"{statistics(data) or '-'}, against a target of 2 %: the rare system-wide avalanches dominate the "
+             "high moments (see the steady-state table below), so the exponents carry large errors.", "",
              "## Is it critical?", "", f"Rule: {CRITICAL_RULE}.", "",
              "| configuration | L | verdict | why |", "|---|---|---|---|"]
     for k in sorted(cfgs):
@@ -108,13 +111,15 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
     for label, D, tau in neighbours(media_dir):
         lines.append(f"| {label} | {_e(D)} | {_e(tau)} |")
     lines += ["", "## The stationary slope profile and the steady state", "",
-              "| configuration | L | bulk mean slope | bulk larger slope | steady (halves, <J>) |", "|---|---|---|---|---|"]
+              "| configuration | L | bulk mean slope | bulk larger slope | steady (halves, <J>) | rel. stat error of <mass^4> |",
+              "|---|---|---|---|---|---|"]
     for k in sorted(cfgs):
         for L, d in sorted(cfgs[k]["per_L"].items(), key=lambda kv: int(kv[0])):
             st = d["steady"]
             lines.append(f"| {_key(k)} | {L} | {_e(d['profile']['bulk_slope'])} | {_e(d['profile']['bulk_larger'])} | "
                          f"{'yes' if st['ok'] else 'NO'} (drift {st['drift']:+.4f} ± {st['drift_se']:.4f}; "
-                         f"<J> {st['J']['value']:.4f} ± {st['J']['error']:.4f}) |")
+                         f"<J> {st['J']['value']:.4f} ± {st['J']['error']:.4f}) | "
+                         f"{100 * (d.get('q4_error') or {}).get('mass', float('nan')):.2f} % |")
     lines += ["", "![distributions](scsm_held_distributions.png)", "", "![tau_eff](scsm_held_tau_eff.png)", "",
               "![exponents](scsm_held_exponents.png)", "", "![profile](scsm_held_profile.png)", "",
               "![outflow](scsm_held_outflow.png)", "", "## Cost", "",
@@ -125,8 +130,61 @@ def report(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> 
     return "\n".join(lines) + "\n"
 
 
+RESULTS_HEADING = "## Section for media/results.md"
+
+
+def statistics(data: Mapping[str, Any]) -> str:
+    """The relative stat error of <mass^4> at each configuration's largest L, as text."""
+    parts = []
+    for k in sorted(data["configs"]):
+        per_L = data["configs"][k]["per_L"]
+        L = max(per_L, key=int)
+        e = (per_L[L].get("q4_error") or {}).get("mass")
+        if e is not None:
+            parts.append(f"{100 * e:.0f} % ({_key(k)}, L = {L})")
+    return ", ".join(parts)
+
+
+def results_section(data: Mapping[str, Any], media_dir: Path) -> str:
+    """The short section "Beyond the paper: held thresholds" of media/results.md: the 1D control
+    (oslo.json, where it ran) and the 2D verdicts."""
+    s = summary(data)
+    cfgs = data["configs"]
+    lines = ["## Beyond the paper: the critical-slope model with held thresholds (Oslo type)", "",
+             "scsm with `redraw = toppling` (thresholds held until a site topples; docs/MODEL.md), issue 30. "
+             "Value ± stat ± sys."]
+    oslo = _json(media_dir / "oslo.json")
+    if oslo:
+        t = oslo.get("slope_trend") or {}
+        lines += ["", f"- The control, the 1D Oslo model ([oslo.md](oslo.md), L = "
+                      f"{min(r['L'] for r in oslo['checks'])} … {max(r['L'] for r in oslo['checks'])}): mean slope "
+                      f"z_inf = {_e(t.get('z_inf'), 4)} (published 1.733); D of mass {_e(oslo['mass']['D'])} (2.25), "
+                      f"tau of mass {_e(oslo['mass']['tau'])} (1.55)."]
+    verdicts = "; ".join(f"{_key(k)}: {v['verdict']}" for k, v in sorted(s["verdicts"].items()))
+    lines += ["", f"- The 2D model ([scsm_held.md](scsm_held.md)), criticality by the rule of scsm.md: {verdicts}."]
+    base = cfgs.get((0.5, 4, "open"))
+    if base:
+        f = base["fss"] or {}
+        lines += ["", "- Exponents at p = 0.5, sigma_2 = 4, open (L -> inf): " + "; ".join(
+            f"{obs}: D = {_e((f.get(obs) or {}).get('D'))}, tau = {_e((f.get(obs) or {}).get('tau'))}"
+            for obs in OBSERVABLES) + "."]
+    worst = statistics(data)
+    if worst:
+        lines.append(f"- Statistics are short of the target: the relative stat error of <mass^4> at each "
+                     f"configuration's largest L is {worst} (target <= 2 %): the rare system-wide avalanches "
+                     f"dominate the high moments, so every exponent above carries large errors and the scaling "
+                     f"verdicts stay undecided.")
+    for name, what in (("p", "p"), ("gap", "the gap sigma_2 - sigma_1")):
+        if name in s and "mass" in s[name]:
+            same = all(c["all_same"] for c in s[name]["mass"].values())
+            lines.append(f"- Along {what}: the mass's D and tau {'agree within 2 total errors' if same else 'differ'}.")
+    return "\n".join(lines) + "\n"
+
+
 def write(data: Mapping[str, Any], media_dir: Path, wall: float, load: str) -> None:
-    (media_dir / "scsm_held.md").write_text(report(data, media_dir, wall, load))
+    text = report(data, media_dir, wall, load)
+    text += f"\n{RESULTS_HEADING}\n\n```markdown\n{results_section(data, media_dir)}```\n"
+    (media_dir / "scsm_held.md").write_text(text)
     out = {"configs": {_key(k): v for k, v in data["configs"].items()}, "summary": {
         **{k: v for k, v in summary(data).items() if k != "verdicts"},
         "verdicts": {_key(k): v for k, v in summary(data)["verdicts"].items()}},
