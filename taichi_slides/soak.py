@@ -19,6 +19,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .recorder.errors import RunFileError
+from .recorder.journal import is_journal, open_checkpoint
 from .recorder.reader import iter_records, read_run
 
 SIGNALS = (signal.SIGKILL, signal.SIGTERM, signal.SIGINT)
@@ -97,52 +99,173 @@ def compare(a: str, b: str) -> dict[str, bool]:
     return out
 
 
+MODES = ("mixed", "sigkill", "walltime", "fold")
+TAKEN_S = 2.0       # a SIGINT or SIGTERM is honoured when the run has exited this long after it
+KILL_WAIT_S = 30.0  # SLURM's KillWait: the walltime pairs' SIGKILL comes at most this long after the SIGTERM
+POLL_S = 0.1        # how often a leg's newest checkpoint is looked at
+
+
+def _journal_partials(path: str) -> list[str]:
+    return [q for q in _partials(path) if is_journal(q)]
+
+
+def _newest_checkpoint(path: str) -> tuple[int, int] | None:
+    """(seq, recorded) of the newest complete checkpoint of the run's journal, or None."""
+    best = None
+    for q in _journal_partials(path):
+        try:
+            with open_checkpoint(q, scan=False) as cp:
+                seen = (int(cp.meta["seq"]), cp.recorded)
+        except (RunFileError, OSError, KeyError):
+            continue   # no checkpoint yet, or gone meanwhile (the run folded and renamed it)
+        best = seen if best is None or seen > best else best
+    return best
+
+
+class _Watch:
+    """A leg's checkpoints as they appear: (seq, recorded, time first seen)."""
+
+    def __init__(self, path: str):
+        self.path, self.seen = path, []
+
+    def look(self) -> None:
+        now = _newest_checkpoint(self.path)
+        if now is not None and (not self.seen or now[0] > self.seen[-1][0]):
+            self.seen.append((now[0], now[1], time.perf_counter()))
+
+    def wait(self, p: subprocess.Popen, seconds: float) -> bool:
+        """Watch for `seconds` or until `p` exits; True if it exited."""
+        end = time.perf_counter() + seconds
+        while True:
+            self.look()
+            left = end - time.perf_counter()
+            if left <= 0:
+                return p.poll() is not None
+            try:
+                p.wait(timeout=min(POLL_S, left))
+                return True
+            except subprocess.TimeoutExpired:
+                pass
+
+    def rate(self) -> float | None:
+        """Grains per replica per second between the first and last checkpoint seen."""
+        if len(self.seen) < 2 or self.seen[-1][2] <= self.seen[0][2]:
+            return None
+        return (self.seen[-1][1] - self.seen[0][1]) / (self.seen[-1][2] - self.seen[0][2])
+
+    def intervals(self) -> list[float]:
+        return [b[2] - a[2] for a, b in zip(self.seen, self.seen[1:])]
+
+
+def _stop(p: subprocess.Popen, sig: int, watch: _Watch, kill_after: float) -> dict[str, Any]:
+    """Send `sig` (then SIGKILL after `kill_after` s if the run is still there); what happened."""
+    out: dict[str, Any] = {"signal": signal.Signals(sig).name}
+    t = time.perf_counter()
+    if sig != signal.SIGKILL:
+        p.send_signal(sig)
+        exited = watch.wait(p, kill_after)
+        out["exit_s"] = time.perf_counter() - t if exited else None
+        if exited:
+            return out
+        out["masks"] = _signal_masks(p.pid) or {"masks": "unreadable"}
+        out["killed_after_s"] = kill_after
+    watch.look()
+    before = watch.seen[-1] if watch.seen else None
+    t_kill = time.perf_counter()
+    p.kill()
+    p.wait()
+    out["sigkill"] = True
+    # what the kill cost: the time since the newest checkpoint seen (a checkpoint completed
+    # within the last POLL_S may be missed, so this errs long), and whether that checkpoint survived
+    out["lost_s"] = t_kill - before[2] if before else None
+    out["seq_before"] = before[0] if before else None
+    after = _newest_checkpoint(watch.path)
+    out["seq_after"] = after[0] if after else None
+    out["checkpoint_kept"] = before is None or after is None or after[0] >= before[0]
+    return out
+
+
 def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s: float = 2.0,
-         max_s: float = 12.0, env: dict | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Kill the run `faults` times at random moments (uniform in [min_s, max_s] after each
-    start), resuming each time, then let it finish; run it once more in one go; compare."""
+         max_s: float = 12.0, env: dict | None = None, log: Callable[[str], None] = print,
+         mode: str = "mixed", base_grains: int | None = None) -> dict[str, Any]:
+    """Stop the run `faults` times at random moments (uniform in [min_s, max_s] after each
+    start), resuming each time, then let it finish; run it once more in one go; compare.
+
+    mode: mixed (SIGKILL, SIGTERM, SIGINT drawn), sigkill (SIGKILL only), walltime (SIGTERM,
+    then SIGKILL after a delay uniform in [0, 30] s if the run is still there, as SLURM ends a
+    job), fold (first an uncut run of `base_grains` grains makes the file, then every leg is a
+    resume of it, stopped by SIGKILL or SIGTERM: the stops land in the resumes' folds of that file
+    into a new one)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}")
     rng = random.Random(seed)
     ref, path = os.path.join(folder, "once.h5"), os.path.join(folder, "soak.h5")
     for p in (ref, path, *_partials(path), *_partials(ref)):
         if os.path.exists(p):
             raise FileExistsError(f"{p} exists: give the soak an empty --dir")
     legs: list[dict[str, Any]] = []
+    first = list(run_args)
+    t_base = 0.0
+    if mode == "fold":
+        if not base_grains:
+            raise ValueError("fold mode needs base_grains")
+        grains = _flag(run_args, "--grains")
+        base = _with_flag(run_args, "--grains", str(base_grains))
+        t = time.perf_counter()
+        q = _simulate([*base, "--out", path], env)
+        _, err = q.communicate()
+        if q.returncode != 0:
+            raise RuntimeError(f"the base run failed: {err.strip()[-500:]}")
+        t_base = time.perf_counter() - t
+        log(f"base file: {os.path.getsize(path) / 1e9:.2f} GB, {base_grains} grains, {t_base:.0f} s")
+        first = ["--resume", "--grains", str(int(grains) - base_grains)]
     t0 = time.perf_counter()
+    started = False
     while True:
-        if legs and _done(path):   # complete (perhaps killed after its last rename, before it exited)
+        if started and _done(path):   # complete (perhaps killed after its last rename, before it exited)
             break
-        resume = os.path.exists(path) or bool(_partials(path))
+        resume = started or mode == "fold"
+        resume = resume and (os.path.exists(path) or bool(_partials(path)))
         size = os.path.getsize(path) if os.path.exists(path) else 0
+        if not started:
+            args = [*first, "--out", path] if mode == "fold" else [*run_args, "--out", path]
+        else:
+            args = ["--resume", "--out", path] if resume else [*run_args, "--out", path]
         start = time.perf_counter()
-        p = _simulate(["--resume", "--out", path] if resume else [*run_args, "--out", path], env)
+        watch = _Watch(path)
+        p = _simulate(args, env)
+        started = True
         leg: dict[str, Any] = {"resume": resume, "file_bytes": size, "signal": None}
-        if len([g for g in legs if g["signal"]]) < faults:
-            try:
-                p.wait(timeout=rng.uniform(min_s, max_s))
-            except subprocess.TimeoutExpired:
-                sig = rng.choice(SIGNALS)
-                leg["lost_s"] = _since_last_write(path) if sig == signal.SIGKILL else 0.0
-                p.send_signal(sig)
-                leg["signal"] = signal.Signals(sig).name
-                if sig != signal.SIGKILL:
-                    try:
-                        p.wait(timeout=GRACE_S)
-                    except subprocess.TimeoutExpired:  # the run did not take it: say so, then kill
-                        leg["lost"] = _signal_masks(p.pid) or {"masks": "unreadable"}
-                        leg["lost_s"] = _since_last_write(path)
-                        p.kill()
+        if len([g for g in legs if g["signal"]]) < faults and not watch.wait(p, rng.uniform(min_s, max_s)):
+            if mode == "mixed":
+                sig, after = rng.choice(SIGNALS), GRACE_S
+            elif mode == "sigkill":
+                sig, after = signal.SIGKILL, 0.0
+            elif mode == "walltime":
+                sig, after = signal.SIGTERM, rng.uniform(0.0, KILL_WAIT_S)
+            else:
+                sig, after = rng.choice((signal.SIGKILL, signal.SIGTERM)), GRACE_S
+            leg.update(_stop(p, sig, watch, after))
         _, err = p.communicate()
-        leg.update(rc=p.returncode, seconds=time.perf_counter() - start,
+        leg.update(rc=p.returncode, seconds=time.perf_counter() - start, rate=watch.rate(),
+                   intervals=watch.intervals(),
                    notes=[ln for ln in err.splitlines() if any(w in ln for w in ("adopted", "set aside", "removed"))])
         legs.append(leg)
         if leg["signal"] is None and p.returncode not in (0,):
             if "does not exist" in err and not os.path.exists(path):
                 continue   # killed before its first checkpoint: nothing to resume, start afresh
             raise RuntimeError(f"leg {len(legs)} failed (exit {p.returncode}): {err.strip()[-500:]}")
-        if "lost" in leg:
+        if "masks" in leg and leg["signal"] != "SIGKILL" and mode != "walltime":
             log(f"leg {len(legs)}: the {leg['signal']} was not taken within {GRACE_S:g} s; killed instead "
-                f"(signal masks {leg['lost']})")
-        log(f"leg {len(legs)}: {leg['signal'] or 'finished'} after {leg['seconds']:.1f} s "
+                f"(signal masks {leg['masks']})")
+        what = leg["signal"] or "finished"
+        if leg.get("exit_s") is not None:
+            what += f" (exited {leg['exit_s']:.2f} s after it)"
+        elif leg.get("sigkill") and leg["signal"] != "SIGKILL":
+            what += f", SIGKILL {leg['killed_after_s']:.1f} s later"
+        if leg.get("lost_s") is not None:
+            what += f"; {leg['lost_s']:.2f} s since the last checkpoint"
+        log(f"leg {len(legs)}: {what} after {leg['seconds']:.1f} s "
             f"(file {size / 1e6:.1f} MB{', resumed' if resume else ''})" + "".join(f"; {n}" for n in leg["notes"]))
     faulted = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -152,16 +275,64 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
         raise RuntimeError(f"the run in one go failed: {err.strip()[-500:]}")
     once = time.perf_counter() - t1
     d = read_run(path, records=False)
-    rate = float(d.summary.get("grains_per_second") or 0.0)   # all replicas, per second of the last leg
-    killed = [g for g in legs if g["signal"]]
-    return {"faults": len(killed), "by_signal": {s.name: sum(g["signal"] == s.name for g in legs) for s in SIGNALS},
-            "lost_then_killed": sum("lost" in g for g in killed),
+    return _report(mode, legs, d, compare(path, ref), faulted, once, t_base, os.path.getsize(path))
+
+
+def _flag(args: Sequence[str], name: str) -> str:
+    return list(args)[list(args).index(name) + 1]
+
+
+def _with_flag(args: Sequence[str], name: str, value: str) -> list[str]:
+    out = list(args)
+    out[out.index(name) + 1] = value
+    return out
+
+
+def _spread(values: list[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    v = np.sort(np.asarray(values, float))
+    return {"n": int(v.size), "min": float(v[0]), "median": float(np.median(v)),
+            "p90": float(np.quantile(v, 0.9)), "max": float(v[-1])}
+
+
+def _not_taken(g: dict[str, Any]) -> bool:
+    """A SIGTERM or SIGINT after which the run was still there TAKEN_S later (a walltime pair's
+    SIGKILL that came sooner than that leaves it untested, not failed)."""
+    if g.get("exit_s") is not None:
+        return g["exit_s"] > TAKEN_S
+    return g.get("killed_after_s", 0.0) > TAKEN_S
+
+
+def passed(r: dict[str, Any]) -> bool:
+    """The soak's verdict: identical results, no partial set aside, no completed checkpoint lost,
+    every SIGINT and SIGTERM taken within TAKEN_S."""
+    return (all(r["equal"].values()) and r["set_aside"] == 0 and r["checkpoints_lost"] == 0
+            and r["not_taken_within_2s"] == 0)
+
+
+def _report(mode, legs, d, equal, faulted, once, t_base, size) -> dict[str, Any]:
+    stopped = [g for g in legs if g["signal"]]
+    kills = [g for g in stopped if g.get("sigkill")]
+    rates = [g["rate"] for g in legs if g.get("rate")]
+    rate = float(np.median(rates)) if rates else 0.0
+    lost_s = [g["lost_s"] for g in kills if g.get("lost_s") is not None]
+    exits = [g["exit_s"] for g in stopped if g.get("exit_s") is not None]
+    soft = [g for g in stopped if g["signal"] != "SIGKILL"]
+    return {"mode": mode, "faults": len(stopped),
+            "by_signal": {s.name: sum(g["signal"] == s.name for g in legs) for s in SIGNALS},
+            "sigkills": len(kills),
+            "graceful": sum(g.get("exit_s") is not None for g in soft),
+            "not_taken_within_2s": sum(_not_taken(g) for g in soft),
+            "exit_s": _spread(exits),
             "legs": len(legs), "grains_per_replica": int(d.state["recorded"]),
-            "replicas": int(d.state["grains"].shape[0]),
-            "equal": compare(path, ref), "wall_faulted_s": faulted, "wall_once_s": once,
+            "replicas": int(d.state["grains"].shape[0]), "file_bytes": size,
+            "equal": equal, "wall_faulted_s": faulted, "wall_once_s": once, "wall_base_s": t_base,
             "fault_cost_s": faulted - once,
-            "driven_twice_estimate": int(sum(g.get("lost_s", 0.0) for g in killed) * rate),
-            "lost_signals": [g["lost"] for g in killed if "lost" in g],
+            "checkpoint_interval_s": _spread([x for g in legs for x in g["intervals"]]),
+            "lost_s": _spread(lost_s),
+            "lost_grains": _spread([s * rate for s in lost_s]),
+            "checkpoints_lost": sum(not g.get("checkpoint_kept", True) for g in kills),
             "adopted": sum(any("adopted" in n for n in g["notes"]) for g in legs),
             "set_aside": sum(any("set aside" in n for n in g["notes"]) for g in legs),
             "resume_legs": [(g["file_bytes"], g["seconds"]) for g in legs if g["resume"]]}
@@ -175,16 +346,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the kill times and signals")
     p.add_argument("--min", type=float, default=2.0, help="earliest kill, seconds after a start")
     p.add_argument("--max", type=float, default=12.0, help="latest kill, seconds after a start")
+    p.add_argument("--mode", choices=MODES, default="mixed",
+                   help="mixed: SIGKILL, SIGTERM and SIGINT drawn; sigkill: SIGKILL only; walltime: SIGTERM "
+                        "then SIGKILL 0 to 30 s later (SLURM); fold: kills during the resumes of a large file")
+    p.add_argument("--base-grains", type=int, help="fold mode: grains of the uncut run that makes the large file")
     p.add_argument("run", nargs=argparse.REMAINDER, help="-- then the simulate flags of the run (no --out)")
     a = p.parse_args(argv)
     run = a.run[1:] if a.run[:1] == ["--"] else a.run
     if a.faults < 0 or not 0 < a.min <= a.max:
         print("soak: error: need --faults >= 0 and 0 < --min <= --max", file=sys.stderr)
         return 2
+    if (a.mode == "fold") != (a.base_grains is not None) or (a.base_grains is not None and a.base_grains < 1):
+        print("soak: error: --base-grains (>= 1, fewer than the run's --grains) goes with --mode fold, and only there",
+              file=sys.stderr)
+        return 2
     os.makedirs(a.dir, exist_ok=True)
-    r = soak(run, a.dir, a.faults, a.seed, a.min, a.max, log=lambda s: print(s, flush=True))
+    r = soak(run, a.dir, a.faults, a.seed, a.min, a.max, log=lambda s: print(s, flush=True),
+             mode=a.mode, base_grains=a.base_grains)
     for k, v in r.items():
         if k != "resume_legs":
             print(f"{k}: {v}")
     print("resume legs (file MB, seconds):", ", ".join(f"{b / 1e6:.1f}:{s:.1f}" for b, s in r["resume_legs"]))
-    return 0 if all(r["equal"].values()) else 1
+    print("passed" if passed(r) else "FAILED")
+    return 0 if passed(r) else 1

@@ -70,3 +70,41 @@ def test_a_sigkilled_inline_writer_leaves_a_partial_that_the_resume_adopts(tmp_p
     assert subprocess.run([sys.executable, "-m", "taichi_slides.simulate", *run, "--out", str(once)],
                           env=env).returncode == 0
     assert compare(str(cut), str(once)) == {"records": True, "state": True, "summary": True}
+
+
+def _short_soak(tmp_path, mode, faults, min_s, max_s, run=None, **kw):
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    run = run or ["--L", "32", "--mu0", "0.7", "--replicas", "1", "--grains", "3000000", "--seed", "7",
+                  "--transient", "1000", "--init", "random", "--threads", "1"]
+    return soak(run, str(tmp_path), faults=faults, seed=3, min_s=min_s, max_s=max_s, env=env,
+                log=lambda s: None, mode=mode, **kw)
+
+
+@pytest.mark.slow
+def test_sigkills_only_lose_at_most_the_work_since_the_last_checkpoint(tmp_path):
+    from taichi_slides.soak import passed
+    r = _short_soak(tmp_path, "sigkill", faults=6, min_s=3.0, max_s=7.0)
+    assert r["sigkills"] >= 3 and r["by_signal"]["SIGTERM"] == r["by_signal"]["SIGINT"] == 0
+    assert r["equal"] == {"records": True, "state": True, "summary": True}
+    assert r["set_aside"] == 0 and r["checkpoints_lost"] == 0 and passed(r)
+    # a kill costs at most one checkpoint interval (plus the watch's polling)
+    assert r["lost_s"]["max"] <= r["checkpoint_interval_s"]["max"] + 0.5
+
+
+@pytest.mark.slow
+def test_walltime_pairs_end_gracefully_or_lose_at_most_one_checkpoint(tmp_path):
+    from taichi_slides.soak import passed
+    r = _short_soak(tmp_path, "walltime", faults=5, min_s=2.0, max_s=6.0)
+    assert r["faults"] >= 3 and r["by_signal"]["SIGTERM"] == r["faults"]
+    assert r["not_taken_within_2s"] == 0 and r["set_aside"] == 0 and passed(r)
+    assert r["equal"] == {"records": True, "state": True, "summary": True}
+
+
+@pytest.mark.slow
+def test_stops_during_the_folds_of_a_resumed_file_leave_it_whole(tmp_path):
+    from taichi_slides.soak import passed
+    run = ["--L", "16", "--mu0", "0.7", "--replicas", "1", "--grains", "2100000", "--seed", "9",
+           "--transient", "1000", "--init", "random", "--threads", "1"]
+    r = _short_soak(tmp_path, "fold", faults=5, min_s=0.5, max_s=4.0, run=run, base_grains=2000000)
+    assert r["faults"] >= 3 and r["set_aside"] == 0 and passed(r)
+    assert r["equal"] == {"records": True, "state": True, "summary": True}
