@@ -2,6 +2,8 @@
 
     python -m taichi_slides.sweep SPEC.toml --dir DIR [--workers N] [--scheduler ADDRESS] [flags]
     python -m taichi_slides.sweep --scene NAME --set KEY=V1,V2 [--set ...] --dir DIR [flags]
+    python -m taichi_slides.sweep SPEC.toml --dir DIR --slurm [--partition P] [--walltime T] [...]
+    python -m taichi_slides.sweep --status DIR
 
 A spec is a TOML file: an optional `scene`, a `[base]` table and a `[grid]`
 table of lists, in the keys of a `--config` file; every combination of the
@@ -27,6 +29,10 @@ with one summary line naming every failure, and exit status 1 if any failed.
 A point counts as done when its file is complete and holds its configuration,
 whatever the exit status (a process that crashes while exiting, after writing a
 complete file, has still made its point; the index notes the exit status).
+
+With --slurm the points not done become one SLURM job array, one task per point
+(`taichi_slides.slurm`; docs/sweeps.md, "On a SLURM cluster"); --status DIR shows
+every point (a SLURM sweep's task entries merged into DIR/index.json first).
 """
 from __future__ import annotations
 
@@ -45,7 +51,7 @@ import time
 from typing import Any
 
 from .config import ConfigError
-from .recorder.claim import claimed_by
+from .recorder.claim import claimed_by, host_name
 from .recorder.reader import read_run
 from .recorder.recovery import recover_partial
 from .scenes import SCENES
@@ -88,13 +94,17 @@ class Point:
     wall_seconds: float | None = None
     host: str | None = None
     resume_grains: int | None = None  # grains still to record when continuing an interrupted file
+    task: dict | None = None        # on SLURM: its array index and task (`taichi_slides.slurm`)
 
     def entry(self, directory: str) -> dict[str, Any]:
-        return {"label": self.label, "grid": self.grid,
-                "file": os.path.relpath(self.file, directory) if self.file else None,
-                "status": self.status, "error": self.error, "note": self.note,
-                "wall_seconds": None if self.wall_seconds is None else round(self.wall_seconds, 3),
-                "host": self.host, "config": self.config}
+        out = {"label": self.label, "grid": self.grid,
+               "file": os.path.relpath(self.file, directory) if self.file else None,
+               "status": self.status, "error": self.error, "note": self.note,
+               "wall_seconds": None if self.wall_seconds is None else round(self.wall_seconds, 3),
+               "host": self.host, "config": self.config}
+        if self.task is not None:
+            out["slurm"] = self.task
+        return out
 
 
 # --- the grid -------------------------------------------------------------------
@@ -166,14 +176,16 @@ def _toml_value(v: Any) -> str:
 
 
 def _write_if_changed(path: str, text: str) -> None:
-    """Atomic, and not at all when the content is already there (a re-run rewrites nothing)."""
+    """Atomic, and not at all when the content is already there (a re-run rewrites nothing).
+    The temporary name carries host and pid: processes of several hosts (SLURM tasks) may
+    write the same file, and a pid is unique on one host only."""
     try:
         with open(path, encoding="utf-8") as fh:
             if fh.read() == text:
                 return
     except OSError:
         pass
-    tmp = f"{path}.tmp-{os.getpid()}"
+    tmp = f"{path}.tmp-{host_name()}-{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
     os.replace(tmp, path)
@@ -266,21 +278,30 @@ def _unique(labels: list[str]) -> list[str]:
     return out
 
 
-def resolve(point: Point, directory: str) -> None:
-    """Resolve the point's settings as simulate would; a bad value marks it failed."""
+def resolve(point: Point, directory: str, check_memory: bool = True):
+    """Resolve the point's settings as simulate would; a bad value marks it failed.  Returns
+    simulate's plan (None for a failed point).  check_memory=False skips simulate's check of
+    this machine's free memory (`memory.check`): a SLURM sweep is prepared on a login node
+    for compute nodes, and its tasks check it where they run."""
+    from . import memory
     from .simulate import UsageError, plan_from_args
-    placeholder = os.path.join(directory, f".resolve-{os.getpid()}.h5")  # never written
+    placeholder = os.path.join(directory, f".resolve-{host_name()}-{os.getpid()}.h5")  # never written
+    real_check = memory.check
+    if not check_memory:
+        memory.check = lambda model, run: None
     try:
         plan = plan_from_args([*point.argv, "--out", placeholder, "--force", "--quiet"])
     except (UsageError, ConfigError, OSError) as exc:
         point.status, point.error = "failed", _one_line(exc)
-        return
+        return None
     finally:  # should simulate ever claim its output while planning, drop that claim
+        memory.check = real_check
         for name in os.listdir(directory):
             if name.startswith(os.path.basename(placeholder)):
                 os.remove(os.path.join(directory, name))
     point.config = _canonical(plan.model.to_dict(), plan.run.to_dict())
     point.file = os.path.join(directory, f"{point.label}_{config_hash(point.config)}.h5")
+    return plan
 
 
 def adopt_partial(point: Point) -> str | None:
@@ -597,26 +618,85 @@ def sweep(scene: str | None, settings: list[str] | None, directory: str, extra: 
     return [p.file for p in points]
 
 
+def slurm_sweep(scene: str | None, settings: list[str] | None, directory: str, opts,
+                extra: list[str] | None = None, spec: str | None = None):
+    """Prepare the grid as one SLURM job array (`taichi_slides.slurm.prepare`): the manifest,
+    the batch script of the points not done, submitted with sbatch where it is on PATH."""
+    from . import slurm
+    directory = os.path.abspath(directory)
+    _make_dir(directory)
+    extra = list(extra or [])
+    points = make_points(directory, scene, extra, settings, spec)
+    header = {"spec": spec, "scene": points[0].argv[1] if points else scene,
+              "set": settings if spec is None else None, "flags": extra}
+    return slurm.prepare(points, directory, header, opts)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from . import slurm
     argv = list(sys.argv[1:] if argv is None else argv)
     # the spec comes first; taken by hand, since argparse would hand it a value of an extra flag
     spec = argv.pop(0) if argv and not argv[0].startswith("-") else None
+    # no abbreviations: an extra flag of simulate must never be taken for one of the sweep's
+    # (simulate's --p would read as --partition)
     p = argparse.ArgumentParser(prog="python -m taichi_slides.sweep [SPEC.toml]", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     p.add_argument("--scene", default=None, help="scene of every point (default: default)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=V1,V2",
                    help="a grid axis (repeat for a product grid)")
-    p.add_argument("--dir", required=True, help="folder of the output files and index.json")
-    p.add_argument("--workers", type=int, default=2, help="local Dask workers; 0: one run after the other")
+    p.add_argument("--dir", help="folder of the output files and index.json (required but with "
+                                 "--status and --task)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local Dask workers; 0: one run after the other (default 2)")
     p.add_argument("--scheduler", help="address of a running Dask scheduler")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--status", metavar="DIR", help="print the sweep in DIR: done, running, failed and "
+                   "pending per point (a SLURM sweep's task entries merged into DIR/index.json first)")
+    p.add_argument("--task", metavar="DIR", help="run one task of the SLURM job array prepared in DIR: "
+                   "the point of SLURM_ARRAY_TASK_ID (what DIR/slurm/sweep.sbatch runs)")
+    p.add_argument("--task-index", dest="task_index", metavar="N",
+                   help="with --task: the array index to run, instead of SLURM_ARRAY_TASK_ID")
+    slurm.add_arguments(p)
     args, extra = p.parse_known_args(argv)
     try:
+        if args.status or args.task:
+            flag = "--status" if args.status else "--task"
+            if args.status and args.task:
+                raise SweepError("give --status or --task, not both")
+            others = [f for f in ("dir", "scheduler", "workers", "scene") if getattr(args, f) is not None]
+            stray = ([spec] if spec else []) + args.set + extra + [f"--{f}" for f in others]
+            if args.slurm:
+                stray.append("--slurm")
+            if stray:
+                raise SweepError(f"{flag} DIR takes no spec, grid or other flags, got {stray[0]}")
+            if args.task_index is not None and not args.task:
+                raise SweepError("--task-index: applies only with --task")
+            if args.status:
+                print(slurm.status_text(args.status))
+                return 0
+            index = None
+            if args.task_index is not None:
+                index = slurm._int("--task-index", args.task_index, 0)
+            return slurm.run_task(args.task, index)
+        if args.task_index is not None:
+            raise SweepError("--task-index: applies only with --task")
+        opts = slurm.options_from_args(args)   # refused before anything is written
+        if args.dir is None:
+            raise SweepError("--dir: required (the folder of the output files and index.json)")
         if spec and args.set:
             raise SweepError("give a spec file or --set axes, not both")
         if not spec and not args.set:
             raise SweepError("give a spec file (first) or at least one --set KEY=V1,V2")
-        sweep(args.scene, args.set, args.dir, extra, args.scheduler, args.workers,
+        if opts is not None:
+            if args.scheduler or args.workers is not None:
+                raise SweepError(f"--slurm: runs its points as array tasks; drop "
+                                 f"{'--scheduler' if args.scheduler else '--workers'}")
+            prepared = slurm_sweep(args.scene, args.set, args.dir, opts, extra, spec=spec)
+            for line in prepared.lines:
+                bad = line.startswith("sweep: sbatch failed") or " failed (not in the array)" in line
+                print(line, file=sys.stderr if bad else sys.stdout)
+            return 1 if prepared.submit_failed or any(q.status == "failed" for q in prepared.points) else 0
+        sweep(args.scene, args.set, args.dir, extra, args.scheduler, 2 if args.workers is None else args.workers,
               spec=spec, progress=not args.no_progress)
     except SweepError as exc:
         print(f"sweep: error: {exc}", file=sys.stderr)
