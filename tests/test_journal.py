@@ -220,3 +220,26 @@ def test_a_stop_abandons_a_resumes_check_and_a_fold_within_a_chunk(tmp_path):
     os.rename(w.temp_path, f"{out}.partial-{host_name()}-{dead_pid()}")   # the run has exited since
     assert recover_partial(str(out)).startswith("adopted ")   # the next resume folds it
     assert read_run(str(out)).state["recorded"] == n + 10 and os.listdir(tmp_path) == ["big.h5"]
+
+
+def test_each_checkpoint_saves_its_own_partial_chunk_when_tails_have_one_length(tmp_path):
+    """Appends of one size leave a partial chunk of the same length in chunk after chunk: the
+    checkpoint's tail must be the records of its own chunk (the encoded tail was once cached by
+    its length alone, and a stop after a few checkpoints saved the first one's records)."""
+    rng = np.random.default_rng(8)
+    out = tmp_path / "run.h5"
+    w = new_writer(out)
+    recs = {k: [] for k in FIELDS}
+    n = 0
+    for part in (10, STEP, STEP, STEP):   # tails of 10 columns, in chunks 0, 1, 2 and 3
+        r = records(rng, part)
+        for k in FIELDS:
+            recs[k].append(r[k])
+        w.append_records(r)
+        n += part
+        w.checkpoint(state(rng, n), {})
+    w.commit("interrupted")
+    d = read_run(str(out))
+    assert d.state["recorded"] == 3 * STEP + 10
+    for k in FIELDS:
+        np.testing.assert_array_equal(d.records[k], np.concatenate(recs[k], axis=1), err_msg=k)

@@ -75,7 +75,10 @@ class RunWriter:
         self.fields: list[tuple[str, np.dtype]] = []
         self.replicas, self.step, self.end = 0, 1, 0
         self._open_chunk: dict[str, np.ndarray] = {}  # name -> records of the partial chunk at the end
-        self._tail_cache: dict[str, tuple[int, bytes]] = {}
+        # name -> ((first column, columns) of the partial chunk, its encoded bytes): a chunk is
+        # known by where it starts as well as by its length, since calls of regular sizes leave
+        # tails of one length in chunk after chunk
+        self._tail_cache: dict[str, tuple[tuple[int, int], bytes]] = {}
         self.maps: dict[str, np.ndarray] | None = None
         self.trace_at: int | None = None      # the log's newest transient trace frame
         self.frames_at: int | None = None     # a movie's frames
@@ -221,13 +224,14 @@ class RunWriter:
         n = held.shape[1]
         if n == 0:
             return None
+        key = (self.end // self.step * self.step, n)
         cached = self._tail_cache.get(name)
-        if cached is not None and cached[0] == n:
+        if cached is not None and cached[0] == key:
             return cached[1]
         padded = np.zeros((self.replicas, self.step), dtype)
         padded[:, :n] = held
         data = h5chunk.encode(padded, RECORD_GZIP_LEVEL)
-        self._tail_cache[name] = (n, data)
+        self._tail_cache[name] = (key, data)
         return data
 
     @writing
