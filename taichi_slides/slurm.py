@@ -597,10 +597,7 @@ def _cpus() -> int:
     text = os.environ.get("SLURM_CPUS_PER_TASK", "")
     if text.isdigit() and int(text) > 0:
         return int(text)
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+    return sw.host_cores()
 
 
 def _job() -> str | None:

@@ -379,10 +379,20 @@ def point_command(args: list[str], set_threads: bool, workers: int, cores: int) 
     return cmd, threads
 
 
+def host_cores() -> int:
+    """The cores this process may run on: its CPU affinity (a SLURM job's or a container's
+    cpuset), not every core of the machine."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def run_point(args: list[str], set_threads: bool, slots: dict[str, int]) -> dict[str, Any]:
     """Executed on a worker: one simulate process.  Its Taichi threads are this host's
-    cores shared among the sweep's workers on it, so workers do not oversubscribe them."""
-    cmd, threads = point_command(args, set_threads, slots.get(_worker_host(), 1), os.cpu_count() or 1)
+    cores (those the worker may run on: `host_cores`) shared among the sweep's workers on it,
+    so workers do not oversubscribe them."""
+    cmd, threads = point_command(args, set_threads, slots.get(_worker_host(), 1), host_cores())
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     return {"returncode": proc.returncode, "log": (proc.stdout + proc.stderr)[-4000:],

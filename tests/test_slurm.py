@@ -394,3 +394,29 @@ def test_the_index_is_merged_from_concurrent_entries(tmp_path, monkeypatch, caps
     assert json.loads((d / "index.json").read_text())["sweep"]["counts"]["failed"] == 6
     leftovers = [n for n in os.listdir(d) + os.listdir(d / "slurm" / "entries") if ".tmp-" in n]
     assert leftovers == []
+
+
+def test_reproduce_campaigns_send_their_sweeps_to_a_job_array(tmp_path, monkeypatch, capsys):
+    """scripts/reproduce.py --slurm: the campaign's runs go to one array (the same files and
+    hashes as its local sweep), and the command ends saying how to go on."""
+    from taichi_slides.paper import asymptotics, campaign, cli
+    runs = tmp_path / "runs"
+    with monkeypatch.context() as m:
+        m.setenv("PATH", str(fake_bin(tmp_path)))
+        assert cli.main(["--asymptotics", "--smoke", "--runs", str(runs), "--quiet", "--slurm",
+                         "--cpus-per-task", "2", "--walltime", "00:30:00"]) == 0
+    out = capsys.readouterr().out
+    want = asymptotics.asymptotics_points("smoke")
+    assert f"{len(want)} points: 0 done, 0 failed, 0 running in earlier tasks; {len(want)} to run as array " \
+           f"indices 0-{len(want) - 1}" in out
+    assert f"submit the array with: sbatch {runs / 'slurm' / 'sweep.sbatch'}" in out
+    assert "reproduce: the campaign goes on when the same command runs again once the array has finished" in out
+    assert campaign.SLURM is None
+    manifest = json.loads((runs / "slurm" / "points.json").read_text())
+    assert [t["label"] for t in manifest["tasks"].values()] == [p.label for p in want]
+    assert manifest["header"]["by"] == "taichi_slides.paper.asymptotics"
+    assert "#SBATCH --cpus-per-task=2" in (runs / "slurm" / "sweep.sbatch").read_text()
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--asymptotics", "--smoke", "--runs", str(runs), "--slurm", "--cpus-per-task", "0"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.strip() == "reproduce.py: error: --cpus-per-task: must be an integer >= 1, got 0"

@@ -5,6 +5,7 @@ in one command.
     python scripts/reproduce.py [--quick | --full | --smoke] [--only fig2,fig6,...]
                                 [--runs DIR] [--media DIR] [--workers N] [--scheduler ADDRESS]
     python scripts/reproduce.py --asymptotics [--smoke] [--runs DIR] [--media DIR] [--workers N]
+    python scripts/reproduce.py ... --slurm [--partition P] [--walltime T] [--cpus-per-task N] [...]
     python -m taichi_slides.paper ...   (the same)
 
 Writes MEDIA/fig1.png ... fig8.png, slope_vs_mu0.png, convergence.png, results.md
@@ -28,7 +29,10 @@ mu0_star.png, profile.png.  RUNS = runs/asymptotics (runs/smoke-asymptotics with
 
 Runs go through the sweep runner (`taichi_slides.sweep`): each is a file named
 by a hash of its configuration, reused when it is complete, so a second call
-only analyses and redraws.  The variant readings of the rules (the disagreement
+only analyses and redraws.  With --slurm the runs not done go to a SLURM job
+array instead (`taichi_slides.slurm`, docs/sweeps.md "On a SLURM cluster") and
+the command ends; run it again once the array has finished to go on (a campaign
+that adds runs, as --asymptotics' extensions do, submits those in turn).  The variant readings of the rules (the disagreement
 study) run in this process on `taichi_slides.paper.variants`, cached as .npz in
 RUNS/variants by the same kind of hash.  `--only` makes single parts; the
 results table keeps the rows of parts made earlier (results.json is merged).
@@ -209,11 +213,33 @@ class Progress:
         self.bar.close()
 
 
+# With --slurm (cli.py): the sweeps of every mode go to SLURM job arrays instead of running here
+# (`taichi_slides.slurm.SlurmOptions`); None: they run here, on Dask or one after the other.
+SLURM = None
+
+
+class Submitted(Exception):
+    """The points not yet done went to a SLURM job array (or wait for one): the campaign goes
+    on when the same command runs again after the array; the message says so."""
+
+
 def sweep_with_progress(points: list, directory: str, header: dict, progress, workers: int,
                         scheduler: str | None) -> list:
     """Run sweep points as one sweep (one index), stepping the one progress display as they
-    finish; returns the points with their final status."""
+    finish; returns the points with their final status.  With `SLURM` set, the points not done
+    are prepared as one job array (`slurm.prepare`) and Submitted is raised, unless every
+    point is done or failed already (then the campaign goes on, as after a local sweep)."""
     from taichi_slides import sweep as sw
+    if SLURM is not None:
+        from taichi_slides import slurm
+        prepared = slurm.prepare(points, directory, header, SLURM)
+        progress.step(f"runs: {sum(p.status in ('done', 'failed') for p in points)} of {len(points)}",
+                      sum(p.status in ("done", "failed") for p in points))
+        if any(p.status in ("pending", "running") for p in points):
+            raise Submitted("\n".join(prepared.lines + [
+                "reproduce: the campaign goes on when the same command runs again once the array has "
+                f"finished (python -m taichi_slides.sweep --status {directory})"]))
+        return points
     seen = {"n": 0}
     stop = threading.Event()
 

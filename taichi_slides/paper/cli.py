@@ -50,7 +50,17 @@ def parse_args(argv=None):
     p.add_argument("--scsm-held", dest="scsm_held", action="store_true", help="instead of the paper: the 2D "
                    "critical-slope model with held thresholds, redraw = toppling (taichi_slides.paper.scsm_held; "
                    "runs in REPO/runs/scsm-held, REPO/runs/scsm-held-smoke with --smoke)")
+    from taichi_slides import slurm
+    slurm.add_arguments(p)
     a = p.parse_args(argv)
+    try:
+        a.slurm_opts = slurm.options_from_args(a)
+    except slurm.sw.SweepError as exc:
+        p.exit(2, f"reproduce.py: error: {exc}\n")
+    if a.slurm_opts is not None and a.scheduler:
+        p.exit(2, "reproduce.py: error: --slurm: runs the points as SLURM array tasks; drop --scheduler\n")
+    if a.slurm_opts is not None and a.no_run:
+        p.exit(2, "reproduce.py: error: --slurm: --no-run starts no run; give one or the other\n")
     own = [name for name in ("asymptotics", "scsm", "oslo", "scsm_held") if getattr(a, name)]
     if len(own) > 1:
         p.exit(2, "reproduce.py: error: --asymptotics, --scsm, --scsm-held and --oslo are campaigns of their own: "
@@ -102,7 +112,19 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+    from taichi_slides.paper import campaign
     a = parse_args(argv)
+    campaign.SLURM = a.slurm_opts
+    try:
+        return _main(a)
+    except campaign.Submitted as done:
+        print(str(done))
+        return 0
+    finally:
+        campaign.SLURM = None
+
+
+def _main(a) -> int:
     if a.scsm:
         from taichi_slides.paper import scsm
         return scsm.main(a)
