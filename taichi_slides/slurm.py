@@ -436,6 +436,10 @@ def prepare(points: list, directory: str, header: dict, o: SlurmOptions) -> Prep
                  f"--mem {mem_note}, " + (f"walltime {o.walltime}, " if o.walltime else "")
                  + f"SIGTERM {o.signal_lead} s before it" + (f", at most {o.array_cap} at a time"
                                                             if o.array_cap else ""))
+    # the manifest first: a task may start the moment sbatch returns
+    manifest["arrays"].append({"job": None, "indices": array_spec(indices), "prepared": manifest["prepared"],
+                               "mem_mib": mem, "cpus_per_task": o.cpus_per_task, "walltime": o.walltime})
+    write_atomic(os.path.join(sdir, MANIFEST), json.dumps(manifest, indent=1) + "\n")
     job, failed_submit = None, False
     sbatch = shutil.which("sbatch") if o.submit else None
     if sbatch is None:
@@ -451,9 +455,9 @@ def prepare(points: list, directory: str, header: dict, o: SlurmOptions) -> Prep
             failed_submit = True
             lines.append(f"sweep: sbatch failed (exit status {proc.returncode}: "
                          f"{sw._one_line(proc.stderr or proc.stdout)}); submit the array with: {command}")
-    manifest["arrays"].append({"job": job, "indices": array_spec(indices), "prepared": manifest["prepared"],
-                               "mem_mib": mem, "cpus_per_task": o.cpus_per_task, "walltime": o.walltime})
-    write_atomic(os.path.join(sdir, MANIFEST), json.dumps(manifest, indent=1) + "\n")
+    if job is not None:
+        manifest["arrays"][-1]["job"] = job
+        write_atomic(os.path.join(sdir, MANIFEST), json.dumps(manifest, indent=1) + "\n")
     merge(directory)
     return Prepared(points, indices, script_path, mem, job, command, lines + _failure_lines(failed),
                     failed_submit)

@@ -197,7 +197,13 @@ def test_the_batch_script_and_its_submission(tmp_path, monkeypatch, capsys):
         from .conftest import THREADS
         runtime.init("cpu", threads=THREADS)
     argv2 = ["--scene", "fig6", "--set", "mu0=0.5,0.7", "--dir", str(d), *SMALL, "--slurm", "--mem", "8G"]
-    assert prepare(monkeypatch, tmp_path, argv2, "sbatch") == 0
+    fake_bin(tmp_path, "sbatch")
+    with open(tmp_path / "bin" / "sbatch", "a") as fh:   # what the manifest holds when sbatch runs
+        fh.write(f"{sys.executable} -c \"import json; print(json.dumps(json.load(open('{d}/slurm/points.json'))"
+                 f"['arrays'][-1]))\" > {tmp_path}/bin/manifest.log\n")
+    assert prepare(monkeypatch, tmp_path, argv2) == 0
+    at_submit = json.loads((tmp_path / "bin" / "manifest.log").read_text())
+    assert at_submit["indices"] == "0" and at_submit["job"] is None   # written before sbatch ran
     out = capsys.readouterr().out
     assert "2 points: 1 done, 0 failed, 0 running in earlier tasks; 1 to run as array indices 0" in out
     assert f"sweep: submitted job array 4242 (1 tasks); follow it with: python -m taichi_slides.sweep " \
