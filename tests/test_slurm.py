@@ -49,7 +49,6 @@ def task_env(tmp_path, index, job="77", node="node-a", attempt=0):
                SLURM_JOB_ID=str(int(job) + 1 + index), SLURM_CPUS_PER_TASK="1", SLURMD_NODENAME=node,
                SLURM_RESTART_COUNT=str(attempt))
     env["PATH"] = f"{fake_bin(tmp_path, 'scontrol')}{os.pathsep}{env['PATH']}"
-    env.pop("TAICHI_SLIDES_TEST_CACHE", None)
     return env
 
 
