@@ -744,7 +744,8 @@ def _run_claimed(directory: str, index: int, t: dict, signals: _Signals, echo) -
     if p.status == "done":
         return end("done", 0, f"done in {result['wall']:.1f} s on {node}" + (f" ({p.note})" if p.note else ""))
     if signals.received and (p.resume_grains is not None or not os.path.lexists(p.file)):
-        grains = f"{p.resume_grains:,} grains to go" if p.resume_grains is not None else "nothing recorded"
+        grains = (f"{p.resume_grains:,} grains to go" if p.resume_grains is not None
+                  else "its file not written yet")
         sig = signal.Signals(signals.received).name
         p.status, p.error = "pending", None
         p.note = f"stopped by {sig} ({job or 'no job'} on {node}) with {grains}; requeued to continue"
