@@ -29,6 +29,7 @@ MAX_SIDE = 65536   # L and W, each
 # per run (`taichi_slides.memory`), so these bound only what the code handles.
 MAX_REPLICAS = 1 << 20
 MAX_BATCH = 1 << 20
+MAX_CHECKPOINT_SECONDS = 3600.0  # --checkpoint: a kill loses at most this much work
 DEFAULT_BATCH = 8192          # an engine made from Python (its record buffers: 48 bytes x batch x replicas)
 # A run's batch (`--batch`): larger, because each kernel call costs about 0.3 ms to
 # launch and about as much again while the first grains of the call run cold
@@ -333,6 +334,7 @@ class RunConfig:
     maps: bool = False            # keep the toppling map of each replica's largest avalanche
     movie: bool = False           # replay the largest of `grains` grains step by step (frames)
     writer: str = "auto"          # auto | process | inline: which process writes the file
+    checkpoint: float | None = None  # least seconds between checkpoints (None: runner.FLUSH_SECONDS)
 
     def __post_init__(self) -> None:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -352,6 +354,11 @@ class RunConfig:
         set_("engine", _choice("engine", self.engine, ENGINE_CHOICES))
         set_("writer", _choice("writer", self.writer, WRITER_CHOICES))
         set_("batch", _in_range("batch", _integer("batch", self.batch), 1, MAX_BATCH))
+        if self.checkpoint is not None:
+            c = self.checkpoint
+            if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.1 <= c <= MAX_CHECKPOINT_SECONDS:
+                raise ConfigError(f"checkpoint must be seconds in 0.1 .. {MAX_CHECKPOINT_SECONDS:g}, got {c!r}")
+            set_("checkpoint", float(c))
         set_("record", _parse_record(self.record))
         for name in ("maps", "movie"):
             if not isinstance(getattr(self, name), bool):
@@ -384,12 +391,12 @@ class RunConfig:
         return self.init not in INIT_CHOICES and ramp_slope(self.init) is None
 
     def to_dict(self) -> dict[str, Any]:
-        """The stored run configuration.  Without `writer`: it is kept out of the file's
+        """The stored run configuration.  Without `writer` and `checkpoint`: they are kept out of the file's
         `config` (its leg notes which writer ran), so that a file's configuration, and a
         sweep point's identity, are the same whichever process wrote it."""
         d = dataclasses.asdict(self)
         d["record"] = None if self.record is None else list(self.record)
-        del d["writer"]
+        del d["writer"], d["checkpoint"]
         return d
 
     def replace(self, **changes: Any) -> "RunConfig":

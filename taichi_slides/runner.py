@@ -63,9 +63,11 @@ CHECKPOINT_COSTS = 3
 CHECKPOINT_MAX_SECONDS = 300.0
 
 
-def checkpoint_interval(cost: float) -> float:
-    """Seconds from the end of one checkpoint to the next, where they cost `cost` seconds."""
-    return min(max(FLUSH_SECONDS, cost / CHECKPOINT_SHARE), max(FLUSH_SECONDS, CHECKPOINT_MAX_SECONDS))
+def checkpoint_interval(cost: float, least: float | None = None) -> float:
+    """Seconds from the end of one checkpoint to the next, where they cost `cost` seconds;
+    `least`: the run's --checkpoint (None: FLUSH_SECONDS)."""
+    least = FLUSH_SECONDS if least is None else least
+    return min(max(least, cost / CHECKPOINT_SHARE), max(least, CHECKPOINT_MAX_SECONDS))
 
 
 # Record chunks are encoded on the run's threads, up to this many (h5chunk.encode_all).
@@ -343,7 +345,7 @@ class _Run:
         self.plan, self.eng, self.writer, self.progress, self.stop = plan, eng, writer, progress, stop
         self.batch = memory.engine_batch(plan.run)
         self.wall0 = time.perf_counter()
-        self.next_checkpoint = self.wall0 + checkpoint_interval(0.0)  # see `checkpoint_due`
+        self.next_checkpoint = self.wall0 + checkpoint_interval(0.0, plan.run.checkpoint)  # see `checkpoint_due`
         self.checkpoint_costs: collections.deque = collections.deque(maxlen=CHECKPOINT_COSTS)
         self.heights_buffer: np.ndarray | None = None  # see `checkpoint`
         self.record_started: float | None = None
@@ -388,7 +390,7 @@ class _Run:
         self.writer.checkpoint(state, summary, self.progress.transient if transient else None)
         done = time.perf_counter()
         self.checkpoint_costs.append(done - t0)
-        self.next_checkpoint = done + checkpoint_interval(min(self.checkpoint_costs))
+        self.next_checkpoint = done + checkpoint_interval(min(self.checkpoint_costs), self.plan.run.checkpoint)
         return summary
 
     def host_heights(self) -> np.ndarray:

@@ -35,10 +35,10 @@ from .state import check_ramp_slope
 MODEL_KEYS = ("L", "width", "mu0", "hc", "sigma_c", "boundary", "memory", "disorder", "model", "sigma_1",
               "sigma_2", "p", "redraw")
 RUN_KEYS = ("grains", "transient", "init", "replicas", "seed", "threads", "arch", "engine",
-            "batch", "record", "maps", "movie", "writer")
+            "batch", "record", "maps", "movie", "writer", "checkpoint")
 OTHER_KEYS = ("out",)
 # What --resume may change: how the run is carried out, never what it computes.
-RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch", "writer")
+RESUME_FREE_KEYS = ("grains", "threads", "arch", "engine", "batch", "writer", "checkpoint")
 EXIT_BAD_INPUT = 2
 EXIT_WRITE_FAILED = 1  # the run started and could not write its file (disk full, ...)
 
@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--writer", choices=WRITER_CHOICES,
                    help="which process writes and compresses the file: a background process, or the "
                         "run's own (default auto: a process when --threads leaves a core free)")
+    r.add_argument("--checkpoint", type=float, metavar="SECONDS",
+                   help="least seconds between checkpoints (default 2; more for a large state, whose "
+                        "checkpoints cost more): a kill loses at most the work since the last one")
     r.add_argument("--record", help="observables to store: all (default), none, or a comma-separated list")
     r.add_argument("--maps", action="store_true", help="store the toppling map of each replica's largest avalanche")
     r.add_argument("--movie", action="store_true",

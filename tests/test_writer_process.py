@@ -15,6 +15,7 @@ import pytest
 
 from taichi_slides import runner
 from taichi_slides.config import RunConfig
+from taichi_slides.recorder.claim import host_name
 from taichi_slides.recorder.reader import read_run
 from taichi_slides.recorder_process import BackgroundWriter
 
@@ -212,7 +213,7 @@ def test_a_killed_run_leaves_its_file_and_a_readable_partial_and_the_child_exits
     assert state_of(writers[0]) in (None, "Z"), "the writer outlived its run"
     assert digest(out) == before
     partial = [n for n in os.listdir(tmp_path) if n.startswith("good.h5.partial-")]
-    assert partial == [f"good.h5.partial-{proc.pid}"]  # named by the run, as inline
+    assert partial == [f"good.h5.partial-{host_name()}-{proc.pid}"]  # named by the run (host and pid), as inline
     os.rename(tmp_path / partial[0], tmp_path / "cut.h5")
     cut = read_run(str(tmp_path / "cut.h5"))
     assert cut.status == "running" and cut.state["recorded"] > 0
