@@ -26,7 +26,7 @@ from .recorder.errors import RunFileError
 from .recorder.layout import record_chunk
 from .recorder.reader import RunData, read_run
 from .recorder.writer import RunWriter
-from .recorder_process import BackgroundWriter
+from .recorder.process import BackgroundWriter
 from .replay import replay_largest
 from .schema import TOTAL_FIELDS, split_records
 from .state import check_heights, check_thresholds

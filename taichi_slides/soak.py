@@ -187,7 +187,7 @@ def _stop(p: subprocess.Popen, sig: int, watch: _Watch, kill_after: float) -> di
 
 def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s: float = 2.0,
          max_s: float = 12.0, env: dict | None = None, log: Callable[[str], None] = print,
-         mode: str = "mixed", base_grains: int | None = None) -> dict[str, Any]:
+         mode: str = "mixed", base_grains: int | None = None, kill_wait: float | None = None) -> dict[str, Any]:
     """Stop the run `faults` times at random moments (uniform in [min_s, max_s] after each
     start), resuming each time, then let it finish; run it once more in one go; compare.
 
@@ -195,7 +195,8 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     then SIGKILL after a delay uniform in [0, 30] s if the run is still there, as SLURM ends a
     job), fold (first an uncut run of `base_grains` grains makes the file, then every leg is a
     resume of it, stopped by SIGKILL or SIGTERM: the stops land in the resumes' folds of that file
-    into a new one)."""
+    into a new one).  `kill_wait`: the walltime pairs' delay, fixed (SLURM's KillWait of 30 s:
+    does a large state's graceful exit fit in it?)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}")
     rng = random.Random(seed)
@@ -242,7 +243,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
             elif mode == "sigkill":
                 sig, after = signal.SIGKILL, 0.0
             elif mode == "walltime":
-                sig, after = signal.SIGTERM, rng.uniform(0.0, KILL_WAIT_S)
+                sig, after = signal.SIGTERM, rng.uniform(0.0, KILL_WAIT_S) if kill_wait is None else kill_wait
             else:
                 sig, after = rng.choice((signal.SIGKILL, signal.SIGTERM)), GRACE_S
             leg.update(_stop(p, sig, watch, after))
@@ -349,6 +350,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--mode", choices=MODES, default="mixed",
                    help="mixed: SIGKILL, SIGTERM and SIGINT drawn; sigkill: SIGKILL only; walltime: SIGTERM "
                         "then SIGKILL 0 to 30 s later (SLURM); fold: kills during the resumes of a large file")
+    p.add_argument("--kill-wait", type=float, help="walltime mode: SIGKILL this many seconds after the SIGTERM "
+                   "(default: drawn in 0 .. 30)")
     p.add_argument("--base-grains", type=int, help="fold mode: grains of the uncut run that makes the large file")
     p.add_argument("run", nargs=argparse.REMAINDER, help="-- then the simulate flags of the run (no --out)")
     a = p.parse_args(argv)
@@ -362,7 +365,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     os.makedirs(a.dir, exist_ok=True)
     r = soak(run, a.dir, a.faults, a.seed, a.min, a.max, log=lambda s: print(s, flush=True),
-             mode=a.mode, base_grains=a.base_grains)
+             mode=a.mode, base_grains=a.base_grains, kill_wait=a.kill_wait)
     for k, v in r.items():
         if k != "resume_legs":
             print(f"{k}: {v}")

@@ -628,22 +628,8 @@ def sweep(scene: str | None, settings: list[str] | None, directory: str, extra: 
     return [p.file for p in points]
 
 
-def slurm_sweep(scene: str | None, settings: list[str] | None, directory: str, opts,
-                extra: list[str] | None = None, spec: str | None = None):
-    """Prepare the grid as one SLURM job array (`taichi_slides.slurm.prepare`): the manifest,
-    the batch script of the points not done, submitted with sbatch where it is on PATH."""
-    from . import slurm
-    directory = os.path.abspath(directory)
-    _make_dir(directory)
-    extra = list(extra or [])
-    points = make_points(directory, scene, extra, settings, spec)
-    header = {"spec": spec, "scene": points[0].argv[1] if points else scene,
-              "set": settings if spec is None else None, "flags": extra}
-    return slurm.prepare(points, directory, header, opts)
-
-
 def main(argv: list[str] | None = None) -> int:
-    from . import slurm
+    from . import slurm, slurm_task
     argv = list(sys.argv[1:] if argv is None else argv)
     # the spec comes first; taken by hand, since argparse would hand it a value of an extra flag
     spec = argv.pop(0) if argv and not argv[0].startswith("-") else None
@@ -670,24 +656,7 @@ def main(argv: list[str] | None = None) -> int:
     args, extra = p.parse_known_args(argv)
     try:
         if args.status or args.task:
-            flag = "--status" if args.status else "--task"
-            if args.status and args.task:
-                raise SweepError("give --status or --task, not both")
-            others = [f for f in ("dir", "scheduler", "workers", "scene") if getattr(args, f) is not None]
-            stray = ([spec] if spec else []) + args.set + extra + [f"--{f}" for f in others]
-            if args.slurm:
-                stray.append("--slurm")
-            if stray:
-                raise SweepError(f"{flag} DIR takes no spec, grid or other flags, got {stray[0]}")
-            if args.task_index is not None and not args.task:
-                raise SweepError("--task-index: applies only with --task")
-            if args.status:
-                print(slurm.status_text(args.status))
-                return 0
-            index = None
-            if args.task_index is not None:
-                index = slurm._int("--task-index", args.task_index, 0)
-            return slurm.run_task(args.task, index)
+            return slurm_task.main(args, spec, extra)
         if args.task_index is not None:
             raise SweepError("--task-index: applies only with --task")
         opts = slurm.options_from_args(args)   # refused before anything is written
@@ -701,7 +670,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.scheduler or args.workers is not None:
                 raise SweepError(f"--slurm: runs its points as array tasks; drop "
                                  f"{'--scheduler' if args.scheduler else '--workers'}")
-            prepared = slurm_sweep(args.scene, args.set, args.dir, opts, extra, spec=spec)
+            prepared = slurm.prepare_sweep(args.scene, args.set, args.dir, opts, extra, spec=spec)
             for line in prepared.lines:
                 bad = line.startswith("sweep: sbatch failed") or " failed (not in the array)" in line
                 print(line, file=sys.stderr if bad else sys.stdout)

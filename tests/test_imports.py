@@ -17,7 +17,9 @@ TAICHI_FREE = ["taichi_slides.schema", "taichi_slides.config", "taichi_slides.la
                "taichi_slides.scenes", "taichi_slides.recorder", "taichi_slides.recorder.layout",
                "taichi_slides.recorder.errors", "taichi_slides.recorder.claim", "taichi_slides.recorder.reader",
                "taichi_slides.recorder.writer", "taichi_slides.recorder.failures", "taichi_slides.recorder.live",
-               "taichi_slides.recorder.recovery", "taichi_slides.soak", "taichi_slides.recorder_process",
+               "taichi_slides.recorder.recovery", "taichi_slides.recorder.journal", "taichi_slides.recorder.fold",
+               "taichi_slides.recorder.h5chunk", "taichi_slides.recorder.process", "taichi_slides.h5chunk",
+               "taichi_slides.soak", "taichi_slides.recorder_process", "taichi_slides.slurm", "taichi_slides.slurm_task",
                "taichi_slides.render", "taichi_slides.render.maps", "taichi_slides.render.movies",
                "taichi_slides.render.jobs", "taichi_slides.render.cli",
                "taichi_slides.sweep", "taichi_slides.analysis", "taichi_slides.c_reference"]
@@ -104,7 +106,7 @@ def test_every_split_module_is_listed_and_render_runs_as_a_module(tmp_path):
     """The subpackages' modules are in the lists above, and `python -m taichi_slides.render`
     (the package's __main__) answers a refusal in one line, exit status 2."""
     split = [m for m in ALL_MODULES if m.startswith(("taichi_slides.recorder.", "taichi_slides.render."))]
-    assert len(split) == 12 and set(split) <= set(TAICHI_FREE)
+    assert len(split) == 16 and set(split) <= set(TAICHI_FREE)
     env = {**os.environ, "PYTHONPATH": ROOT}
     proc = subprocess.run([sys.executable, "-m", "taichi_slides.render", str(tmp_path / "none.h5")],
                           capture_output=True, text=True, env=env, timeout=120)

@@ -103,32 +103,45 @@ def test_watch_must_be_positive(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_live_reads_of_a_first_leg_at_default_settings(tmp_path):
-    """A first leg at L = 128 with the default checkpoint interval, read as a user reads it
-    (`analyze RUN.h5` while RUN.h5 does not exist yet): before anything is recorded the reader
-    says so in one line, and once it has, at least 19 reads in 20 get numbers (issue 33)."""
+@pytest.mark.parametrize("L", [128, 1024])
+def test_live_reads_of_a_first_leg_at_default_settings(tmp_path, L):
+    """A first leg with the default checkpoint interval, read as a user reads it (`analyze
+    RUN.h5` and `render RUN.h5` while RUN.h5 does not exist yet): before anything is recorded
+    the reader says so in one line, and once it has, at least 19 reads in 20 get numbers
+    (issue 33); every fifth read is a render of the largest avalanche among the next grains."""
     env = {**os.environ, "PYTHONPATH": ROOT}
     out = tmp_path / "live.h5"
-    w = subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", "--L", "128", "--mu0", "0.7",
+    w = subprocess.Popen([sys.executable, "-m", "taichi_slides.simulate", "--L", str(L), "--mu0", "0.7",
                           "--grains", "100000000", "--replicas", "2", "--seed", "5", "--init", "random",
+                          *([] if L <= 128 else ["--transient", "2000"]),  # 1024: auto would take minutes
                           "--quiet", "--out", str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
         early, reads, deadline = [], [], time.time() + 600
         while len(reads) < 20 and time.time() < deadline and w.poll() is None:
             o, e = io.StringIO(), io.StringIO()
-            with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
-                rc = analyze.main([str(out), "--json"])
-            if rc == 0:
-                assert "read its last checkpoint" in e.getvalue() and json.loads(o.getvalue())["L"] == 128
+            render = bool(reads) and len(reads) % 5 == 4
+            if render:
+                png = tmp_path / f"map{len(reads)}.png"
+                r = subprocess.run([sys.executable, "-m", "taichi_slides.render", str(out), "--largest-in", "20",
+                                    "--png", str(png), "--quiet"], env=env, cwd=ROOT, capture_output=True,
+                                   text=True, timeout=300)
+                rc, err = r.returncode, r.stderr
+                ok = rc == 0 and png.stat().st_size > 0
+            else:
+                with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+                    rc = analyze.main([str(out), "--json"])
+                err = e.getvalue()
+                ok = rc == 0 and "read its last checkpoint" in err and json.loads(o.getvalue())["L"] == L
+            if ok:
                 reads.append(True)
             elif reads:
-                reads.append(False)
+                reads.append((render, rc, err.strip()[-300:]))
             else:   # nothing recorded yet (its transient): one line that says so
-                early.append(e.getvalue().strip())
+                early.append(err.strip())
             time.sleep(0.5)
         assert w.poll() is None and not out.exists()
-        assert sum(reads) >= 19 and len(reads) == 20, (reads, early)
+        assert sum(r is True for r in reads) >= 19 and len(reads) == 20, (reads, early)
         assert all(len(x.splitlines()) == 1 and ("not checkpointed any records yet" in x or "no run file yet" in x
                                                  or "does not exist" in x) for x in early), early
     finally:

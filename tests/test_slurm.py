@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from taichi_slides import memory, simulate, slurm, sweep as sw
+from taichi_slides import memory, simulate, slurm, slurm_task, sweep as sw
 from taichi_slides.recorder.claim import OutputClaim, host_name
 from taichi_slides.recorder.journal import NoCheckpoint, open_checkpoint
 from taichi_slides.recorder.reader import read_run
@@ -339,7 +339,7 @@ def test_two_tasks_racing_for_one_point_one_runs_and_the_other_refuses(tmp_path,
     try:
         while any(p.poll() is None for p in procs):
             try:
-                seen.update(line.split()[0] for line in slurm.status_text(str(d)).splitlines()[1:])
+                seen.update(line.split()[0] for line in slurm_task.status_text(str(d)).splitlines()[1:])
             except (OSError, ValueError):
                 pass
             time.sleep(0.1)

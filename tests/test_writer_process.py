@@ -214,7 +214,9 @@ def test_a_killed_run_leaves_its_file_and_a_readable_partial_and_the_child_exits
     assert digest(out) == before
     partial = [n for n in os.listdir(tmp_path) if n.startswith("good.h5.partial-")]
     assert partial == [f"good.h5.partial-{host_name()}-{proc.pid}"]  # named by the run (host and pid), as inline
-    os.rename(tmp_path / partial[0], tmp_path / "cut.h5")
-    cut = read_run(str(tmp_path / "cut.h5"))
+    cut = read_run(str(tmp_path / partial[0]))   # the journal reads as its last checkpoint
     assert cut.status == "running" and cut.state["recorded"] > 0
+    # as the partial of a dead run beside cut.h5, the resume adopts it (folds it into cut.h5)
+    os.rename(tmp_path / partial[0], tmp_path / f"cut.h5.partial-{host_name()}-{proc.pid}")
     assert run_cli("--resume", "--out", tmp_path / "cut.h5", "--grains", 100, "--quiet") == 0
+    assert int(read_run(str(tmp_path / "cut.h5"), records=False).state["recorded"]) == cut.state["recorded"] + 100

@@ -87,7 +87,7 @@ def child(profile_path: str, argv: list[str]) -> int:
     timers.wrap(runner._Run, "record", "recording")  # the recording phase, whole
     writers = [recorder.RunWriter]
     try:  # the background writer: in this process only the hand-off is timed
-        from taichi_slides import recorder_process
+        from taichi_slides.recorder import process as recorder_process
         writers.append(recorder_process.BackgroundWriter)
     except ImportError:
         pass

@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator, Sequence
 import h5py
 import numpy as np
 
-from .. import h5chunk
+from . import h5chunk
 from ..config import ModelConfig
 from ..schema import RECORD_DTYPES, TOTAL_FIELDS
 from .errors import RunFileError, reason

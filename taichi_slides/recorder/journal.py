@@ -41,7 +41,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from .. import h5chunk
+from . import h5chunk
 from .errors import RunFileError, reason
 
 MAGIC = b"\x89TSJRN\n\x01"      # 8 bytes; the last is the journal's version

@@ -44,7 +44,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .. import h5chunk
+from . import h5chunk
 from ..schema import TOTAL_FIELDS
 
 MODEL_NAME = "tadic-landslide"

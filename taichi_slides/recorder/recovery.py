@@ -16,7 +16,7 @@ import re
 
 import h5py
 
-from ..h5chunk import verify_stored
+from .h5chunk import verify_stored
 from .claim import claimed_by, parse_partial
 from .errors import RunFileError, reason
 from .fold import fold, verify_journal

@@ -14,7 +14,8 @@ from typing import Any, Callable
 import h5py
 import numpy as np
 
-from .. import __version__, h5chunk
+from .. import __version__
+from . import h5chunk
 from ..config import ModelConfig
 from ..schema import RECORD_DTYPES, TOTAL_FIELDS
 from .claim import new_temp
