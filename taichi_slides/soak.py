@@ -105,14 +105,16 @@ KILL_WAIT_S = 30.0  # SLURM's KillWait: the walltime pairs' SIGKILL comes at mos
 POLL_S = 0.1        # how often a leg's newest checkpoint is looked at
 
 
-def _journal_partials(path: str) -> list[str]:
-    return [q for q in _partials(path) if is_journal(q)]
+def _journal_partials(path: str, pid: int | None = None) -> list[str]:
+    """The journals beside `path` (`pid`: only that process's, NAME.partial-HOST-PID)."""
+    return [q for q in _partials(path) if is_journal(q) and (pid is None or q.endswith(f"-{pid}"))]
 
 
-def _newest_checkpoint(path: str) -> tuple[int, int] | None:
-    """(seq, recorded) of the newest complete checkpoint of the run's journal, or None."""
+def _newest_checkpoint(path: str, pid: int | None = None) -> tuple[int, int] | None:
+    """(seq, recorded) of the newest complete checkpoint of the run's journal (`pid`: of that
+    process's journal, not a dead leg's that the run is about to adopt), or None."""
     best = None
-    for q in _journal_partials(path):
+    for q in _journal_partials(path, pid):
         try:
             with open_checkpoint(q, scan=False) as cp:
                 seen = (int(cp.meta["seq"]), cp.recorded)
@@ -126,10 +128,10 @@ class _Watch:
     """A leg's checkpoints as they appear: (seq, recorded, time first seen)."""
 
     def __init__(self, path: str):
-        self.path, self.seen = path, []
+        self.path, self.seen, self.pid = path, [], None
 
     def look(self) -> None:
-        now = _newest_checkpoint(self.path)
+        now = _newest_checkpoint(self.path, self.pid)
         if now is not None and (not self.seen or now[0] > self.seen[-1][0]):
             self.seen.append((now[0], now[1], time.perf_counter()))
 
@@ -179,7 +181,7 @@ def _stop(p: subprocess.Popen, sig: int, watch: _Watch, kill_after: float) -> di
     # within the last POLL_S may be missed, so this errs long), and whether that checkpoint survived
     out["lost_s"] = t_kill - before[2] if before else None
     out["seq_before"] = before[0] if before else None
-    after = _newest_checkpoint(watch.path)
+    after = _newest_checkpoint(watch.path, watch.pid)
     out["seq_after"] = after[0] if after else None
     out["checkpoint_kept"] = before is None or after is None or after[0] >= before[0]
     return out
@@ -235,6 +237,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
         start = time.perf_counter()
         watch = _Watch(path)
         p = _simulate(args, env)
+        watch.pid = p.pid
         started = True
         leg: dict[str, Any] = {"resume": resume, "file_bytes": size, "signal": None}
         if len([g for g in legs if g["signal"]]) < faults and not watch.wait(p, rng.uniform(min_s, max_s)):

@@ -4,6 +4,7 @@ Each test checks the exit status, that the message is one line, and that no
 earlier file changed (byte digest).  Runs are tiny; the few that need their
 own process (a file size limit, an unwritable HOME, a concurrent run) say why.
 """
+import json
 import os
 import signal
 import stat
@@ -387,3 +388,24 @@ def test_a_format_1_file_is_read_and_resumed(tmp_path):
     for k in a.records:
         assert np.array_equal(a.records[k], b.records[k]), k
     assert a.summary["avalanches"] == b.summary["avalanches"]
+
+
+def test_a_format_2_file_is_read_analysed_and_resumed(tmp_path, capsys):
+    # format 2 (before the journal) has format 3's layout; its run was written in place.  Such a
+    # file, cut, reads, analyses and resumes to the same result as a run in one go, as format 3
+    from taichi_slides import analyze
+    one, cut = tmp_path / "one.h5", tmp_path / "cut.h5"
+    assert run_cli(*TINY, "--grains", 300, "--out", one) == 0
+    assert run_cli(*TINY, "--grains", 300, "--out", cut, "--stop-after-batches", 1) == 130
+    with h5py.File(cut, "r+") as f:
+        f.attrs["format"] = 2
+    d = read_run(str(cut))
+    assert d.attrs["format"] == 2 and d.status == "interrupted" and 0 < d.state["recorded"] < 300
+    capsys.readouterr()
+    assert analyze.main([str(cut), "--json"]) == 0 and json.loads(capsys.readouterr().out)["L"] == 8
+    assert run_cli("--resume", "--out", cut, "--quiet") == 0
+    a, b = read_run(str(one)), read_run(str(cut))
+    assert b.attrs["format"] == layout.FORMAT == 3 and b.state["target"] == 300
+    for k in a.records:
+        assert np.array_equal(a.records[k], b.records[k]), k
+    assert np.array_equal(a.state["heights"], b.state["heights"])
