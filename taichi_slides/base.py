@@ -65,12 +65,16 @@ class EngineBase:
         # the fast engine's stamps exist only for a finite memory)
         periodic, timed = config.boundary == "periodic", config.memory_steps < MEMORY_INF_STEPS
         held = config.held_thresholds  # scsm, redraw = toppling: a threshold per site (1 byte)
-        self._key = (self.workspace_class.__name__, replicas, config.L, config.W, batch,
+        # The batch sizes one field only, the grains on the lattice after each record (kept with
+        # check_conservation): without it a workspace serves every batch, with it every batch up to
+        # its power of two, so that engines of other batches reuse it (and its compiled kernels)
+        content = 1 << max(0, batch - 1).bit_length() if check_conservation else 1
+        self._key = (self.workspace_class.__name__, replicas, config.L, config.W, content,
                      bool(capture_largest), bool(check_conservation), self.ahead, periodic, timed, held)
         start = time.perf_counter()
         before = hugepages.mappings() if self._wants_huge_pages() else None
         self._ws = POOL.acquire(self._key, lambda: self.workspace_class(
-            replicas, config.L, config.W, batch, bool(capture_largest), bool(check_conservation), self.ahead,
+            replicas, config.L, config.W, content, bool(capture_largest), bool(check_conservation), self.ahead,
             periodic, timed, held))
         self.setup_seconds = time.perf_counter() - start
         self._content_parts: list[np.ndarray] = []
