@@ -196,23 +196,27 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     mode: mixed (SIGKILL, SIGTERM, SIGINT drawn), sigkill (SIGKILL only), walltime (SIGTERM,
     then SIGKILL after a delay uniform in [0, 30] s if the run is still there, as SLURM ends a
     job), fold (first an uncut run of `base_grains` grains makes the file, then every leg is a
-    resume of it, stopped by SIGKILL or SIGTERM: the stops land in the resumes' folds of that file
-    into a new one).  `kill_wait`: the walltime pairs' delay, fixed (SLURM's KillWait of 30 s:
+    resume of it for 1/faults of the grains left, stopped by SIGKILL or SIGTERM: the stops land in
+    the resumes' checks and folds of that file into a new one).  `kill_wait`: the walltime pairs' delay, fixed (SLURM's KillWait of 30 s:
     does a large state's graceful exit fit in it?)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}")
     rng = random.Random(seed)
     ref, path = os.path.join(folder, "once.h5"), os.path.join(folder, "soak.h5")
-    for p in (ref, path, *_partials(path), *_partials(ref)):
+    # fold: a base file left by an earlier soak of the same run (complete, base_grains) is reused
+    reuse = mode == "fold" and _done(path) and _furthest(path) == base_grains
+    for p in (ref, *_partials(ref), *(() if reuse else (path, *_partials(path)))):
         if os.path.exists(p):
             raise FileExistsError(f"{p} exists: give the soak an empty --dir")
     legs: list[dict[str, Any]] = []
-    first = list(run_args)
     t_base = 0.0
     if mode == "fold":
         if not base_grains:
             raise ValueError("fold mode needs base_grains")
-        grains = _flag(run_args, "--grains")
+        total = int(_flag(run_args, "--grains"))
+    if mode == "fold" and reuse:
+        log(f"base file: {os.path.getsize(path) / 1e9:.2f} GB, {base_grains} grains, reused")
+    elif mode == "fold":
         base = _with_flag(run_args, "--grains", str(base_grains))
         t = time.perf_counter()
         q = _simulate([*base, "--out", path], env)
@@ -221,19 +225,24 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
             raise RuntimeError(f"the base run failed: {err.strip()[-500:]}")
         t_base = time.perf_counter() - t
         log(f"base file: {os.path.getsize(path) / 1e9:.2f} GB, {base_grains} grains, {t_base:.0f} s")
-        first = ["--resume", "--grains", str(int(grains) - base_grains)]
     t0 = time.perf_counter()
     started = False
     while True:
-        if started and _done(path):   # complete (perhaps killed after its last rename, before it exited)
-            break
-        resume = started or mode == "fold"
-        resume = resume and (os.path.exists(path) or bool(_partials(path)))
-        size = os.path.getsize(path) if os.path.exists(path) else 0
-        if not started:
-            args = [*first, "--out", path] if mode == "fold" else [*run_args, "--out", path]
+        if mode == "fold":   # every leg continues the base file to the run's grains: how many are left?
+            left = total - _furthest(path)
+            if left <= 0 and _done(path):
+                break
+            # a leg continues by at most 1/faults of the grains beyond the base, so that every
+            # leg ends in a fold of the large file (the stops land in it, its check or its run)
+            step = min(left, max(1, (total - base_grains) // max(1, faults)))
+            args = ["--resume", "--out", path, *(["--grains", str(step)] if left > 0 else [])]
+            resume = True
         else:
+            if started and _done(path):   # complete (perhaps killed after its last rename, before it exited)
+                break
+            resume = started and (os.path.exists(path) or bool(_partials(path)))
             args = ["--resume", "--out", path] if resume else [*run_args, "--out", path]
+        size = os.path.getsize(path) if os.path.exists(path) else 0
         start = time.perf_counter()
         watch = _Watch(path)
         p = _simulate(args, env)
@@ -280,6 +289,18 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     once = time.perf_counter() - t1
     d = read_run(path, records=False)
     return _report(mode, legs, d, compare(path, ref), faulted, once, t_base, os.path.getsize(path))
+
+
+def _furthest(path: str) -> int:
+    """Grains per replica recorded by the run file or a dead leg's journal beside it, whichever is
+    further (what the next resume continues from, once the recovery has adopted the journal)."""
+    best = 0
+    try:
+        best = int(read_run(path, records=False).state["recorded"])
+    except Exception:  # noqa: BLE001 (no file yet, or one the recovery sets aside: the journal counts)
+        pass
+    seen = _newest_checkpoint(path)
+    return max(best, seen[1]) if seen else best
 
 
 def _flag(args: Sequence[str], name: str) -> str:
