@@ -274,6 +274,9 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
         what = leg["signal"] or "finished"
         if leg.get("exit_s") is not None:
             what += f" (exited {leg['exit_s']:.2f} s after it)"
+            if leg["exit_s"] > TAKEN_S:   # what the run said it was doing when it stopped
+                leg["said"] = next((ln for ln in reversed(err.splitlines()) if ln.strip()), "")
+                what += f" [it said: {leg['said'][-200:]}]"
         elif leg.get("sigkill") and leg["signal"] != "SIGKILL":
             what += f", SIGKILL {leg['killed_after_s']:.1f} s later"
         if leg.get("lost_s") is not None:
