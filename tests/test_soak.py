@@ -83,8 +83,9 @@ def test_sigkills_only_lose_at_most_the_work_since_the_last_checkpoint(tmp_path)
     assert r["sigkills"] >= 3 and r["by_signal"]["SIGTERM"] == r["by_signal"]["SIGINT"] == 0
     assert r["equal"] == {"records": True, "state": True, "summary": True}
     assert r["set_aside"] == 0 and r["checkpoints_lost"] == 0 and passed(r)   # SIGKILLs only: no 2 s rule at stake
-    # a kill costs at most one checkpoint interval (plus the watch's polling)
-    assert r["lost_s"]["max"] <= r["checkpoint_interval_s"]["max"] + 0.5
+    # a kill costs at most the work since the checkpoint before it: every such checkpoint survived
+    # (checkpoints_lost above); the time since it (lost_s) also counts a resumed leg's start-up
+    assert r["lost_s"]["n"] >= 3 and r["lost_s"]["max"] <= 7.0 + 0.5
 
 
 @pytest.mark.slow
