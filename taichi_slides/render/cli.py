@@ -255,14 +255,20 @@ def _render_file(argv: list[str]) -> int:
                                   "give --min-size N, --min-duration T or --largest-in K (stored frames or "
                                   "maps go to --out PATH)")
     from ..recorder.live import read_newest
+    source = {}
+
+    def read(f, live):
+        out = read_run(f, records=False, live=live)
+        source.update(path=f, live=live)   # the file read: RUN.h5, or a live run's journal
+        return out
     try:
-        d, note = read_newest(a.file, lambda f, live: read_run(f, records=False, live=live))
+        d, note = read_newest(a.file, read)
     except (RunFileError, OSError) as exc:
         raise RenderError(str(exc)) from None
     if note:
         print(f"render: {note}", file=sys.stderr)
     if searched:
-        return _search_file(a, d)
+        return _search_file(a, d, source.get("path", a.file), source.get("live", False))
     stem = a.file[:-3] if a.file.endswith(".h5") else a.file
     if d.frames:
         return draw_stored(d, check_out(a.out or stem + ".gif", ".gif", a.force, "--out"), a)
@@ -275,11 +281,13 @@ def _render_file(argv: list[str]) -> int:
                       + file_form_command(a.file, a, extra=tuple(out)))
 
 
-def _search_file(a, d) -> int:
+def _search_file(a, d, source: str, live: bool) -> int:
     """Search from replica `a.replica` of the file `d` (read only): its final heights and
-    grain counter, its model, its seed, no transient (as --init FILE --transient 0)."""
+    grain counter, its model, its seed, no transient (as --init FILE --transient 0).  `source`:
+    the file `d` was read from; with `live`, a run's journal, whose last checkpoint is a state
+    to start from as a stopped file's is."""
     from ..config import ConfigError, RunConfig
-    if d.status not in STARTS_FROM:
+    if d.status not in STARTS_FROM and not live:
         raise RenderError(f"{a.file} has status {d.status!r} (its run was killed, or is still writing it); "
                           f"a search starts only from a complete or interrupted run")
     st = d.state
@@ -289,7 +297,7 @@ def _search_file(a, d) -> int:
         raise RenderError(f"--replica must be in 0 .. {replicas - 1} ({a.file} holds {replicas} "
                           f"replica{'s' if replicas > 1 else ''}), got {r}")
     try:
-        run = RunConfig(init=a.file, replicas=1, seed=int(d.run["seed"]), transient=0,
+        run = RunConfig(init=source if os.path.exists(source) else a.file, replicas=1, seed=int(d.run["seed"]), transient=0,
                         threads=a.threads, arch=a.arch or RunConfig.arch)
     except ConfigError as exc:
         raise RenderError(str(exc)) from None
