@@ -217,13 +217,7 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
     if mode == "fold" and reuse:
         log(f"base file: {os.path.getsize(path) / 1e9:.2f} GB, {base_grains} grains, reused")
     elif mode == "fold":
-        base = _with_flag(run_args, "--grains", str(base_grains))
-        t = time.perf_counter()
-        q = _simulate([*base, "--out", path], env)
-        _, err = q.communicate()
-        if q.returncode != 0:
-            raise RuntimeError(f"the base run failed: {err.strip()[-500:]}")
-        t_base = time.perf_counter() - t
+        t_base = _uncut([*_with_flag(run_args, "--grains", str(base_grains)), "--out", path], env, "the base run")
         log(f"base file: {os.path.getsize(path) / 1e9:.2f} GB, {base_grains} grains, {t_base:.0f} s")
     t0 = time.perf_counter()
     started = False
@@ -284,14 +278,19 @@ def soak(run_args: Sequence[str], folder: str, faults: int, seed: int = 0, min_s
         log(f"leg {len(legs)}: {what} after {leg['seconds']:.1f} s "
             f"(file {size / 1e6:.1f} MB{', resumed' if resume else ''})" + "".join(f"; {n}" for n in leg["notes"]))
     faulted = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    q = _simulate([*run_args, "--out", ref], env)
-    _, err = q.communicate()
-    if q.returncode != 0:
-        raise RuntimeError(f"the run in one go failed: {err.strip()[-500:]}")
-    once = time.perf_counter() - t1
+    once = _uncut([*run_args, "--out", ref], env, "the run in one go")
     d = read_run(path, records=False)
     return _report(mode, legs, d, compare(path, ref), faulted, once, t_base, os.path.getsize(path))
+
+
+def _uncut(args: list[str], env: dict | None, what: str) -> float:
+    """Run simulate to its end, unstopped; its wall seconds."""
+    t = time.perf_counter()
+    q = _simulate(args, env)
+    _, err = q.communicate()
+    if q.returncode != 0:
+        raise RuntimeError(f"{what} failed: {err.strip()[-500:]}")
+    return time.perf_counter() - t
 
 
 def _furthest(path: str) -> int:
