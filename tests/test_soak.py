@@ -79,7 +79,9 @@ def _short_soak(tmp_path, mode, faults, min_s, max_s, run=None, **kw):
 @pytest.mark.slow
 def test_sigkills_only_lose_at_most_the_work_since_the_last_checkpoint(tmp_path):
     from taichi_slides.soak import passed
-    r = _short_soak(tmp_path, "sigkill", faults=6, min_s=5.0, max_s=9.0)
+    run = ["--L", "32", "--mu0", "0.7", "--replicas", "1", "--grains", "20000000", "--seed", "7",
+           "--transient", "1000", "--init", "random", "--threads", "1"]   # long enough for 6 kills
+    r = _short_soak(tmp_path, "sigkill", faults=6, min_s=5.0, max_s=9.0, run=run)
     assert r["sigkills"] >= 3 and r["by_signal"]["SIGTERM"] == r["by_signal"]["SIGINT"] == 0
     assert r["equal"] == {"records": True, "state": True, "summary": True}
     assert r["set_aside"] == 0 and r["checkpoints_lost"] == 0 and passed(r)   # SIGKILLs only: no 2 s rule at stake
