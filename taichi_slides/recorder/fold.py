@@ -11,7 +11,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import shutil
 from typing import Any, Callable, Iterator, Sequence
 
 import h5py
@@ -55,6 +54,21 @@ def copy_file(src_path: str, dst_path: str, should_stop: Callable[[], bool] | No
             if not piece:
                 break
             dst.write(piece)
+
+
+def _group_from_frame(h5, cp, key: str, name: str, write) -> None:
+    """The group `name` (the transient trace, a movie's frames) replaced by the log frame the
+    checkpoint names under `key`, if any: each array through `write(group, name, array)`, then
+    the frame's attributes."""
+    if cp.meta.get(key) is None:
+        return
+    meta, arrays = cp.frame(int(cp.meta[key]))
+    if name in h5:
+        del h5[name]
+    g = h5.create_group(name)
+    for k, v in arrays.items():
+        write(g, k, v)
+    g.attrs.update(meta["attrs"])
 
 
 def _dataset(group, name: str, **kwargs):
@@ -329,26 +343,13 @@ def _fold_state(h5: h5py.File, cp: Checkpoint, state: dict[str, Any]) -> None:
         st.attrs[k] = int(state[k])
     st.attrs["transient_done"] = bool(state["transient_done"])
     st.attrs["sha256"] = cp.meta["state"]["sha256"]
-    if cp.meta.get("trace") is not None:
-        tmeta, tarr = cp.frame(int(cp.meta["trace"]))
-        if "transient" in h5:
-            del h5["transient"]
-        g = h5.create_group("transient")
-        for k, v in tarr.items():
-            _dataset(g, k, data=np.asarray(v, np.float64), maxshape=(None,))
-        for k, v in tmeta["attrs"].items():
-            g.attrs[k] = v
+    _group_from_frame(h5, cp, "trace", "transient",
+                      lambda g, k, v: _dataset(g, k, data=np.asarray(v, np.float64), maxshape=(None,)))
     if "maps/count" in cp.arrays and "maps" in h5:
         for k in ("count", "size", "grain"):
             h5["maps"][k][...] = cp.arrays[f"maps/{k}"]
-    if cp.meta.get("frames") is not None:
-        fmeta, farr = cp.frame(int(cp.meta["frames"]))
-        if "frames" in h5:
-            del h5["frames"]
-        g = h5.create_group("frames")
-        for k, v in farr.items():
-            _dataset(g, k, data=np.array(v), compression="gzip", compression_opts=4)
-        g.attrs.update(fmeta["attrs"])
+    _group_from_frame(h5, cp, "frames", "frames",
+                      lambda g, k, v: _dataset(g, k, data=np.array(v), compression="gzip", compression_opts=4))
     g = h5["summary"]
     for k in [k for k in g.attrs if k.startswith("start_")]:
         del g.attrs[k]   # format 1 kept the start totals there
